@@ -1,0 +1,319 @@
+"""Scenarios: TOML files describing the world, the task and every controller parameter.
+
+A scenario is parsed into frozen dataclasses. The schema rejects unknown keys and bad values with a
+:class:`ScenarioError` naming the dotted key (``occluders[1].motion.velocity``). Units are in the field
+comments; documented for users in docs/scenarios.md. Shipped scenarios live in ``common/scenarios``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.camera import CameraIntrinsics
+from common.errors import ScenarioError
+
+SCENARIO_DIR = Path(__file__).with_name("scenarios")
+MOTION_TYPES = ("static", "linear", "drag")
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    fx: float = 910.4  # [px]
+    fy: float = 910.0  # [px]
+    cx: float = 648.3  # [px]
+    cy: float = 362.5  # [px]
+    width: int = 1280  # [px]
+    height: int = 720  # [px]
+    rate_hz: float = 30.0  # camera frame rate [Hz]
+
+    def intrinsics(self) -> CameraIntrinsics:
+        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    q0: tuple[float, ...] = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785)  # start joint angles [rad]
+    watchdog_s: float = 0.1  # no valid command for this long -> stop [s]
+    max_linear_speed: float = 0.5  # commands faster than this are rejected [m/s]
+    max_angular_speed: float = 1.5  # [rad/s]
+    gain: float = 20.0  # Cartesian velocity-error gain K (times identity) [1/s]
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    type: str = "static"  # static | linear | drag
+    velocity: tuple[float, ...] = (0.0, 0.0, 0.0)  # linear: world velocity [m/s]; drag: mean drift
+    start_s: float = 0.0  # motion starts [s]
+    stop_s: float = math.inf  # motion stops [s]
+    speed_sigma: float = 0.0  # drag: std of the random velocity perturbation [m/s]
+    correlation_s: float = 1.0  # drag: time constant of the random velocity (Ornstein-Uhlenbeck) [s]
+    seed: int = 0  # drag: RNG seed
+
+
+@dataclass(frozen=True)
+class TagSpec:
+    id: int
+    size_m: float = 0.1  # side of the black square [m]
+    position: tuple[float, ...] = (0.0, 0.0, 0.0)  # world position of the tag centre [m]
+    rpy_deg: tuple[float, ...] = (0.0, 0.0, 0.0)  # world orientation, roll-pitch-yaw (XYZ fixed axes) [deg]
+    motion: MotionSpec = field(default_factory=MotionSpec)
+
+
+@dataclass(frozen=True)
+class MpcSpec:
+    horizon: int = 7  # N
+    dt: float = 0.1  # T [s]; the MPC runs at 1/dt
+    q: float = 1.0  # Q = q I_8
+    q_terminal: float = 5.0  # Q_N = q_terminal I_8
+    r: tuple[float, ...] = (1.5e6, 1.5e6, 1.5e6, 1.0e6, 1.0e6, 1.0e6)  # R diagonal
+    slack_penalty: float = 1.0e4  # p of Remark 2
+    v_max: tuple[float, ...] = (0.15, 0.15, 0.15, 0.5, 0.5, 0.5)  # |V| bound (19h) [m/s, rad/s]
+    fov_margin_px: float = 10.0  # (19i): target corners kept this far inside the image [px]
+    max_occluders: int = 3  # occluder slots of the built problem
+    solver: str = "ipopt"
+    max_iter: int = 100
+
+
+@dataclass(frozen=True)
+class CbfSpec:
+    gamma: float = 5.0  # class-K gain [1/s]
+    W: float = 0.015  # bound on feature point velocity |w| [m/s] (Theorem 3)
+    delta1: float = 0.1
+    delta2: float = 0.1
+    margin: float = 0.0  # Delta_j of Remark 6 [px^2/s]; 0 = derived from rate and gradients
+    v_max: tuple[float, ...] = (0.3, 0.3, 0.3, 1.0, 1.0, 1.0)  # optional twist bound [m/s, rad/s]
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    process_noise: float = 0.05  # std of point acceleration [m/s^2]
+    pixel_noise: float = 0.5  # measurement std [px]
+    depth_noise: float = 0.01  # measurement std [m]
+    occluder_keep_s: float = 1.0  # an unseen occluder is predicted this long, then dropped [s]
+    target_timeout_s: float = 0.5  # a lost target is predicted this long, then zero velocity [s]
+    stale_frame_s: float = 0.2  # frames older than this on arrival are dropped [s]
+
+
+@dataclass(frozen=True)
+class IbvsSpec:
+    gain: float = 0.5  # lambda of V = -lambda L^+ e [1/s]
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    d_min_px: float = 20.0  # safety margin d_min [px]
+    desired_px: tuple[tuple[float, ...], ...] = (
+        (580.0, 295.0),
+        (716.0, 295.0),
+        (716.0, 431.0),
+        (580.0, 431.0),
+    )  # desired target corners TL TR BR BL [px]
+    mpc: MpcSpec = field(default_factory=MpcSpec)
+    cbf: CbfSpec = field(default_factory=CbfSpec)
+    estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
+    ibvs: IbvsSpec = field(default_factory=IbvsSpec)
+
+
+@dataclass(frozen=True)
+class PerceptionSpec:
+    pixel_noise: float = 0.0  # synthetic mode: corner noise std [px]
+    hide_fraction: float = 0.25  # synthetic mode: a tag more than this fraction covered is not reported
+    image_noise: float = 2.0  # rendered mode: sensor noise std [grey levels]
+    blur_px: float = 0.0  # rendered mode: Gaussian blur sigma [px]
+    exposure: float = 1.0  # rendered mode: brightness gain
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    duration_s: float = 15.0  # [s]
+    seed: int = 0
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    robot: RobotSpec = field(default_factory=RobotSpec)
+    target: TagSpec = field(default_factory=lambda: TagSpec(id=0))
+    occluders: tuple[TagSpec, ...] = ()
+    control: ControlSpec = field(default_factory=ControlSpec)
+    perception: PerceptionSpec = field(default_factory=PerceptionSpec)
+    source: str = ""  # file it was loaded from (not a TOML key)
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.camera.intrinsics()
+
+    @property
+    def tags(self) -> tuple[TagSpec, ...]:
+        return (self.target, *self.occluders)
+
+    def replace(self, **changes) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+
+# --- checks beyond types: (dotted key relative to the section, predicate, message) -------------------
+def _check(obj, path: str, source: str) -> None:
+    def bad(key: str, msg: str):
+        raise ScenarioError(f"{path}.{key}" if path else key, msg, source)
+
+    if isinstance(obj, CameraSpec):
+        for k in ("fx", "fy", "width", "height", "rate_hz"):
+            if getattr(obj, k) <= 0:
+                bad(k, "must be > 0")
+    elif isinstance(obj, RobotSpec):
+        if len(obj.q0) != 7:
+            bad("q0", f"needs 7 joint angles, got {len(obj.q0)}")
+        for k in ("watchdog_s", "max_linear_speed", "max_angular_speed", "gain"):
+            if getattr(obj, k) <= 0:
+                bad(k, "must be > 0")
+    elif isinstance(obj, MotionSpec):
+        if obj.type not in MOTION_TYPES:
+            bad("type", f"must be one of {', '.join(MOTION_TYPES)}, got {obj.type!r}")
+        if len(obj.velocity) != 3:
+            bad("velocity", "needs 3 components [m/s]")
+        if obj.stop_s < obj.start_s:
+            bad("stop_s", "must be >= start_s")
+        if obj.speed_sigma < 0 or obj.correlation_s <= 0:
+            bad("speed_sigma", "speed_sigma must be >= 0 and correlation_s > 0")
+    elif isinstance(obj, TagSpec):
+        if not 0 <= obj.id < 587:
+            bad("id", "tag36h11 ids are 0..586")
+        if obj.size_m <= 0:
+            bad("size_m", "must be > 0")
+        if len(obj.position) != 3:
+            bad("position", "needs 3 components [m]")
+        if len(obj.rpy_deg) != 3:
+            bad("rpy_deg", "needs 3 components [deg]")
+    elif isinstance(obj, MpcSpec):
+        if obj.horizon < 1:
+            bad("horizon", "must be >= 1")
+        if obj.dt <= 0:
+            bad("dt", "must be > 0")
+        if len(obj.r) != 6 or min(obj.r) <= 0:
+            bad("r", "needs 6 positive weights")
+        if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
+            bad("v_max", "needs 6 positive bounds")
+        if obj.q <= 0 or obj.q_terminal <= 0 or obj.slack_penalty <= 0:
+            bad("q", "q, q_terminal and slack_penalty must be > 0")
+        if obj.max_occluders < 0:
+            bad("max_occluders", "must be >= 0")
+    elif isinstance(obj, CbfSpec):
+        for k in ("gamma", "delta1", "delta2"):
+            if getattr(obj, k) <= 0:
+                bad(k, "must be > 0")
+        if obj.W < 0 or obj.margin < 0:
+            bad("W", "W and margin must be >= 0")
+        if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
+            bad("v_max", "needs 6 positive bounds")
+    elif isinstance(obj, ControlSpec):
+        if obj.d_min_px <= 0:
+            bad("d_min_px", "must be > 0")
+        if len(obj.desired_px) != 4 or any(len(c) != 2 for c in obj.desired_px):
+            bad("desired_px", "needs 4 corners [[u, v], ...] (TL TR BR BL) [px]")
+    elif isinstance(obj, Scenario):
+        if obj.duration_s <= 0:
+            bad("duration_s", "must be > 0")
+        ids = [t.id for t in obj.tags]
+        if len(set(ids)) != len(ids):
+            bad("occluders", f"tag ids must be unique, got {ids}")
+        if obj.target.id != 0:
+            bad("target.id", "the target is tag 0 (as in the paper)")
+
+
+def _convert(tp, value, path: str, source: str):
+    """Convert a TOML value to the annotated type ``tp`` (recursively), or raise ScenarioError."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(path, f"expected a table, got {type(value).__name__}", source)
+        return _build(tp, value, path, source)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ScenarioError(path, f"expected an array, got {type(value).__name__}", source)
+        inner = args[0]
+        return tuple(_convert(inner, v, f"{path}[{i}]", source) for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(path, f"expected a number, got {value!r}", source)
+        if math.isnan(value):
+            raise ScenarioError(path, "NaN is not allowed", source)
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(path, f"expected an integer, got {value!r}", source)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(path, f"expected a string, got {value!r}", source)
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(path, f"expected true/false, got {value!r}", source)
+        return value
+    raise ScenarioError(path, f"unsupported type {tp}", source)
+
+
+def _build(cls, data: dict, path: str, source: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.name != "source"}
+    for key in data:
+        if key not in names:
+            where = f"{path}.{key}" if path else key
+            raise ScenarioError(where, f"unknown key (allowed: {', '.join(sorted(names))})", source)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"{path}.{f.name}" if path else f.name, "required key is missing", source)
+    obj = cls(**kwargs)
+    _check(obj, path, source)
+    return obj
+
+
+def scenario_from_dict(data: dict, source: str = "") -> Scenario:
+    """Validate and build a scenario from a parsed TOML mapping."""
+    sc = _build(Scenario, data, "", source)
+    return dataclasses.replace(sc, source=source)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a shipped scenario by name (``three-static``) or a TOML file by path."""
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = SCENARIO_DIR / f"{name_or_path}.toml"
+        if not p.exists():
+            raise ScenarioError("scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})")
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ScenarioError("scenario", f"cannot read {p}: {exc.strerror}", str(p)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("toml", str(exc), str(p)) from None
+    return scenario_from_dict(data, str(p))
+
+
+def list_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--check", metavar="FILE", help="validate a scenario file and print its summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    names = [args.check] if args.check else list_scenarios()
+    for name in names:
+        sc = load_scenario(name)
+        print(f"{sc.name:<14} {sc.duration_s:5.1f} s  {len(sc.occluders)} occluder(s)  {sc.description}")
+    return 0
