@@ -1,0 +1,301 @@
+"""High-level MPC of Section III: problem (19) with the slack (20), solved on CasADi + IPOPT.
+
+Per call: the fixed depths z(n|k) (after Remark 2) are forward-propagated by explicit Euler (11) from
+the previous solution's V sequence (shifted by one stage), the parametric problem for the current
+occluder count is taken from a pool (built once per count, on first use), warm-started from the
+shifted previous primal and dual solution, and solved. The problem itself is in
+:mod:`control_host.mpc_problem` (formulation ``fast``: states, lambda and mu eliminated -- the same
+optimum as the paper's transcription ``reference``).
+
+Never raises on bad state and never returns garbage: a failed, late or non-finite solve, bad input, or
+a configuration in which the hard constraint (19d) cannot hold even at the next stage (an occluder
+covering the target) returns the shifted previous plan (zero velocity when there is none) with
+``fallback=True`` and a flag saying why.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.camera import CameraIntrinsics
+from common.scenario import MpcSpec
+from control_host.mpc_model import centred, dual_init, propagate_fixed_depth_np, propagate_np
+from control_host.mpc_problem import N0, Built, ProblemConfig, build_fast, build_reference, param_layout
+
+ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass(frozen=True)
+class MpcParams:
+    horizon: int = 7  # N
+    dt: float = 0.1  # T [s]
+    q: float = 1.0  # Q = q I_8
+    q_terminal: float = 5.0  # Q_N = q_terminal I_8
+    r: tuple[float, ...] = (1.5e6, 1.5e6, 1.5e6, 1.0e6, 1.0e6, 1.0e6)  # R diagonal
+    slack_penalty: float = 1.0e4  # p of Remark 2
+    d_min: float = 20.0  # safety margin [px]
+    v_max: tuple[float, ...] = (0.15, 0.15, 0.15, 0.5, 0.5, 0.5)  # (19h) [m/s, rad/s]
+    fov_margin_px: float = 10.0  # (19i) target corners kept this far inside the image [px]
+    max_occluders: int = 3  # more occluders than this: the nearest ones are kept (flagged)
+    max_iter: int = 100  # IPOPT iterations
+    time_budget_s: float = 0.08  # a solve taking longer is a fallback ("late") [s]
+    formulation: str = "fast"  # "fast" (ours) | "reference" (the paper's transcription, cold)
+    warm_start: bool = True  # shifted previous primal + dual (fast only)
+    tol: float = 1e-6  # IPOPT tol
+
+    @classmethod
+    def from_spec(cls, spec: MpcSpec, d_min: float, **overrides) -> MpcParams:
+        return cls(horizon=spec.horizon, dt=spec.dt, q=spec.q, q_terminal=spec.q_terminal, r=tuple(spec.r),
+                   slack_penalty=spec.slack_penalty, d_min=float(d_min), v_max=tuple(spec.v_max),
+                   fov_margin_px=spec.fov_margin_px, max_occluders=spec.max_occluders, max_iter=spec.max_iter,
+                   **overrides)
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    V: np.ndarray  # (N,6) planned twists V(n|k), camera frame [m/s, rad/s]
+    v0: np.ndarray  # (6,) V(0|k): the nominal input of the CBF-QP
+    predicted_target: np.ndarray  # (N+1,4,2) predicted target corners, absolute [px]
+    dual_bounds: dict  # {occluder id: (N,)} -xi-zeta at stages 1..N: lower bounds of d(T, O_j) [px]
+    slack: dict  # {occluder id: (N,)} delta_j(n|k) of (20) [px]
+    status: str  # IPOPT return status, or the fallback reason
+    success: bool
+    fallback: bool
+    iterations: int
+    solve_time_s: float  # wall time of the whole call [s]
+    flags: tuple[str, ...] = ()
+    objective: float = float("nan")  # (19a) + p sum delta^2
+    culled: tuple[int, ...] = field(default=())  # occluder ids left out (beyond max_occluders)
+    predicted_occluders: dict = field(default_factory=dict)  # {id: (N+1,Nj,2)} absolute [px], same model
+    depths: dict = field(default_factory=dict)  # {"target" | id: (N,Nj)} the fixed z(n|k) used [m]
+
+
+def _ipopt_opts(p: MpcParams, warm: bool) -> dict:
+    o = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": p.max_iter,
+         "ipopt.tol": p.tol, "ipopt.max_wall_time": p.time_budget_s * 4, "error_on_fail": False}
+    if warm:
+        o.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
+                  "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_bound_frac": 1e-6,
+                  "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_slack_bound_frac": 1e-6,
+                  "ipopt.warm_start_mult_bound_push": 1e-6})
+    return o
+
+
+def _shift(a: np.ndarray) -> np.ndarray:
+    """Shift a stage-major array by one stage, repeating the last stage."""
+    return np.concatenate((a[1:], a[-1:]), axis=0)
+
+
+class Mpc:
+    """``Mpc(params, intrinsics).solve(target, target_w, occluders, desired) -> MpcResult``."""
+
+    def __init__(self, params: MpcParams, intrinsics: CameraIntrinsics):
+        self.params = params
+        self.intr = intrinsics
+        m = params.fov_margin_px
+        self.cfg = ProblemConfig(
+            horizon=params.horizon, dt=params.dt, fx=intrinsics.fx, fy=intrinsics.fy, q=params.q,
+            q_terminal=params.q_terminal, r=tuple(params.r), slack_penalty=params.slack_penalty,
+            d_min=params.d_min, v_max=tuple(params.v_max),
+            fov_lo=(m - intrinsics.cx, m - intrinsics.cy),
+            fov_hi=(intrinsics.width - m - intrinsics.cx, intrinsics.height - m - intrinsics.cy))
+        self._pool: dict[tuple, Built] = {}
+        self._prev: dict | None = None  # last accepted solution (V, per-id blocks, duals)
+        self._V_prev: np.ndarray | None = None  # last returned plan (N,6), also after fallbacks
+        self._build_s = 0.0  # accumulated problem build time [s]
+
+    # ----------------------------------------------------------------------------------------------
+    def problem(self, occ_points: tuple[int, ...], warm: bool | None = None) -> Built:
+        """The built problem for this occluder point-count signature (built once, then cached)."""
+        warm = (self.params.warm_start and self.params.formulation == "fast") if warm is None else warm
+        key = (occ_points, warm)
+        if key not in self._pool:
+            t_build = time.perf_counter()
+            builder = build_fast if self.params.formulation == "fast" else build_reference
+            self._pool[key] = builder(self.cfg, occ_points, _ipopt_opts(self.params, warm))
+            self._build_s += time.perf_counter() - t_build  # build time is not solve time (late check)
+        return self._pool[key]
+
+    def prebuild(self, max_count: int | None = None, points: int = 4) -> None:
+        """Build the problems for 0..max_count occluders of ``points`` points now (not on first use)."""
+        for m in range((self.params.max_occluders if max_count is None else max_count) + 1):
+            self.problem((points,) * m)
+
+    def reset(self) -> None:
+        """Forget the previous solution (next solve is cold, depths propagated with V = 0)."""
+        self._prev, self._V_prev = None, None
+
+    # ----------------------------------------------------------------------------------------------
+    def solve(self, target, target_w, occluders: Mapping, desired, warm_start: bool = True) -> MpcResult:
+        """target, target_w: (4,3) eta_bar (u, v, z) [px, px, m] and w_hat [m/s]; occluders:
+        {id: ((Nj,3) eta_bar, (Nj,3) w_hat)}; desired (4,2) [px]. ``warm_start=False`` solves cold
+        (same problem: the depths are still propagated from the previous plan)."""
+        t0 = time.perf_counter()
+        self._build_s = 0.0
+        try:
+            state = self._validate(target, target_w, occluders, desired)
+        except (ValueError, TypeError, KeyError) as exc:
+            return self._fallback(f"bad_input: {exc}", t0, None)
+        try:
+            return self._solve(*state, warm_start, t0)
+        except Exception as exc:  # noqa: BLE001 -- a solver crash must never reach the robot
+            return self._fallback(f"solver_error: {type(exc).__name__}: {exc}", t0, state)
+
+    def _validate(self, target, target_w, occluders, desired):
+        def arr(x, shape, name):
+            a = np.asarray(x, dtype=float)
+            if a.shape != shape and not (shape[0] is None and a.ndim == 2 and a.shape[1] == shape[1]):
+                raise ValueError(f"{name}: shape {a.shape}, expected {shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name}: non-finite")
+            return a
+
+        tgt = arr(target, (N0, 3), "target")
+        tw = arr(target_w, (N0, 3), "target_w")
+        des = arr(desired, (N0, 2), "desired")
+        occ = {}
+        for oid, pair in dict(occluders or {}).items():
+            e, w = pair
+            e = arr(e, (None, 3), f"occluder {oid}")
+            occ[int(oid)] = (e, arr(w, e.shape, f"occluder {oid} w"))
+        for name, e in [("target", tgt)] + [(f"occluder {k}", v[0]) for k, v in occ.items()]:
+            if np.any(e[:, 2] <= 0.0):
+                raise ValueError(f"{name}: depth must be > 0")
+        return tgt, tw, occ, des
+
+    def _select(self, tgt, occ):
+        """Keep at most max_occluders occluders, nearest first (min vertex distance to the target)."""
+        if len(occ) <= self.params.max_occluders:
+            return dict(sorted(occ.items())), ()
+        def proxy(e):
+            return float(np.min(np.linalg.norm(tgt[:, None, :2] - e[None, :, :2], axis=2)))
+        order = sorted(occ, key=lambda k: proxy(occ[k][0]))
+        keep = sorted(order[: self.params.max_occluders])
+        return {k: occ[k] for k in keep}, tuple(sorted(order[self.params.max_occluders:]))
+
+    def _solve(self, tgt, tw, occ_all, des, warm_start, t0) -> MpcResult:
+        p, N, intr = self.params, self.params.horizon, self.intr
+        occ, culled = self._select(tgt, occ_all)
+        ids = list(occ)
+        occ_points = tuple(occ[k][0].shape[0] for k in ids)
+        V_seq = _shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
+        V_seq[-1] = 0.0
+        # fixed depths z(n|k): Euler (11) with the previous plan (Remark 2); also the warm-start geometry
+        objs = [(centred(tgt, intr), tw)] + [(centred(e, intr), w) for e, w in occ.values()]
+        preds = [propagate_np(e, w, V_seq, p.dt, intr) for e, w in objs]
+        lay = param_layout(N, occ_points)
+        par = np.empty(lay["size"].stop)
+        par[lay["tgt_uv"]] = objs[0][0][:, :2].ravel()
+        par[lay["tgt_w"]] = tw.ravel()
+        par[lay["tgt_z"]] = preds[0][:N, :, 2].ravel()
+        par[lay["desired"]] = (des - [intr.cx, intr.cy]).ravel()
+        for j in range(len(ids)):
+            par[lay[f"occ{j}_uv"]] = objs[j + 1][0][:, :2].ravel()
+            par[lay[f"occ{j}_w"]] = objs[j + 1][1].ravel()
+            par[lay[f"occ{j}_z"]] = preds[j + 1][:N, :, 2].ravel()
+
+        warm = warm_start and p.warm_start and p.formulation == "fast" and self._prev is not None
+        prob = self.problem(occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False)
+        preds0 = preds if warm else [propagate_np(e, w, np.zeros((N, 6)), p.dt, intr) for e, w in objs]
+        x0, lam_x0, lam_g0 = self._initial_guess(prob, ids, preds, preds0, V_seq, warm)
+        sol = prob.solver(x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg,
+                          lam_x0=lam_x0, lam_g0=lam_g0)
+        stats = prob.solver.stats()
+        status, iters = str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1))
+        x = np.asarray(sol["x"]).ravel()
+        g = np.asarray(sol["g"]).ravel()
+        elapsed = time.perf_counter() - t0 - self._build_s
+        if status not in ACCEPTED:
+            return self._fallback(f"solver_failed: {status}", t0, (tgt, tw, occ_all, des), iters)
+        viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
+        if not np.all(np.isfinite(x)) or viol > 1e-4:
+            return self._fallback(f"bad_solution: violation {viol:.3g}", t0, (tgt, tw, occ_all, des), iters)
+        if elapsed > p.time_budget_s:
+            return self._fallback(f"late: {elapsed * 1e3:.1f} ms", t0, (tgt, tw, occ_all, des), iters)
+        V = x[prob.idx_V]
+        blocks = x[prob.idx_occ]  # (M,N,5)
+        dual_bounds = {k: -blocks[j, :, 2] - blocks[j, :, 3] for j, k in enumerate(ids)}
+        slack = {k: blocks[j, :, 4].copy() for j, k in enumerate(ids)}
+        unavoidable = [k for k in ids if slack[k][0] >= p.d_min - 0.5]
+        if unavoidable:  # the hulls are predicted to touch at the very next stage whatever V does
+            return self._fallback(f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})",
+                                  t0, (tgt, tw, occ_all, des), iters)
+        pred = np.asarray(prob.predicted(x, par)).reshape(2, N + 1, N0)
+        pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
+        c = np.array([intr.cx, intr.cy])
+        pred_occ = {k: propagate_fixed_depth_np(objs[j + 1][0][:, :2], objs[j + 1][1], preds[j + 1][:N, :, 2], V,
+                                                p.dt, intr) + c for j, k in enumerate(ids)}
+        depths = {"target": preds[0][:N, :, 2].copy(), **{k: preds[j + 1][:N, :, 2].copy() for j, k in enumerate(ids)}}
+        self._prev = {"ids": ids, "V": V.copy(), "blocks": {k: blocks[j].copy() for j, k in enumerate(ids)},
+                      "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel(),
+                      "prob": prob}
+        self._V_prev = V.copy()
+        flags = ("warm",) if warm else ("cold",)
+        if culled:
+            flags += ("occluders_truncated",)
+        if any(np.any(s > 1e-3) for s in slack.values()):
+            flags += ("slack_active",)
+        return MpcResult(V=V, v0=V[0].copy(), predicted_target=pred_abs, dual_bounds=dual_bounds, slack=slack,
+                         status=status, success=True, fallback=False, iterations=iters,
+                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=flags, objective=float(sol["f"]),
+                         culled=culled, predicted_occluders=pred_occ, depths=depths)
+
+    def _initial_guess(self, prob: Built, ids, preds, preds0, V_seq, warm: bool):
+        """x0 (and duals): the shifted previous solution where known, else a consistent cold guess
+        (V = 0, geometry predicted with V = 0, a feasible dual point per occluder and stage)."""
+        p = self.params
+        nx = prob.lbx.shape[0]
+        x0, lam_x0, lam_g0 = np.zeros(nx), np.zeros(nx), np.zeros(prob.lbg.shape[0])
+        prev = self._prev if warm else None
+        geo = preds if warm else preds0
+        x0[prob.idx_V] = V_seq if warm else 0.0
+        for j, oid in enumerate(ids):
+            if prev is not None and oid in prev["blocks"]:
+                x0[prob.idx_occ[j]] = _shift(prev["blocks"][oid])
+                continue
+            for n in range(p.horizon):
+                nu, xi, zeta = dual_init(geo[0][n + 1, :, :2], geo[j + 1][n + 1, :, :2])
+                delta = float(np.clip(p.d_min - (-xi - zeta) + 1e-2, 1e-2, p.d_min - 1e-2))
+                x0[prob.idx_occ[j, n]] = (nu[0], nu[1], xi + 1e-3, zeta + 1e-3, delta)
+        if prob.idx_states is not None:  # reference: consistent states, lambda and mu
+            for o, idx in enumerate(prob.idx_states):
+                x0[idx] = geo[o][:, :, :2]
+            for j in range(len(ids)):
+                for n in range(p.horizon):
+                    nu, xi, zeta = x0[prob.idx_occ[j, n, :2]], x0[prob.idx_occ[j, n, 2]], x0[prob.idx_occ[j, n, 3]]
+                    x0[prob.idx_lam[j][n]] = geo[0][n + 1, :, :2] @ nu + xi
+                    x0[prob.idx_mu[j][n]] = -geo[j + 1][n + 1, :, :2] @ nu + zeta
+        if prev is not None and prev["prob"] is prob and prev["ids"] == ids:
+            lx, lg = prev["lam_x"], prev["lam_g"]
+            lam_x0[prob.idx_V] = _shift(lx[prob.idx_V])
+            for j in range(len(ids)):
+                lam_x0[prob.idx_occ[j]] = _shift(lx[prob.idx_occ[j]])
+            for blk in prob.idx_g_stage:
+                lam_g0[blk] = _shift(lg[blk])
+        return x0, lam_x0, lam_g0
+
+    # ----------------------------------------------------------------------------------------------
+    def _fallback(self, reason: str, t0: float, state, iterations: int = 0) -> MpcResult:
+        p, N = self.params, self.params.horizon
+        V = _shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
+        V[-1] = 0.0
+        if self._V_prev is None:
+            V[:] = 0.0
+        self._V_prev = V.copy()
+        self._prev = None
+        pred = np.full((N + 1, N0, 2), np.nan)
+        ids: list = []
+        if state is not None:
+            tgt, tw, occ, _ = state
+            pt = propagate_np(centred(tgt, self.intr), tw, V, p.dt, self.intr)
+            pred = np.stack((pt[:, :, 0] + self.intr.cx, pt[:, :, 1] + self.intr.cy), axis=-1)
+            ids = sorted(occ)
+        # 0 is always a valid lower bound of a distance; the slack is at its maximum d_min
+        return MpcResult(V=V, v0=V[0].copy(), predicted_target=pred,
+                         dual_bounds={k: np.zeros(N) for k in ids}, slack={k: np.full(N, p.d_min) for k in ids},
+                         status=reason, success=False, fallback=True, iterations=iterations,
+                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=("fallback", reason.split(":")[0]))
