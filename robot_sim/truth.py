@@ -16,60 +16,9 @@ import math
 
 import numpy as np
 
+from common.geometry import polygon_distance
+
 MIN_DEPTH = 1e-3  # [m]
-
-try:  # the core teammate's exact implementation
-    from common.geometry import polygon_distance
-except ImportError:  # pragma: no cover - fallback until common/geometry.py lands
-
-    def _hull(p: np.ndarray) -> np.ndarray:
-        pts = sorted(map(tuple, p))
-        if len(pts) <= 2:
-            return np.array(pts)
-
-        def half(seq):
-            out: list = []
-            for q in seq:
-                while (
-                    len(out) >= 2
-                    and (out[-1][0] - out[-2][0]) * (q[1] - out[-2][1])
-                    - (out[-1][1] - out[-2][1]) * (q[0] - out[-2][0])
-                    <= 0
-                ):
-                    out.pop()
-                out.append(q)
-            return out
-
-        lo, hi = half(pts), half(reversed(pts))
-        return np.array(lo[:-1] + hi[:-1])
-
-    def _separated(a: np.ndarray, b: np.ndarray) -> bool:
-        for poly in (a, b):
-            n = len(poly)
-            for i in range(n):
-                e = poly[(i + 1) % n] - poly[i]
-                axis = np.array([-e[1], e[0]])
-                pa, pb = a @ axis, b @ axis
-                if pa.max() < pb.min() or pb.max() < pa.min():
-                    return True
-        return False
-
-    def _point_segment(p, a, b) -> float:
-        ab = b - a
-        t = 0.0 if not ab.any() else min(max(float((p - a) @ ab / (ab @ ab)), 0.0), 1.0)
-        return float(np.hypot(*(p - (a + t * ab))))
-
-    def polygon_distance(a, b) -> float:
-        """Exact distance between conv(a) and conv(b) [px]; 0 if they intersect (local fallback)."""
-        ha, hb = _hull(np.asarray(a, float)), _hull(np.asarray(b, float))
-        if not _separated(ha, hb):
-            return 0.0
-        best = math.inf
-        for P, Q in ((ha, hb), (hb, ha)):
-            for p in P:
-                for i in range(len(Q)):
-                    best = min(best, _point_segment(p, Q[i], Q[(i + 1) % len(Q)]))
-        return best
 
 
 def project_corners(
