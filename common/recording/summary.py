@@ -1,0 +1,144 @@
+"""The run summary of ``sightline run`` computed from a bag alone.
+
+One summary function serves both: the bag's samples are fed, in recorded order, through the very
+:class:`common.monitor.RunMonitor` that ``sightline run`` uses live. The monitor only needs
+``session.declare_subscriber(key, callback)``; :class:`BagSession` provides exactly that and calls the
+callbacks with the recorded samples, so the summary fields and their definitions cannot drift apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from common.errors import BagError
+from common.keys import DEFAULT_ROBOT_ID, Keys
+from common.recording.bag import BagMessage, BagReader
+from common.recording.keymatch import key_matches
+
+
+class _Payload:
+    __slots__ = ("_data",)
+
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class RecordedSample:
+    """What a subscriber callback reads from a Zenoh sample, built from a recorded message."""
+
+    __slots__ = ("key_expr", "payload", "attachment", "timestamp")
+
+    def __init__(self, m: BagMessage):
+        self.key_expr = m.key
+        self.payload = _Payload(m.payload)
+        self.attachment = None if m.attachment is None else _Payload(m.attachment)
+        self.timestamp = None
+
+
+class _Declared:
+    def undeclare(self) -> None:
+        pass
+
+
+class BagSession:
+    """The subscriber side of a Zenoh session, fed from a bag: ``declare_subscriber`` then ``play``."""
+
+    def __init__(self, reader: BagReader):
+        self.reader = reader
+        self._subs: list[tuple[str, Callable]] = []
+
+    def declare_subscriber(self, key_expr, handler, **_kw) -> _Declared:
+        self._subs.append((str(key_expr), handler))
+        return _Declared()
+
+    def play(self, progress: bool = False) -> int:
+        """Deliver every recorded sample matching a declared subscriber, in recorded order; returns the count."""
+        keys = [k for k in self.reader.keys if any(key_matches(ke, k) for ke, _ in self._subs)]
+        total = sum(self.reader.counts.get(k, 0) for k in keys)
+        from tqdm import tqdm
+
+        n = 0
+        with tqdm(total=total, unit="msg", desc="reading bag", disable=not progress, leave=False) as bar:
+            for m in self.reader.messages(keys):
+                s = RecordedSample(m)
+                for ke, cb in self._subs:
+                    if key_matches(ke, m.key):
+                        cb(s)
+                n += 1
+                if n % 2000 == 0:
+                    bar.update(2000)
+        return n
+
+
+def robot_id_of(reader: BagReader) -> str:
+    """The robot namespace of a bag (metadata ``robot_id``, else from the recorded keys)."""
+    rid = reader.info.get("robot_id")
+    if rid:
+        return rid
+    for k in reader.keys:
+        parts = k.split("/")
+        if len(parts) >= 3 and parts[0] == "sightline" and parts[2] in ("robot", "control", "perception"):
+            return parts[1]
+    return DEFAULT_ROBOT_ID
+
+
+def bag_scenario(reader: BagReader, override: str | None = None):
+    """The scenario of a bag: ``override`` (name or file) if given, else the bag's metadata."""
+    from common.scenario import load_scenario
+
+    if override:
+        return load_scenario(override)
+    sc = reader.scenario()
+    if sc is None:
+        raise BagError(
+            str(reader.path), "no scenario in the bag's metadata (sightline.scenario); pass --scenario NAME"
+        )
+    return sc
+
+
+def recorded_controller(reader: BagReader) -> str:
+    """The controller that produced the bag's commands (metadata, else the commands' own field)."""
+    c = reader.info.get("controller")
+    if c:
+        return c
+    for _m, msg in reader.decoded("/control/cmd")[:1]:
+        return str(msg.get("controller", ""))
+    return ""
+
+
+def clock_of(reader: BagReader) -> str:
+    """``lockstep`` (stamps are sim time) or ``realtime`` (wall clock), from metadata or the stamps."""
+    c = reader.info.get("clock")
+    if c:
+        return c
+    for m in reader.messages([k for k in reader.keys if k.endswith("/robot/truth")][:1]):
+        return "lockstep" if m.publish_time_ns < 10**17 else "realtime"  # 1e17 ns ~ 3 years after epoch
+    return ""
+
+
+def summary_from_bag(reader: BagReader, scenario=None, progress: bool = False) -> dict:
+    """The ``sightline run`` summary (same fields, same code) from a recording."""
+    from common.monitor import RunMonitor
+
+    scenario = scenario or bag_scenario(reader)
+    session = BagSession(reader)
+    mon = RunMonitor(
+        session,
+        Keys(robot_id_of(reader)),
+        scenario,
+        recorded_controller(reader),
+        reader.info.get("perception", ""),
+        clock_of(reader),
+    )
+    session.play(progress)
+    mon.close()
+    extra = {
+        "recording": str(reader.path),
+        "ended_by": "finished" if mon.finished.is_set() else "recording_ended",
+        "duration_s": scenario.duration_s,
+        "recorded_wall_s": reader.duration_s,
+    }
+    return mon.summary(extra)
