@@ -1,0 +1,148 @@
+"""Velocity tracking (tau = C dq + G + D J^+ (...)), saturation, watchdog stop, command rejection."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common import protocol
+from common.scenario import load_scenario
+from robot_sim.model import Q_MAX, Q_MIN, TAU_MAX
+from robot_sim.sim import Simulation
+from robot_sim.watchdog import CommandGate
+
+
+def drive(sim: Simulation, V, steps: int) -> None:
+    """Command V every 10 ms (a controller at 100 Hz keeps the 100 ms watchdog fed) for ``steps`` ms."""
+    for _ in range(steps // 10):
+        assert sim.set_command(V)
+        sim.step(10)
+
+
+@pytest.fixture
+def sim():
+    return Simulation(load_scenario("one-static"))
+
+
+@pytest.mark.parametrize(
+    "twist",
+    [
+        (0.05, -0.03, 0.02, 0.0, 0.1, -0.1),  # mixed
+        (0.0, 0.0, 0.08, 0.0, 0.0, 0.0),  # along the optical axis
+        (0.0, 0.0, 0.0, 0.2, 0.0, 0.3),  # pure rotation
+    ],
+)
+def test_constant_twist_is_tracked_within_2_percent(sim, twist):
+    V = np.array(twist)
+    drive(sim, V, 300)  # transient: K = 20 1/s -> e^-6 after 0.3 s
+    p0, R0 = sim.camera_pose()
+    worst = 0.0
+    for _ in range(1200):
+        sim.set_command(V)
+        sim.step(1)
+        worst = max(worst, np.linalg.norm(sim.controller.measured_cam - V) / np.linalg.norm(V))
+    assert worst < 0.02
+    # and the camera really moved that way (first-order check of the integrated motion, camera frame)
+    p1, _ = sim.camera_pose()
+    if np.linalg.norm(V[3:]) == 0:
+        np.testing.assert_allclose(R0.T @ (p1 - p0), V[:3] * 1.2, rtol=0.02, atol=1e-4)
+
+
+def test_twist_tracking_error_decays_after_a_step(sim):
+    V = np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    errs = []
+    for _ in range(10):
+        drive(sim, V, 20)
+        errs.append(np.linalg.norm(sim.controller.measured_cam - V) / 0.1)
+    # first order with K = 20 1/s: e(t) ~ exp(-20 t) (one step of measurement lag)
+    assert errs[0] == pytest.approx(math.exp(-20 * 0.019), rel=0.1)
+    assert errs[4] == pytest.approx(math.exp(-20 * 0.099), rel=0.15)
+    assert errs[-1] < 0.02
+
+
+def test_joint_and_torque_limits_hold_when_commanded_into_a_limit(sim):
+    # spin about the optical axis: joint 7 runs into its limit after ~1.3 s
+    V = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    q_lo, q_hi, tau_max = np.inf, -np.inf, 0.0
+    for _ in range(3000):
+        sim.set_command(V)
+        sim.step(1)
+        q = sim.data.qpos[:7]
+        q_lo, q_hi = min(q_lo, float(np.min(q - Q_MIN))), max(q_hi, float(np.max(q - Q_MAX)))
+        tau_max = max(tau_max, float(np.max(np.abs(sim.controller.tau) / TAU_MAX)))
+    assert q_lo >= 0.0 and q_hi <= 0.0
+    assert tau_max <= 1.0
+    assert abs(sim.data.qpos[6] - Q_MAX[6]) < 0.1  # it did reach the limit region and stayed there
+    assert abs(sim.data.qvel[6]) < 0.05
+
+
+def test_watchdog_decelerates_to_zero_and_holds(sim):
+    V = np.array([0.1, 0.05, 0.0, 0.0, 0.0, 0.2])
+    drive(sim, V, 290)
+    assert sim.set_command(V)
+    t_last = sim.time_s  # last valid command
+    assert sim.watchdog.state == "ok"
+    dq_prev = sim.data.qvel[:7].copy()
+    max_decel = 0.0
+    while sim.watchdog.state != "stopped" and sim.time_s < t_last + 2.0:
+        sim.step(1)
+        max_decel = max(max_decel, float(np.max(np.abs(sim.data.qvel[:7] - dq_prev))) / 1e-3)
+        dq_prev = sim.data.qvel[:7].copy()
+    assert sim.watchdog.trips == 1
+    trip = next(e for e in sim.events if e["event"] == "watchdog_trip")
+    assert trip["t"] == pytest.approx(t_last + 0.1, abs=1.5e-3)
+    assert sim.watchdog.state == "stopped"
+    assert max_decel < 10.0  # FR3 joint acceleration limit [rad/s^2]
+    q_stop = sim.data.qpos[:7].copy()
+    sim.step(500)  # holding
+    assert np.max(np.abs(sim.data.qpos[:7] - q_stop)) < 1e-3
+    assert sim.state_message()["applied_twist"] == [0.0] * 6
+    # a new valid command resumes tracking
+    assert sim.set_command(V)
+    assert sim.watchdog.state == "ok"
+
+
+def test_invalid_twists_are_counted_never_applied(sim):
+    for bad in (
+        [math.nan, 0, 0, 0, 0, 0],
+        [0, 0, 0, 0, math.inf, 0],
+        [0.6, 0, 0, 0, 0, 0],
+        [0, 0, 0, 0, 0, 2.0],
+    ):
+        assert not sim.set_command(bad)
+    sim.step(50)
+    c = sim.counters()
+    assert c["rejected_non_finite"] == 2 and c["rejected_over_speed"] == 2 and c["accepted"] == 0
+    assert sim.watchdog.state == "stopped" and np.max(np.abs(sim.data.qvel[:7])) < 1e-3
+
+
+def _cmd(session=1, seq=1, stamp=10**9, twist=(0.01, 0, 0, 0, 0, 0)):
+    return {
+        "v": 1,
+        "session": session,
+        "seq": seq,
+        "stamp_ns": stamp,
+        "frame_stamp_ns": stamp,
+        "twist": list(twist),
+    }
+
+
+def test_command_gate_reasons():
+    g = CommandGate(0.5, 1.5, stale_s=0.1, future_s=0.05)
+    now = 10**9
+    assert g.accept(_cmd(seq=1), now)[1] is None
+    assert g.accept(_cmd(seq=1), now)[1] == "old_seq"
+    assert g.accept(_cmd(seq=0), now)[1] == "old_seq"
+    assert g.accept(_cmd(seq=2), now)[1] is None
+    assert g.accept(_cmd(session=2, seq=1), now)[1] is None  # controller restart: new session
+    assert g.accept(_cmd(seq=5, stamp=now - 200_000_000), now)[1] == "stale"
+    assert g.accept(_cmd(seq=6, stamp=now + 100_000_000), now)[1] == "future"
+    assert g.accept(_cmd(seq=7, twist=(0, 0, 0, 1.6, 0, 0)), now)[1] == "over_speed"
+    assert g.accept(_cmd(seq=8, twist=(0, 0, 0)), now)[1] == "bad_field"
+    assert g.accept({**_cmd(seq=9), "seq": "9"}, now)[1] == "bad_field"
+    assert g.accept_payload(b"\x00\x01garbage", now)[1] in ("bad_msgpack", "not_a_map")
+    assert g.accept_payload(protocol.pack({"session": 1}), now)[1] == "missing_field"
+    assert g.counters["accepted"] == 3
+    assert g.counters["rejected_old_seq"] == 2 and g.counters["rejected_stale"] == 1
