@@ -1,0 +1,437 @@
+"""Distances between the convex hulls of image point sets: exact (eq. 13) and relaxed (eq. 23).
+
+All coordinates are image pixels [px]; a point set is an (N, 2) array whose convex hull over-approximates
+an object's image (eq. 6). Repeated and collinear points are allowed everywhere.
+
+Relaxed distance (23), with alpha and beta on the unit simplices and theta = Gamma alpha - Lambda beta:
+
+    h_tilde = min ||theta||^2 + delta1 ||alpha||^2 + delta2 ||beta||^2          # [px^2]
+
+How it is solved exactly (our own dense active-set method, chosen by measurement over quadprog/OSQP,
+see docs/benchmarks.md ``## cbf``): for a fixed support S of alpha and T of beta the KKT system reduces,
+after eliminating the multipliers, to one 2x2 SPD system in theta,
+
+    (I + Sigma_S / delta1 + Sigma_T / delta2) theta = c_S - c_T,
+
+with c_S, Sigma_S the centroid and scatter matrix sum_{i in S} (eta_i - c_S)(eta_i - c_S)^T of the support
+points. Then alpha_i = 1/|S| - (eta_0^i - c_S).theta / delta1 and beta_l = 1/|T| + (eta_j^l - c_T).theta /
+delta2; evaluated off the support these formulas are minus the scaled multipliers of alpha_i >= 0, so the
+KKT conditions are simply "formula >= 0 on the support and <= 0 off it". The supports are found by a
+semismooth Newton iteration on theta (new supports = supports of the simplex projections of
+-Gamma^T theta / delta1 and Lambda^T theta / delta2), which is exact once the supports are right
+(usually 1-3 iterations, vectorised over occluders); a quadprog solve is the safeguard if it cycles.
+
+Gradient (Danskin): the feasible set does not depend on eta and the minimiser is unique, so h_tilde is
+continuously differentiable with d h/d eta_0^i = 2 alpha_i theta and d h/d eta_j^l = -2 beta_l theta, even
+where strict complementarity fails (there every encapsulating active set of eq. 31 gives this same
+gradient; tests/test_geometry.py checks it). :func:`relaxed_distance_kkt` computes the same gradient
+literally by the paper's sensitivity system (26)-(30).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import InvalidArgumentError
+from common.validation import as_array, positive
+
+KKT_TOL = 1e-9  # accepted KKT violation of the support formulas (dimensionless weights)
+MAX_NEWTON = 30
+
+
+@dataclass(frozen=True)
+class RelaxedDistance:
+    """Solution of the relaxed distance QP (23) between a target and one occluder."""
+
+    value: float  # h_tilde [px^2]
+    alpha: np.ndarray  # (N0,) convex weights of the target points
+    beta: np.ndarray  # (Nj,) convex weights of the occluder points
+    theta: np.ndarray  # (2,) Gamma alpha - Lambda beta [px]
+    grad_target: np.ndarray  # (N0, 2) d h_tilde / d eta_0^i [px]
+    grad_occluder: np.ndarray  # (Nj, 2) d h_tilde / d eta_j^l [px]
+    active_alpha: tuple[int, ...]  # I_alpha: indices with alpha_i = 0 (active constraint alpha_i >= 0)
+    active_beta: tuple[int, ...]  # I_beta: indices with beta_l = 0
+    kkt_residual: float = 0.0  # max KKT violation, relative (see kkt_residual())
+
+
+# --------------------------------------------------------------------------- exact distance (13)
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull (Andrew's monotone chain), counter-clockwise, without repeated/collinear vertices."""
+    pts = sorted(set(map(tuple, points.tolist())))
+    if len(pts) <= 2:
+        return np.array(pts, dtype=float)
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    upper: list = []
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1], dtype=float)
+
+
+def _origin_segment_distance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Distance from the origin to segments p[k]-q[k] (K,2) -> (K,)."""
+    d = q - p
+    dd = np.einsum("ij,ij->i", d, d)
+    t = np.where(dd > 0.0, -np.einsum("ij,ij->i", p, d) / np.where(dd > 0.0, dd, 1.0), 0.0)
+    c = p + np.clip(t, 0.0, 1.0)[:, None] * d
+    return np.hypot(c[:, 0], c[:, 1])
+
+
+def polygon_distance(a, b) -> float:
+    """Exact distance d(conv a, conv b) of eq. (13) between point sets a (N0,2), b (Nj,2) [px]; 0 if they meet.
+
+    Computed as the distance of the origin to the hull of the Minkowski difference {a_i - b_l}.
+    """
+    pa = as_array(a, "a", (None, 2))
+    pb = as_array(b, "b", (None, 2))
+    if pa.shape[0] == 0:
+        raise InvalidArgumentError("a", "needs at least one point")
+    if pb.shape[0] == 0:
+        raise InvalidArgumentError("b", "needs at least one point")
+    diff = (pa[:, None, :] - pb[None, :, :]).reshape(-1, 2)
+    hull = _hull(diff)
+    if hull.shape[0] == 1:
+        return float(np.hypot(*hull[0]))
+    if hull.shape[0] == 2:
+        return float(_origin_segment_distance(hull[:1], hull[1:])[0])
+    nxt = np.roll(hull, -1, axis=0)
+    # origin inside the counter-clockwise hull <=> on the left of (or on) every edge
+    cross = hull[:, 0] * nxt[:, 1] - hull[:, 1] * nxt[:, 0]
+    if np.all(cross >= 0.0):
+        return 0.0
+    return float(np.min(_origin_segment_distance(hull, nxt)))
+
+
+# --------------------------------------------------------------------------- relaxed distance (23)
+
+
+def _support_solve(p0, p1, s, t, d1, d2):
+    """Solve the support-restricted KKT system for M problems at once.
+
+    p0 (N0,2) target, p1 (M,Nj,2) occluders (centred coordinates), s (M,N0), t (M,Nj) 0/1 supports.
+    Returns theta (M,2) and the unclipped weight formulas a (M,N0), b (M,Nj).
+    """
+    ns = s.sum(axis=1)
+    nt = t.sum(axis=1)
+    cs = (s @ p0) / ns[:, None]
+    ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
+    r0 = p0[None, :, :] - cs[:, None, :]  # (M,N0,2)
+    r1 = p1 - ct[:, None, :]
+    w0 = s / d1
+    w1 = t / d2
+    sxx = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 0] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 0] ** 2)
+    syy = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 1] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 1] ** 2)
+    sxy = np.einsum("mi,mi->m", w0, r0[:, :, 0] * r0[:, :, 1]) + np.einsum(
+        "ml,ml->m", w1, r1[:, :, 0] * r1[:, :, 1]
+    )
+    rhs = cs - ct
+    det = sxx * syy - sxy * sxy
+    theta = np.empty_like(rhs)
+    theta[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
+    theta[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
+    a = 1.0 / ns[:, None] - np.einsum("mik,mk->mi", r0, theta) / d1
+    b = 1.0 / nt[:, None] + np.einsum("mlk,mk->ml", r1, theta) / d2
+    return theta, a, b
+
+
+def _refine(p0, p1, s, t, alpha, beta, d1, d2):
+    """One step of iterative refinement of the support-restricted KKT solution (same 2x2 reduction).
+
+    Minimises 1/2 D^T H D + g^T D s.t. E D = 1 - E x over the supports, g = H x the objective gradient;
+    this removes the rounding left by the ill-conditioned (cond ~ spread^2 / delta) 2x2 solve.
+    """
+    theta = p0.T @ alpha.T
+    theta = theta.T - np.einsum("ml,mlk->mk", beta, p1)
+    rho_a = s * (np.einsum("ik,mk->mi", p0, theta) + d1 * alpha)  # g/2 on the support
+    rho_b = t * (-np.einsum("mlk,mk->ml", p1, theta) + d2 * beta)
+    ea = 1.0 - alpha.sum(axis=1)
+    eb = 1.0 - beta.sum(axis=1)
+    ns = s.sum(axis=1)
+    nt = t.sum(axis=1)
+    cs = (s @ p0) / ns[:, None]
+    ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
+    r0 = (p0[None, :, :] - cs[:, None, :]) * s[:, :, None]
+    r1 = (p1 - ct[:, None, :]) * t[:, :, None]
+    sxx = (
+        1.0
+        + np.einsum("mi,mi->m", r0[:, :, 0], r0[:, :, 0]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 0], r1[:, :, 0]) / d2
+    )
+    syy = (
+        1.0
+        + np.einsum("mi,mi->m", r0[:, :, 1], r0[:, :, 1]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 1], r1[:, :, 1]) / d2
+    )
+    sxy = (
+        np.einsum("mi,mi->m", r0[:, :, 0], r0[:, :, 1]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 0], r1[:, :, 1]) / d2
+    )
+    rhs = (
+        cs * ea[:, None]
+        - ct * eb[:, None]
+        - np.einsum("mik,mi->mk", r0, rho_a) / d1
+        + np.einsum("mlk,ml->mk", r1, rho_b) / d2
+    )
+    det = sxx * syy - sxy * sxy
+    dth = np.empty_like(rhs)
+    dth[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
+    dth[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
+    mean_a = rho_a.sum(axis=1) / ns
+    mean_b = rho_b.sum(axis=1) / nt
+    da = s * ((ea / ns)[:, None] - np.einsum("mik,mk->mi", r0, dth) / d1 + (mean_a[:, None] - rho_a) / d1)
+    db = t * ((eb / nt)[:, None] + np.einsum("mlk,mk->ml", r1, dth) / d2 + (mean_b[:, None] - rho_b) / d2)
+    alpha = np.maximum(alpha + da, 0.0)
+    beta = np.maximum(beta + db, 0.0)
+    theta = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
+    return alpha, beta, theta
+
+
+def _simplex_project(y: np.ndarray) -> np.ndarray:
+    """Euclidean projections (M,N) of the rows of y onto the unit simplex (sort-based, exact)."""
+    u = -np.sort(-y, axis=1)
+    css = np.cumsum(u, axis=1) - 1.0
+    k = np.arange(1, y.shape[1] + 1)
+    rho = np.count_nonzero(u - css / k > 0.0, axis=1)  # >= 1 always
+    tau = css[np.arange(y.shape[0]), rho - 1] / rho
+    return np.maximum(y - tau[:, None], 0.0)
+
+
+def _violation(s, t, a, b) -> np.ndarray:
+    va = np.max(np.where(s > 0, -a, a), axis=1)
+    vb = np.max(np.where(t > 0, -b, b), axis=1)
+    return np.maximum(va, vb)
+
+
+def _dual(p0, p1, theta, d1, d2):
+    """Dual function g(theta) of (23) (concave, C1; max g = h_tilde) and the inner minimisers.
+
+    g = -|theta|^2 + min_alpha (2 theta.Gamma alpha + d1 |alpha|^2) + min_beta (-2 theta.Lambda beta + d2 |beta|^2),
+    the inner minima being simplex projections; grad g = 2 (Gamma alpha - Lambda beta - theta).
+    """
+    alpha = _simplex_project(-(theta @ p0.T) / d1)
+    beta = _simplex_project(np.einsum("mlk,mk->ml", p1, theta) / d2)
+    gam = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
+    g = (
+        np.einsum("mk,mk->m", theta, 2.0 * gam - theta)
+        + d1 * np.einsum("mi,mi->m", alpha, alpha)
+        + d2 * np.einsum("ml,ml->m", beta, beta)
+    )
+    return g, alpha, beta, gam
+
+
+def _quadprog_support(p0, p1, d1, d2):
+    """Safeguard: solve one QP (23) with quadprog and return its supports (N0,), (Nj,)."""
+    import quadprog
+
+    n0, n1 = p0.shape[0], p1.shape[0]
+    C = np.hstack((p0.T, -p1.T))  # theta = C x
+    H = 2.0 * (C.T @ C + np.diag(np.r_[np.full(n0, d1), np.full(n1, d2)]))
+    E = np.zeros((n0 + n1, 2))
+    E[:n0, 0] = 1.0
+    E[n0:, 1] = 1.0
+    A = np.hstack((E, np.eye(n0 + n1)))
+    bvec = np.r_[1.0, 1.0, np.zeros(n0 + n1)]
+    x = quadprog.solve_qp(H, np.zeros(n0 + n1), A, bvec, meq=2)[0]
+    return (x[:n0] > 1e-9).astype(float), (x[n0:] > 1e-9).astype(float)
+
+
+def solve_relaxed_batch(target, occluders, delta1: float = 0.1, delta2: float = 0.1, theta0=None):
+    """Vectorised core of :func:`relaxed_distance` for M occluders with the same point count.
+
+    Semismooth Newton on the 2-D dual (ascent on g with backtracking, so it cannot cycle), exact once the
+    supports are right. target (N0,2) [px]; occluders (M,Nj,2) [px]; theta0: optional warm start (M,2)
+    [px] (e.g. the previous frame's theta). Returns (value (M,), alpha, beta, theta (M,2), s, t,
+    violation (M,), newton_iterations). No validation.
+    """
+    centre = target.mean(axis=0)
+    p0 = target - centre
+    p1 = occluders - centre
+    m = p1.shape[0]
+    if theta0 is None:
+        theta, _, _ = _support_solve(
+            p0, p1, np.ones((m, p0.shape[0])), np.ones((m, p1.shape[1])), delta1, delta2
+        )
+    else:
+        theta = np.array(theta0, dtype=float).reshape(m, 2)
+    g, al, be, gam = _dual(p0, p1, theta, delta1, delta2)
+    done = np.zeros(m, dtype=bool)
+    s_out = np.zeros((m, p0.shape[0]))
+    t_out = np.zeros((m, p1.shape[1]))
+    th_out = np.zeros((m, 2))
+    a_out = np.zeros((m, p0.shape[0]))
+    b_out = np.zeros((m, p1.shape[1]))
+    viol = np.full(m, np.inf)
+    iterations = 0
+    for iterations in range(1, MAX_NEWTON + 1):
+        s = (al > 0.0).astype(float)
+        t = (be > 0.0).astype(float)
+        th_hat, a, b = _support_solve(p0, p1, s, t, delta1, delta2)
+        v = _violation(s, t, a, b)
+        new = (v <= KKT_TOL) & ~done
+        if new.any():
+            s_out[new], t_out[new], th_out[new], a_out[new], b_out[new] = (
+                s[new],
+                t[new],
+                th_hat[new],
+                a[new],
+                b[new],
+            )
+            viol[new] = v[new]
+            done |= new
+        if done.all():
+            break
+        d = th_hat - theta
+        slope = 2.0 * np.einsum("mk,mk->m", gam - theta, d)
+        tau = np.ones(m)
+        pending = ~done
+        for _ in range(40):  # backtracking (Armijo) on the concave dual
+            cand = theta + tau[:, None] * d
+            gc, alc, bec, gamc = _dual(p0, p1, cand, delta1, delta2)
+            ok = pending & (gc >= g + 1e-4 * tau * slope)
+            theta[ok], g[ok], al[ok], be[ok], gam[ok] = cand[ok], gc[ok], alc[ok], bec[ok], gamc[ok]
+            pending &= ~ok
+            if not pending.any():
+                break
+            tau = np.where(pending, 0.5 * tau, tau)
+    for k in np.flatnonzero(~done):  # safeguard, should not happen (counted by the tests)
+        s_out[k], t_out[k] = _quadprog_support(p0, p1[k], delta1, delta2)
+        th, a, b = _support_solve(p0, p1[k : k + 1], s_out[k : k + 1], t_out[k : k + 1], delta1, delta2)
+        th_out[k], a_out[k], b_out[k] = th[0], a[0], b[0]
+        viol[k] = _violation(s_out[k : k + 1], t_out[k : k + 1], a, b)[0]
+    alpha = np.where(s_out > 0, np.maximum(a_out, 0.0), 0.0)
+    beta = np.where(t_out > 0, np.maximum(b_out, 0.0), 0.0)
+    alpha, beta, theta = _refine(p0, p1, s_out, t_out, alpha, beta, delta1, delta2)
+    value = (
+        np.einsum("mk,mk->m", theta, theta)
+        + delta1 * np.einsum("mi,mi->m", alpha, alpha)
+        + delta2 * np.einsum("ml,ml->m", beta, beta)
+    )
+    return value, alpha, beta, theta, s_out, t_out, viol, iterations
+
+
+def _check_relaxed_args(target, occluder, delta1, delta2):
+    p0 = as_array(target, "target", (None, 2))
+    p1 = as_array(occluder, "occluder", (None, 2))
+    if p0.shape[0] == 0:
+        raise InvalidArgumentError("target", "needs at least one point")
+    if p1.shape[0] == 0:
+        raise InvalidArgumentError("occluder", "needs at least one point")
+    return p0, p1, positive(delta1, "delta1"), positive(delta2, "delta2")
+
+
+def kkt_residual(target, occluder, alpha, beta, delta1: float, delta2: float) -> float:
+    """Max violation of the KKT conditions of (23) at (alpha, beta), relative to the objective-gradient scale.
+
+    Stationarity terms 2 (eta_i . theta + delta alpha_i) are computed in centred coordinates and divided by
+    max(1, max_i |2 eta_i . theta|): floating point cannot do better than ~1e-16 of that scale.
+    """
+    centre = target.mean(axis=0)
+    p0, p1 = target - centre, occluder - centre
+    theta = p0.T @ alpha - p1.T @ beta
+    ga = 2.0 * (p0 @ theta + delta1 * alpha)  # gradient of the objective in alpha
+    gb = 2.0 * (-p1 @ theta + delta2 * beta)
+    scale = max(1.0, float(np.max(np.abs(ga))), float(np.max(np.abs(gb))))
+    res = [abs(alpha.sum() - 1.0), abs(beta.sum() - 1.0), max(0.0, -alpha.min()), max(0.0, -beta.min())]
+    for g, x in ((ga, alpha), (gb, beta)):
+        on = x > 0
+        nu = g[on].mean()  # multiplier of the simplex equality
+        res.append(float(np.max(np.abs(g[on] - nu))) / scale)
+        if (~on).any():
+            res.append(max(0.0, float(nu - g[~on].min())) / scale)  # multipliers of alpha_k >= 0 must be >= 0
+    return float(max(res))
+
+
+def relaxed_distance(target, occluder, delta1: float = 0.1, delta2: float = 0.1) -> RelaxedDistance:
+    """h_tilde of eq. (23) with the closed-form (Danskin) gradient. target (N0,2), occluder (Nj,2) [px]."""
+    p0, p1, d1, d2 = _check_relaxed_args(target, occluder, delta1, delta2)
+    value, alpha, beta, theta, s, t, _, _ = solve_relaxed_batch(p0, p1[None], d1, d2)
+    alpha, beta, theta = alpha[0], beta[0], theta[0]
+    return RelaxedDistance(
+        value=float(value[0]),
+        alpha=alpha,
+        beta=beta,
+        theta=theta,
+        grad_target=2.0 * alpha[:, None] * theta[None, :],
+        grad_occluder=-2.0 * beta[:, None] * theta[None, :],
+        active_alpha=tuple(int(i) for i in np.flatnonzero(s[0] == 0)),
+        active_beta=tuple(int(i) for i in np.flatnonzero(t[0] == 0)),
+        kkt_residual=kkt_residual(p0, p1, alpha, beta, d1, d2),
+    )
+
+
+def kkt_gradient(target, occluder, active_alpha, active_beta, delta1: float, delta2: float):
+    """Gradient of F(eta; I_alpha, I_beta) (24) by the paper's KKT sensitivity system (26)-(30).
+
+    z = (theta, alpha, beta); Q = blkdiag(2 I2, 2 delta1 I, 2 delta2 I); equalities A z = b with
+    A = [[-I2, Gamma, -Lambda], [0, 1^T, 0], [0, 0, 1^T]], b = (0, 0, 1, 1); active bounds G z = 0.
+    Returns (value, z, grad (N0+Nj, 2)). Coordinates are used as given (the caller may centre them).
+    """
+    n0, n1 = target.shape[0], occluder.shape[0]
+    n = 2 + n0 + n1
+    Q = np.diag(np.r_[2.0, 2.0, np.full(n0, 2.0 * delta1), np.full(n1, 2.0 * delta2)])
+    A = np.zeros((4, n))
+    A[:2, :2] = -np.eye(2)
+    A[:2, 2 : 2 + n0] = target.T
+    A[:2, 2 + n0 :] = -occluder.T
+    A[2, 2 : 2 + n0] = 1.0
+    A[3, 2 + n0 :] = 1.0
+    rows = [2 + i for i in active_alpha] + [2 + n0 + l for l in active_beta]
+    G = np.zeros((len(rows), n))
+    G[np.arange(len(rows)), rows] = -1.0
+    na, ng = 4, len(rows)
+    K = np.zeros((n + na + ng, n + na + ng))  # (28), ordered (z, lambda_A, lambda_G); rows (Q; A; G)
+    K[:n, :n] = Q
+    K[:n, n : n + na] = A.T
+    K[:n, n + na :] = G.T
+    K[n : n + na, :n] = A
+    K[n + na :, :n] = G
+    rhs0 = np.zeros(n + na + ng)
+    rhs0[n + 2 : n + 4] = 1.0
+    x = np.linalg.solve(K, rhs0)  # (26) with the active set fixed: z* and the multipliers
+    z, lam_a = x[:n], x[n : n + na]
+    # (29): d/d eta of (26). Parameter k = 2*point + coord; dA has a single +-1 in row coord.
+    npar = 2 * (n0 + n1)
+    R = np.zeros((n + na + ng, npar))
+    for pt in range(n0 + n1):
+        col = 2 + pt
+        sign = 1.0 if pt < n0 else -1.0
+        for c in range(2):
+            k = 2 * pt + c
+            R[col, k] = -sign * lam_a[c]  # -(dA^T lambda_A)
+            R[n + c, k] = -sign * z[col]  # -(dA z)
+    dz = np.linalg.solve(K, R)[:n]
+    grad = (z @ Q @ dz).reshape(n0 + n1, 2)  # (30)
+    return float(0.5 * z @ Q @ z), z, grad
+
+
+def relaxed_distance_kkt(target, occluder, delta1: float = 0.1, delta2: float = 0.1) -> RelaxedDistance:
+    """Like :func:`relaxed_distance`, but the gradient comes from the KKT linear system (29)-(30)."""
+    p0, p1, d1, d2 = _check_relaxed_args(target, occluder, delta1, delta2)
+    sol = relaxed_distance(p0, p1, d1, d2)
+    centre = p0.mean(axis=0)
+    value, z, grad = kkt_gradient(p0 - centre, p1 - centre, sol.active_alpha, sol.active_beta, d1, d2)
+    n0 = p0.shape[0]
+    return RelaxedDistance(
+        value=value,
+        alpha=z[2 : 2 + n0],
+        beta=z[2 + n0 :],
+        theta=z[:2],
+        grad_target=grad[:n0],
+        grad_occluder=grad[n0:],
+        active_alpha=sol.active_alpha,
+        active_beta=sol.active_beta,
+        kkt_residual=kkt_residual(p0, p1, np.maximum(z[2 : 2 + n0], 0), np.maximum(z[2 + n0 :], 0), d1, d2),
+    )

@@ -1,0 +1,381 @@
+"""CBF-QP safety filter of eq. (37): the velocity closest to V_mpc that keeps every occluder away.
+
+For each occluder j (points eta_bar_j, target eta_bar_0, both (N,3) = (u [px], v [px], z [m])):
+
+    h_j     = h_tilde_j - (d_min^2 + delta1 + delta2)                         # eq. (32), [px^2]
+    psi_0j  = gamma h_j - W sqrt(N0 + Nj) || dF/deta S_j ||                   # eq. (33a), [px^2/s]
+    psi_1j  = dF/deta J_j                                                     # eq. (33b), [px^2 per (m/s, rad/s)]
+    V_cbf   = argmin ||V - V_mpc||^2  s.t.  psi_0j + psi_1j V >= Delta_j,  |V_i| <= v_max_i  (optional)
+
+Deviation from the paper, on purpose: eq. (32) subtracts delta1^2 + delta2^2, but the proof of (34) only
+bounds delta1 |alpha|^2 <= delta1 (|alpha| <= 1), so h >= 0 => d >= d_min needs delta1 + delta2; with the
+squares there are configurations with h >= 0 and d < d_min (tests/test_geometry.py shows one).
+
+Nonsmooth case (eq. 31): h_tilde is C1 (unique minimiser, eta-independent feasible set, Danskin), so all
+encapsulating active sets give the same gradient and one constraint per occluder is exactly (37).
+
+Sampled-data margin Delta_j (Remark 6): ``margin`` if > 0, else derived per occluder as
+    Delta_j = T (gamma |grad h_j| s_j + 2 s_j^2),   s_j = max_i |Jbar_i V_mpc| + W |Sbar_i|    [px^2/s]
+a first-order bound of how much psi_0 + psi_1 V can drop during one hold of length T (s_j bounds the
+image speed of the pair's points, |grad h| s_j the rate of h, 2 s^2 the curvature of |theta|^2).
+
+Solved with OSQP (one problem per constraint count, set up once, then update() + warm start, polish).
+Never raises on a bad state: non-finite or malformed input -> zero velocity flagged ``nonfinite``;
+infeasible constraints -> minimum-violation velocity (slack with a large quadratic penalty) flagged
+``infeasible``. V_nom is returned unchanged (no QP) when it already satisfies every constraint, which
+is the exact solution of (37) in that case.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from common.camera import CameraIntrinsics
+from common.errors import InvalidArgumentError
+from common.geometry import solve_relaxed_batch
+from common.scenario import CbfSpec
+from common.validation import positive
+
+FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
+
+
+@dataclass(frozen=True)
+class CbfParams:
+    d_min: float = 20.0  # safety margin [px]
+    gamma: float = 5.0  # class-K gain [1/s]
+    W: float = 0.015  # bound on every feature point velocity |w| [m/s]
+    delta1: float = 0.1
+    delta2: float = 0.1
+    margin: float = 0.0  # Delta_j [px^2/s]; 0 = derived from sample_period_s and gradients
+    v_max: tuple[float, ...] | None = None  # optional |V_i| bound [m/s, rad/s]
+    sample_period_s: float = 1.0 / 30.0  # hold time of V between filter calls [s]
+    slack_penalty: float = 1.0e4  # weight of the squared (normalised) violation when infeasible
+    eps: float = 1.0e-10  # OSQP eps_abs = eps_rel
+
+    def __post_init__(self):
+        for name in ("d_min", "gamma", "delta1", "delta2", "sample_period_s", "slack_penalty", "eps"):
+            positive(getattr(self, name), name)
+        if not (math.isfinite(self.W) and self.W >= 0.0):
+            raise InvalidArgumentError("W", f"must be finite and >= 0, got {self.W!r}")
+        if not (math.isfinite(self.margin) and self.margin >= 0.0):
+            raise InvalidArgumentError("margin", f"must be finite and >= 0, got {self.margin!r}")
+        if self.v_max is not None:
+            vm = tuple(float(x) for x in self.v_max)
+            if len(vm) != 6 or not all(math.isfinite(x) and x > 0 for x in vm):
+                raise InvalidArgumentError("v_max", "must be 6 finite positive bounds [m/s, rad/s]")
+            object.__setattr__(self, "v_max", vm)
+
+    @property
+    def h_offset(self) -> float:
+        """d_min^2 + delta1 + delta2, subtracted from h_tilde in (32) [px^2]."""
+        return self.d_min**2 + self.delta1 + self.delta2
+
+    @classmethod
+    def from_spec(cls, spec: CbfSpec, d_min: float, sample_period_s: float = 1.0 / 30.0) -> CbfParams:
+        return cls(
+            d_min=d_min,
+            gamma=spec.gamma,
+            W=spec.W,
+            delta1=spec.delta1,
+            delta2=spec.delta2,
+            margin=spec.margin,
+            v_max=tuple(spec.v_max) if spec.v_max else None,
+            sample_period_s=sample_period_s,
+        )
+
+
+@dataclass(frozen=True)
+class CbfResult:
+    v_cbf: np.ndarray  # (6,) safe camera twist [m/s, rad/s]
+    h: dict[int, float]  # h_j of (32) [px^2]
+    active: dict[int, bool]  # constraint j tight at v_cbf
+    infeasible: bool  # constraints could not all hold: minimum-violation velocity
+    nonfinite: bool  # bad input: zero velocity
+    flags: tuple[str, ...]
+    solve_time_s: float  # whole filter step [s]
+    slack: dict[int, float] = field(default_factory=dict)  # normalised violation per occluder (0 if feasible)
+    margin: dict[int, float] = field(default_factory=dict)  # Delta_j used [px^2/s]
+    psi0: dict[int, float] = field(default_factory=dict)  # [px^2/s]
+    psi1: dict[int, np.ndarray] = field(default_factory=dict)  # (6,)
+
+
+def _clean_points(arr, name: str) -> np.ndarray:
+    a = np.asarray(arr, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
+        raise InvalidArgumentError(name, f"expected shape Nx3 (u, v, z), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InvalidArgumentError(name, "contains NaN or inf")
+    if np.any(a[:, 2] <= 0.0):
+        raise InvalidArgumentError(name, "depth z must be > 0")
+    return a
+
+
+class _Qp:
+    """OSQP problem min ||V - V_nom||^2 (+ rho |s|^2) with a fixed row count, set up once."""
+
+    def __init__(self, n_cons: int, bounds: np.ndarray | None, slack: bool, params: CbfParams):
+        self.n_cons = n_cons
+        self.slack = slack
+        nv = 6 + (n_cons if slack else 0)
+        self.nv = nv
+        pdiag = np.r_[np.full(6, 2.0), np.full(nv - 6, 2.0 * params.slack_penalty)]
+        P = sp.diags(pdiag, format="csc")
+        # rows: constraints (dense in V, + identity in s), then slack >= 0, then V bounds
+        dense = np.ones((n_cons, 6))
+        blocks = [np.hstack((dense, np.eye(n_cons) if slack else np.zeros((n_cons, 0))))]
+        if slack:
+            blocks.append(np.hstack((np.zeros((n_cons, 6)), np.eye(n_cons))))
+        if bounds is not None:
+            blocks.append(np.hstack((np.eye(6), np.zeros((6, nv - 6)))))
+        A = sp.csc_matrix(np.vstack(blocks))
+        A.data[:] = 1.0  # keep the full pattern even where values later are 0
+        self.A_pattern = A
+        # position of every entry of the constraint block in A.data (CSC: column-major)
+        self._pos = np.zeros((n_cons, 6), dtype=int)
+        for col in range(6):
+            start, stop = A.indptr[col], A.indptr[col + 1]
+            rows = A.indices[start:stop]
+            for k, r in zip(range(start, stop), rows, strict=True):
+                if r < n_cons:
+                    self._pos[r, col] = k
+        self.Ax = A.data.copy()
+        n_rows = A.shape[0]
+        self.l = np.full(n_rows, -np.inf)
+        self.u = np.full(n_rows, np.inf)
+        if slack:
+            self.l[n_cons : 2 * n_cons] = 0.0
+        if bounds is not None:
+            self.l[-6:] = -bounds
+            self.u[-6:] = bounds
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P,
+            np.zeros(nv),
+            A,
+            self.l,
+            self.u,
+            verbose=False,
+            eps_abs=params.eps if not slack else 1e-8,
+            eps_rel=params.eps if not slack else 1e-8,
+            polishing=True,
+            warm_starting=True,
+            max_iter=20000,
+            polish_refine_iter=5,
+        )
+
+    def solve(self, rows: np.ndarray, rhs: np.ndarray, v_nom: np.ndarray, v_warm: np.ndarray):
+        self.Ax[self._pos] = rows
+        self.l[: self.n_cons] = rhs
+        q = np.zeros(self.nv)
+        q[:6] = -2.0 * v_nom
+        self.solver.update(q=q, l=self.l, u=self.u, Ax=self.Ax)
+        x0 = np.zeros(self.nv)
+        x0[:6] = v_warm
+        self.solver.warm_start(x=x0)
+        return self.solver.solve()
+
+
+class CbfFilter:
+    """Stateful (warm starts) safety filter; one instance per controller."""
+
+    def __init__(self, params: CbfParams, intrinsics: CameraIntrinsics):
+        self.params = params
+        self.intrinsics = intrinsics
+        self._bounds = None if params.v_max is None else np.asarray(params.v_max, dtype=float)
+        self._qps: dict[tuple[int, bool], _Qp] = {}
+        self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
+        self._v_prev = np.zeros(6)
+
+    def _qp(self, n_cons: int, slack: bool) -> _Qp:
+        key = (n_cons, slack)
+        if key not in self._qps:
+            self._qps[key] = _Qp(n_cons, self._bounds, slack, self.params)
+        return self._qps[key]
+
+    def _min_violation(self, rows: np.ndarray, rhs: np.ndarray, v_nom: np.ndarray) -> np.ndarray | None:
+        """Minimum-violation twist: min |V - V_nom|^2 + rho |s|^2, rows V + s >= rhs, s >= 0, bounds hard.
+
+        Solved exactly by quadprog (dense Goldfarb-Idnani): OSQP needs ~1e4 iterations on this badly
+        scaled problem (rho = slack_penalty), and the infeasible case is rare.
+        """
+        import quadprog
+
+        m = rows.shape[0]
+        n = 6 + m
+        G = np.diag(np.r_[np.full(6, 2.0), np.full(m, 2.0 * self.params.slack_penalty)])
+        a = np.r_[2.0 * v_nom, np.zeros(m)]
+        cons = [np.hstack((rows, np.eye(m))), np.hstack((np.zeros((m, 6)), np.eye(m)))]
+        b = [rhs, np.zeros(m)]
+        if self._bounds is not None:
+            eye = np.hstack((np.eye(6), np.zeros((6, m))))
+            cons += [eye, -eye]
+            b += [-self._bounds, -self._bounds]
+        try:
+            x = quadprog.solve_qp(G, a, np.vstack(cons).T, np.concatenate(b))[0]
+        except ValueError:
+            return None
+        v = np.asarray(x[:6], dtype=float)
+        return v if np.all(np.isfinite(v)) and n == x.shape[0] else None
+
+    # ------------------------------------------------------------------ jacobians (eq. 21)
+    def _jbar(self, e: np.ndarray):
+        """Jbar (N,2,6) and Sbar (N,2,3) of eq. (21) for points e (N,3); no validation."""
+        intr = self.intrinsics
+        fx, fy = intr.fx, intr.fy
+        ux = e[:, 0] - intr.cx
+        uy = e[:, 1] - intr.cy
+        iz = 1.0 / e[:, 2]
+        xn, yn = ux / fx, uy / fy
+        n = e.shape[0]
+        J = np.zeros((n, 2, 6))
+        J[:, 0, 0] = -fx * iz
+        J[:, 0, 2] = ux * iz
+        J[:, 0, 3] = fx * xn * yn
+        J[:, 0, 4] = -fx * (1.0 + xn * xn)
+        J[:, 0, 5] = fx * yn
+        J[:, 1, 1] = -fy * iz
+        J[:, 1, 2] = uy * iz
+        J[:, 1, 3] = fy * (1.0 + yn * yn)
+        J[:, 1, 4] = -fy * xn * yn
+        J[:, 1, 5] = -fy * xn
+        S = np.zeros((n, 2, 3))
+        S[:, 0, 0] = -fx * iz
+        S[:, 0, 2] = ux * iz
+        S[:, 1, 1] = -fy * iz
+        S[:, 1, 2] = uy * iz
+        return J, S
+
+    def _zero(self, flags, t0, h=None) -> CbfResult:
+        return CbfResult(
+            v_cbf=np.zeros(6),
+            h=h or {},
+            active={},
+            infeasible=False,
+            nonfinite=True,
+            flags=tuple(flags),
+            solve_time_s=time.perf_counter() - t0,
+        )
+
+    def filter(self, v_nominal, target, occluders: Mapping[int, np.ndarray]) -> CbfResult:
+        """Filter the nominal twist (6,) [m/s, rad/s] given the target (N0,3) and occluders {id: (Nj,3)}."""
+        t0 = time.perf_counter()
+        try:
+            v_nom = np.asarray(v_nominal, dtype=float).reshape(6)
+            if not np.all(np.isfinite(v_nom)):
+                raise InvalidArgumentError("v_nominal", "contains NaN or inf")
+            tgt = _clean_points(target, "target")
+            occ = {int(k): _clean_points(v, f"occluders[{k}]") for k, v in dict(occluders).items()}
+        except (InvalidArgumentError, ValueError, TypeError) as exc:
+            reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
+            return self._zero(("nonfinite", f"bad_{reason}"), t0)
+        try:
+            return self._filter(v_nom, tgt, occ, t0)
+        except Exception as exc:  # never raise on a bad state: a stop is the safe answer
+            return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
+
+    def _filter(self, v_nom, tgt, occ, t0) -> CbfResult:
+        p = self.params
+        flags: list[str] = []
+        if not occ:
+            v = v_nom if self._bounds is None else np.clip(v_nom, -self._bounds, self._bounds)
+            if not np.array_equal(v, v_nom):
+                flags.append("bounded")
+            self._v_prev = v
+            return CbfResult(v, {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
+        Jt, St = self._jbar(tgt)
+        ids = sorted(occ)
+        n0 = tgt.shape[0]
+        psi0, psi1, hval, margin = {}, {}, {}, {}
+        groups: dict[int, list[int]] = {}
+        for j in ids:
+            groups.setdefault(occ[j].shape[0], []).append(j)
+        for nj, members in groups.items():
+            pts = np.stack([occ[j] for j in members])  # (G,Nj,3)
+            warm = [self._theta.get(j) for j in members]
+            theta0 = np.stack(warm) if all(w is not None for w in warm) else None
+            value, alpha, beta, theta, *_ = solve_relaxed_batch(
+                tgt[:, :2], pts[:, :, :2], p.delta1, p.delta2, theta0=theta0
+            )
+            Jo, So = self._jbar(pts.reshape(-1, 3))
+            Jo = Jo.reshape(len(members), nj, 2, 6)
+            So = So.reshape(len(members), nj, 2, 3)
+            gt = 2.0 * alpha[:, :, None] * theta[:, None, :]  # (G,N0,2) dF/deta_0
+            go = -2.0 * beta[:, :, None] * theta[:, None, :]  # (G,Nj,2)
+            p1 = np.einsum("gik,ikc->gc", gt, Jt) + np.einsum("glk,glkc->gc", go, Jo)
+            gs_t = np.einsum("gik,ikc->gic", gt, St)  # (G,N0,3) blocks of dF/deta S_j
+            gs_o = np.einsum("glk,glkc->glc", go, So)
+            gs_norm = np.sqrt(np.einsum("gic,gic->g", gs_t, gs_t) + np.einsum("glc,glc->g", gs_o, gs_o))
+            h = value - p.h_offset
+            p0 = p.gamma * h - p.W * math.sqrt(n0 + nj) * gs_norm
+            if p.margin > 0.0:
+                dm = np.full(len(members), p.margin)
+            else:
+                speed_t = np.linalg.norm(Jt @ v_nom, axis=1) + p.W * np.linalg.norm(St, axis=(1, 2), ord=2)
+                speed_o = np.linalg.norm(Jo @ v_nom, axis=-1) + p.W * np.linalg.norm(
+                    So.reshape(-1, 2, 3), axis=(1, 2), ord=2
+                ).reshape(len(members), nj)
+                s = np.maximum(speed_t.max(), speed_o.max(axis=1))
+                grad_norm = np.sqrt(np.einsum("gik,gik->g", gt, gt) + np.einsum("glk,glk->g", go, go))
+                dm = p.sample_period_s * (p.gamma * grad_norm * s + 2.0 * s * s)
+            for k, j in enumerate(members):
+                self._theta[j] = theta[k].copy()
+                hval[j], psi0[j], psi1[j], margin[j] = float(h[k]), float(p0[k]), p1[k].copy(), float(dm[k])
+        for j in list(self._theta):
+            if j not in occ:
+                del self._theta[j]
+        rows = np.stack([psi1[j] for j in ids])
+        rhs = np.array([margin[j] - psi0[j] for j in ids])
+        norms = np.linalg.norm(rows, axis=1)
+        scale = np.where(norms > 1e-12, norms, 1.0)
+        rows_n = rows / scale[:, None]
+        rhs_n = rhs / scale
+        in_bounds = self._bounds is None or bool(np.all(np.abs(v_nom) <= self._bounds))
+        if in_bounds and np.all(rows_n @ v_nom >= rhs_n - FEAS_TOL):
+            v = v_nom
+            slack = {j: 0.0 for j in ids}
+            infeasible = False
+        else:
+            res = self._qp(len(ids), False).solve(rows_n, rhs_n, v_nom, self._v_prev)
+            infeasible = res.info.status_val not in (1, 2)  # solved, solved inaccurate
+            if not infeasible:
+                v = np.asarray(res.x[:6], dtype=float)
+                if res.info.status_val == 2:
+                    flags.append("qp_inaccurate")
+                if np.min(rows_n @ v - rhs_n) < -1e-6:
+                    infeasible = True  # treat an unreliable answer like an infeasible one
+            if infeasible:
+                v = self._min_violation(rows_n, rhs_n, v_nom)
+                if v is None:
+                    return self._zero(("infeasible", "solver_failed"), t0, hval)
+                flags.append("infeasible")
+            viol = np.maximum(rhs_n - rows_n @ v, 0.0)
+            slack = {j: float(viol[k]) for k, j in enumerate(ids)}
+            if not infeasible:
+                slack = {j: 0.0 for j in ids}
+        resid = rows_n @ v - rhs_n
+        active = {j: bool(resid[k] <= 1e-7) and not np.array_equal(v, v_nom) for k, j in enumerate(ids)}
+        if any(active.values()):
+            flags.append("active")
+        if self._bounds is not None and np.any(np.abs(v) >= self._bounds - 1e-9):
+            flags.append("bounded")
+        self._v_prev = v.copy()
+        return CbfResult(
+            v_cbf=v.copy(),
+            h=hval,
+            active=active,
+            infeasible=infeasible,
+            nonfinite=False,
+            flags=tuple(flags),
+            solve_time_s=time.perf_counter() - t0,
+            slack=slack,
+            margin=margin,
+            psi0=psi0,
+            psi1=psi1,
+        )
