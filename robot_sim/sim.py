@@ -148,9 +148,12 @@ class Simulation:
 
     def camera_period_step(self, on_step: Callable[[Simulation], None] | None = None) -> int:
         """Step to the next camera frame time; ``on_step(sim)`` after each physics step. Returns steps."""
-        due = self.frame_due_ns(self.frame_index)
+        k = int(self.time_ns * self.scenario.camera.rate_hz // 1e9)
+        while self.frame_due_ns(k) <= self.time_ns:
+            k += 1
+        due = self.frame_due_ns(k)
         n = 0
-        while self.time_ns < due or n == 0:
+        while self.time_ns < due:
             self.step(1)
             n += 1
             if on_step is not None:
