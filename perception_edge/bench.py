@@ -1,0 +1,142 @@
+"""``sightline bench perception [--json]``: render, detect + PnP times and corner error, per resolution.
+
+The four-tag scene (perception_edge/scene.py: target + three occluders, 0.6-1.1 m, tilted, moving a
+little every frame so that the tracked detector really tracks) is rendered at 1280x720 (D435i colour
+intrinsics) and 640x480, on one OpenCV thread. Corner error = distance of each detected corner to the
+K-projection of the true corner [px]. Same-process references: the detector's ``full`` strategy and
+OpenCV ArUco with CORNER_REFINE_SUBPIX on the same frames.
+
+Output (``--json``): {"1280x720": {"render_ms": {"median", "p99"}, "detect_pnp_ms": {"median", "p99"},
+"corner_error_px": {"median", "max"}, ...extra}, "640x480": {...}}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import cv2
+import numpy as np
+
+from common.camera import CameraIntrinsics
+from common.scenario import PerceptionSpec
+from perception_edge.detect import TagDetector
+from perception_edge.render import TagRenderer
+from perception_edge.scene import four_tag_scene
+from perception_edge.synthetic import tag_visibility
+from perception_edge.world import parse_world
+
+RESOLUTIONS = {
+    "1280x720": CameraIntrinsics(),  # RealSense D435i colour
+    "640x480": CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480),
+}
+
+
+def _stats(x) -> dict:
+    a = np.asarray(x, dtype=float)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))} if a.size else {"median": None, "p99": None}
+
+
+def _err_stats(x) -> dict:
+    a = np.asarray(x, dtype=float)
+    return {"median": float(np.median(a)), "max": float(a.max()), "mean": float(a.mean())} if a.size else {}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) -> dict:
+    renderer = TagRenderer(spec, seed=1)
+    tracked = TagDetector({0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}, strategy="tracked")
+    full = TagDetector({0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}, strategy="full")
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    subpix = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
+    render_ms, detect_ms, full_ms, subpix_ms = [], [], [], []
+    render_cpu, detect_cpu = [], []  # thread CPU time: what one core spends, without the waits of a shared machine
+    err, full_err, subpix_err, subpix_cpu = [], [], [], []
+    expected = found = 0
+    for k in range(frames):
+        view = parse_world(four_tag_scene(intr, stamp_ns=k * 33_333_333, phase=2 * np.pi * k / 90))
+        truth = {v.tag.tag_id: v.corners_px for v in tag_visibility(view) if v.visible(0.0)}
+        c0, t0 = time.thread_time(), time.perf_counter()
+        img = renderer.render(view)
+        c1, t1 = time.thread_time(), time.perf_counter()
+        dets = tracked.detect(img, intr)
+        c2, t2 = time.thread_time(), time.perf_counter()
+        render_cpu.append((c1 - c0) * 1e3)
+        detect_cpu.append((c2 - c1) * 1e3)
+        render_ms.append((t1 - t0) * 1e3)
+        detect_ms.append((t2 - t1) * 1e3)
+        expected += len(truth)
+        found += sum(d.tag_id in truth for d in dets)
+        err += [e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
+        if k % 4 == 0:  # references on every 4th frame (keeps the run short)
+            t0 = time.perf_counter()
+            fd = full.detect(img, intr)
+            full_ms.append((time.perf_counter() - t0) * 1e3)
+            subpix_t0 = time.thread_time()
+            full_err += [e for d in fd if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
+            t0 = time.perf_counter()
+            corners, ids, _ = subpix.detectMarkers(img)
+            subpix_ms.append((time.perf_counter() - t0) * 1e3)
+            subpix_cpu.append((time.thread_time() - subpix_t0) * 1e3)
+            for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
+                if int(i) in truth:
+                    subpix_err += list(np.linalg.norm(c.reshape(4, 2) - truth[int(i)], axis=1))
+    return {
+        "render_ms": _stats(render_ms),
+        "detect_pnp_ms": _stats(detect_ms),
+        "corner_error_px": _err_stats(err),
+        "render_cpu_ms": _stats(render_cpu),
+        "detect_pnp_cpu_ms": _stats(detect_cpu),
+        "frames": frames,
+        "tags_expected": expected,
+        "detected_fraction": found / max(1, expected),
+        "detector": "OpenCV ArUco tag36h11, 1/2+1/4-res pyramid + tracked ROIs + full search every "
+        f"{tracked.full_every} frames, edge-fit corners, IPPE_SQUARE",
+        "full_searches": tracked.stats.full_searches,
+        "reference_full_strategy": {"detect_pnp_ms": _stats(full_ms), "corner_error_px": _err_stats(full_err)},
+        "reference_aruco_subpix": {
+            "detect_ms": _stats(subpix_ms), "detect_cpu_ms": _stats(subpix_cpu), "corner_error_px": _err_stats(subpix_err)
+        },
+        "machine": {"nproc": os.cpu_count(), "cpu": _cpu_model(), "opencv": cv2.__version__, "cv2_threads": cv2.getNumThreads()},
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--frames", type=int, default=200, help="frames per resolution")
+    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (the goal is one core)")
+    parser.add_argument("--resolution", action="append", choices=sorted(RESOLUTIONS), help="default: both")
+
+
+def run(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(int(args.threads))
+    spec = PerceptionSpec()  # image noise 2 grey levels, no blur, exposure 1
+    out = {name: bench_resolution(RESOLUTIONS[name], args.frames, spec) for name in (args.resolution or RESOLUTIONS)}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for name, r in out.items():
+            print(
+                f"{name}: render {r['render_ms']['median']:.2f} ms (p99 {r['render_ms']['p99']:.2f}), "
+                f"detect+PnP {r['detect_pnp_ms']['median']:.2f} ms (p99 {r['detect_pnp_ms']['p99']:.2f}; "
+                f"CPU {r['detect_pnp_cpu_ms']['median']:.2f} ms), "
+                f"corner error median {r['corner_error_px']['median']:.3f} px max {r['corner_error_px']['max']:.3f}, "
+                f"detected {100 * r['detected_fraction']:.1f} %; reference ArUco SUBPIX "
+                f"{r['reference_aruco_subpix']['detect_ms']['median']:.2f} ms (CPU "
+                f"{r['reference_aruco_subpix']['detect_cpu_ms']['median']:.2f}), "
+                f"{r['reference_aruco_subpix']['corner_error_px'].get('median', float('nan')):.3f} px"
+            )
+    return 0
