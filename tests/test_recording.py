@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from common import cli
@@ -338,9 +339,13 @@ def test_bad_files_get_a_clear_error(tmp_path, kind, capsys):
         path.write_bytes(data[: len(data) // 2])
         expect = "truncated or unfinished"
     elif kind == "corrupt":
-        data = bytearray(_finished_bag(tmp_path / "ok.mcap").read_bytes())
-        mid = len(data) // 2
-        data[mid : mid + 16] = bytes(16)  # inside a zstd chunk, CRC-checked
+        ok = _finished_bag(tmp_path / "ok.mcap")
+        with open(ok, "rb") as f:
+            chunks = make_reader(f).get_summary().chunk_indexes
+        ci = chunks[len(chunks) // 2]
+        end = ci.chunk_start_offset + ci.chunk_length
+        data = bytearray(ok.read_bytes())
+        data[end - 16 : end] = bytes(16)  # the tail of a chunk's zstd data (CRC-checked when read)
         path.write_bytes(bytes(data))
         expect = "corrupt"
     elif kind == "foreign":

@@ -227,7 +227,7 @@ class BagWriter:
                 self._mcap.add_message(aid, log_time_ns, bytes(attachment), publish_time_ns, seq & 0xFFFFFFFF)
             self._mcap.add_message(cid, log_time_ns, payload, publish_time_ns, seq & 0xFFFFFFFF)
             if self.foxglove_channels:
-                for topic, schema, obj in foxglove.derive(key, payload, attachment):
+                for topic, schema, obj in foxglove.derive(key, payload, attachment, seq):
                     sid = self._schema(topic, "jsonschema", json.dumps(schema).encode())
                     did = self._channel(topic, "json", ROLE_DERIVED, key, sid)
                     self._mcap.add_message(

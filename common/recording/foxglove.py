@@ -7,7 +7,7 @@ Foxglove does not decode msgpack or our binary frames, so the writer adds, besid
 | ``/foxglove/features`` | perception/features | ``{capture_time_ns, frame_seq, tags: [{id, corners: [{u, v}] x4, position: {x,y,z}}]}`` [px, m] |
 | ``/foxglove/cmd`` | control/cmd | ``{frame_stamp_ns, seq, vx, vy, vz, wx, wy, wz, controller, flags}`` [m/s, rad/s] |
 | ``/foxglove/diag`` | control/diag | ``{h: {id: h_j}, active, mpc_ms, cbf_ms, flags}`` |
-| ``/foxglove/distances`` | robot/truth | ``{t, distances: {id: d_j [px]}, min_px}`` |
+| ``/foxglove/distances`` | robot/truth (every 5th: 100 Hz) | ``{t, distances: {id: d_j [px]}, min_px}`` |
 
 They are views: never replayed and never counted. Plot e.g. ``/foxglove/distances.min_px`` or
 ``/foxglove/features.tags[:]{id==0}.corners[0].u``.
@@ -21,6 +21,7 @@ import msgpack
 
 from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
 
+TRUTH_DECIMATION = 5  # /foxglove/distances gets every 5th truth sample (500 Hz -> 100 Hz)
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 _STR_LIST = {"type": "array", "items": {"type": "string"}}
@@ -115,8 +116,13 @@ def _msgpack(payload: bytes) -> dict | None:
     return msg if isinstance(msg, dict) else None
 
 
-def derive(key: str, payload: bytes, attachment: bytes | None) -> list[tuple[str, dict, dict]]:
-    """(topic, JSON schema, JSON object) views of one raw sample (empty for keys without a view)."""
+def derive(
+    key: str, payload: bytes, attachment: bytes | None, sequence: int = 1
+) -> list[tuple[str, dict, dict]]:
+    """(topic, JSON schema, JSON object) views of one raw sample (empty for keys without a view).
+
+    ``sequence``: the sample's 1-based count on its key; the 500 Hz truth gets a view for every
+    TRUTH_DECIMATION-th sample only (100 Hz is plenty for a plot; the raw channel keeps all)."""
     try:
         if key.endswith("/perception/features"):
             obj = _features(payload, attachment)
@@ -147,6 +153,8 @@ def derive(key: str, payload: bytes, attachment: bytes | None) -> list[tuple[str
             }
             topic = "/foxglove/diag"
         elif key.endswith("/robot/truth"):
+            if (sequence - 1) % TRUTH_DECIMATION:
+                return []
             m = _msgpack(payload)
             if m is None:
                 return []

@@ -1,0 +1,223 @@
+"""``sightline rerun FILE``: feed a recording's feature frames through a fresh control core, offline.
+
+Deterministic: frames go to a new :class:`ControlCore` (EKF, MPC synchronous, CBF-QP) in recorded
+order with the recorded timing (each frame's ``now`` is the ``stamp_ns`` of the recorded control/diag
+that answered it, i.e. exactly what the live core was given; without diag: the capture time in
+lockstep, the receive time in realtime). Frames the live service never handed to its core (realtime:
+superseded by a newer one) are skipped the same way. The new commands are compared with the recorded
+control/cmd of the same frame (``frame_stamp_ns``): max and RMS difference per twist component and the
+overall ``max_abs_diff`` [m/s, rad/s].
+
+Re-running a lockstep bag with its own controller reproduces its commands within solver tolerance (the
+regression test); a realtime bag's MPC ran in its own thread, so its commands depend on wall-clock
+solve times and differ. ``--set control.cbf.gamma=2`` changes a scenario parameter before the rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InvalidArgumentError
+from common.recording.bag import BagReader
+from common.recording.summary import bag_scenario, clock_of, recorded_controller
+
+COMPONENTS = ("vx", "vy", "vz", "wx", "wy", "wz")
+_INDEX = re.compile(r"^(\w+)\[(\d+)\]$")
+
+
+def apply_sets(scenario, assignments: Sequence[str]):
+    """A copy of ``scenario`` with dotted-path assignments applied (``control.mpc.horizon=5``,
+    ``occluders[0].size_m=0.12``; values are JSON, else strings). Raises InvalidArgumentError/ScenarioError."""
+    from common.scenario import scenario_from_dict
+
+    if not assignments:
+        return scenario
+    data = dataclasses.asdict(scenario)
+    data.pop("source", None)
+    data = json.loads(json.dumps(data))  # tuples -> lists, as parsed from TOML
+    for a in assignments:
+        path, sep, raw = a.partition("=")
+        if not sep or not path:
+            raise InvalidArgumentError("--set", f"expected key=value, got {a!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = data
+        parts = path.split(".")
+        for i, part in enumerate(parts):
+            m = _INDEX.match(part)
+            name, idx = (m.group(1), int(m.group(2))) if m else (part, None)
+            if not isinstance(node, dict) or name not in node:
+                raise InvalidArgumentError("--set", f"{path}: no such scenario key {name!r}")
+            last = i == len(parts) - 1
+            if idx is None:
+                if last:
+                    node[name] = value
+                else:
+                    node = node[name]
+            else:
+                seq = node[name]
+                if not isinstance(seq, (list, tuple)) or idx >= len(seq):
+                    raise InvalidArgumentError("--set", f"{path}: index {idx} out of range")
+                seq = list(seq)
+                node[name] = seq
+                if last:
+                    seq[idx] = value
+                else:
+                    node = seq[idx]
+    return scenario_from_dict(data, source=scenario.source)
+
+
+def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]:
+    """Recorded commands {frame_stamp_ns: twist (6,)} (first answer per frame, idle zeros excluded)
+    and {frame_stamp_ns: now_ns} from the diags."""
+    cmds: dict[int, np.ndarray] = {}
+    for _m, msg in reader.decoded("/control/cmd"):
+        fs = msg.get("frame_stamp_ns")
+        if fs is None or "no_frames" in (msg.get("flags") or []) or fs in cmds:
+            continue
+        cmds[int(fs)] = np.asarray(msg.get("twist"), dtype=float).reshape(6)
+    nows: dict[int, int] = {}
+    for _m, msg in reader.decoded("/control/diag"):
+        fs = msg.get("frame_stamp_ns")
+        if fs is not None and int(fs) not in nows:
+            nows[int(fs)] = int(msg.get("stamp_ns", fs))
+    return cmds, nows
+
+
+def rerun_bag(
+    reader: BagReader,
+    controller: str | None = None,
+    scenario=None,
+    sets: Sequence[str] = (),
+    duration_s: float | None = None,
+    progress: bool = False,
+) -> dict:
+    """Rerun the bag's feature frames through a fresh ControlCore; returns the comparison summary."""
+    from tqdm import tqdm
+
+    from common.features_wire import FrameDecoder
+    from control_host.core import ControlCore
+
+    base = scenario or bag_scenario(reader)
+    sc = apply_sets(base, sets)
+    rec_controller = recorded_controller(reader)
+    controller = controller or rec_controller or "hierarchical"
+    clock = clock_of(reader)
+    cmds, nows = _recorded(reader)
+    key = reader.key_for("/perception/features")
+    frames = list(reader.messages([key])) if key else []
+    core = ControlCore(sc, controller, mpc_threaded=False)
+    decoder = FrameDecoder(known_ids=set(core.sizes))
+    new: dict[int, np.ndarray] = {}
+    skipped = dropped = 0
+    first_cap = last_cap = None
+    t0 = time.perf_counter()
+    try:
+        for m in tqdm(frames, desc="rerun", unit="frame", disable=not progress, leave=False):
+            dec = decoder.decode(m.payload, m.attachment)
+            if dec is None:
+                continue
+            _seq, cap, records = dec
+            first_cap = cap if first_cap is None else first_cap
+            if duration_s is not None and (cap - first_cap) * 1e-9 > duration_s:
+                break
+            if nows and cap not in nows:
+                skipped += 1  # the live service never gave this frame to its core
+                continue
+            last_cap = cap
+            now = nows.get(cap, cap if clock == "lockstep" else m.log_time_ns)
+            out = core.on_frame(records, cap, now)
+            if out.publish:
+                new[cap] = np.asarray(out.twist, dtype=float)
+            else:
+                dropped += 1
+    finally:
+        core.close()
+    both = sorted(set(new) & set(cmds))
+    diff = np.array([new[k] - cmds[k] for k in both]).reshape(-1, 6)
+    per = {
+        c: {
+            "max_abs": float(np.max(np.abs(diff[:, i]))) if both else None,
+            "rms": float(np.sqrt(np.mean(diff[:, i] ** 2))) if both else None,
+        }
+        for i, c in enumerate(COMPONENTS)
+    }
+    return {
+        "bag": str(reader.path),
+        "scenario": sc.name,
+        "controller": controller,
+        "recorded_controller": rec_controller,
+        "clock": clock,
+        "set": list(sets),
+        "frames": len(frames),
+        "frames_fed": len(new) + dropped,
+        "frames_skipped_unhandled_live": skipped,
+        "frames_dropped_by_core": dropped,
+        "decode_rejected": dict(decoder.rejected),
+        "commands_recorded": len(cmds),
+        "commands_new": len(new),
+        "commands_compared": len(both),
+        "commands_only_recorded": len(
+            [k for k in cmds if k not in new and first_cap is not None and first_cap <= k <= last_cap]
+        ),
+        "commands_only_new": len([k for k in new if k not in cmds]),
+        "max_abs_diff": float(np.max(np.abs(diff))) if both else None,
+        "rms_diff": float(np.sqrt(np.mean(diff**2))) if both else None,
+        "per_component": per,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", help="recording (.mcap)")
+    parser.add_argument(
+        "--controller",
+        choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf"),
+        default=None,
+        help="controller to rerun (default: the recorded one)",
+    )
+    parser.add_argument("--scenario", default=None, help="scenario if the bag has none in its metadata")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a scenario parameter (dotted path, e.g. control.cbf.gamma=2)",
+    )
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="only the first S seconds")
+    parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the comparison here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from common.scenario import load_scenario
+
+    with BagReader(args.file) as reader:
+        sc = load_scenario(args.scenario) if args.scenario else None
+        res = rerun_bag(reader, args.controller, sc, args.set, args.duration, sys.stderr.isatty())
+    if args.summary:
+        Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.summary).write_text(json.dumps(res, indent=1))
+    mx, rms = res["max_abs_diff"], res["rms_diff"]
+    print(
+        f"{res['scenario']} / {res['controller']} (recorded: {res['recorded_controller']}, {res['clock']}): "
+        f"{res['commands_compared']} commands compared, max |diff| "
+        f"{'-' if mx is None else f'{mx:.3g}'}, rms {'-' if rms is None else f'{rms:.3g}'}"
+    )
+    for c, s in res["per_component"].items():
+        if s["max_abs"] is not None:
+            print(f"  {c}: max {s['max_abs']:.3g}  rms {s['rms']:.3g}")
+    if args.summary:
+        print(f"  summary: {args.summary}")
+    return 0

@@ -1,0 +1,69 @@
+"""``sightline report``: the summary from a shipped bag equals the live run's summary (bags/manifest.json,
+written by ``sightline run`` while the bag was recorded); figures, timing table and video are produced;
+the Fig. 5 overlay marks the occlusion zones with the d_min margin and boxes the target only when detected."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from common.recording.overlay import YELLOW, blank_canvas, draw_overlay
+from common.recording.report import make_report
+
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+BAG = BAGS / "one-static-hierarchical.mcap"
+
+
+@pytest.mark.skipif(not BAG.exists(), reason="shipped bag missing: run `make bags`")
+def test_report_from_a_shipped_bag_matches_the_live_summary(tmp_path):
+    live = {e["file"]: e for e in json.loads((BAGS / "manifest.json").read_text())}[BAG.name]
+    files = make_report(BAG, tmp_path, video=True, video_scale=0.25)
+    s = files.pop("summary_data")
+    assert s["scenario"] == live["scenario"] and s["controller"] == live["controller"]
+    assert s["min_distance_px"] == pytest.approx(live["min_distance_px"], abs=1e-9)
+    assert s["violation_s"] == pytest.approx(live["violation_s"], abs=1e-9)
+    assert s["final_feature_error_px"] == pytest.approx(live["final_feature_error_px"], abs=1e-9)
+    assert s["target_detected_fraction"] == pytest.approx(live["target_detected_fraction"], abs=1e-9)
+    assert s["timing_ms"]["cbf"]["n"] > 0 and s["timing_ms"]["mpc"]["n"] > 0
+    assert json.loads(Path(files["summary"]).read_text())["min_distance_px"] == s["min_distance_px"]
+    for name in ("distances", "features"):
+        img = cv2.imread(files[name])
+        assert img is not None and img.shape[0] > 200 and img.std() > 5
+    table = Path(files["timing"]).read_text()
+    assert "| MPC |" in table and "| CBF-QP |" in table
+    cap = cv2.VideoCapture(files["video"])
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == s["counts"]["frames"]  # one video frame per feature frame
+
+
+def _square(cx, cy, half):
+    return np.array(
+        [[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]],
+        float,
+    )
+
+
+def test_overlay_zone_is_the_d_min_margin_and_target_box_only_when_detected():
+    d_min = 20.0
+    occ = _square(400, 300, 50)
+    target = _square(150, 300, 40)
+
+    def is_yellowish(img, u, v):
+        b, g, r = (int(x) for x in img[v, u])
+        return r > g > b + 30  # blended towards YELLOW (BGR 0, 215, 255)
+
+    img = draw_overlay(blank_canvas(640, 480), {0: target, 1: occ}, {0: target, 1: occ}, d_min, None)
+    assert YELLOW == (0, 215, 255)
+    assert is_yellowish(img, 450 + 15, 300)  # inside the margin (15 px from the edge)
+    assert not is_yellowish(img, 450 + 26, 300)  # beyond it
+    green = (img[:, :, 1] > 150) & (img[:, :, 0] < 60) & (img[:, :, 2] < 60)
+    assert green[200:400, 90:210].sum() > 100  # the target box
+    img2 = draw_overlay(blank_canvas(640, 480), {0: target, 1: occ}, {1: occ}, d_min, None)
+    green2 = (img2[:, :, 1] > 150) & (img2[:, :, 0] < 60) & (img2[:, :, 2] < 60)
+    assert green2.sum() == 0  # target not detected: no box

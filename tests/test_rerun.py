@@ -1,0 +1,67 @@
+"""``sightline rerun``: a shipped lockstep bag rerun through a fresh ControlCore reproduces its commands;
+a changed gain changes them (so the reproduction check can fail)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from common import cli
+from common.errors import InvalidArgumentError
+from common.recording.bag import BagReader
+from control_host.rerun import apply_sets, rerun_bag
+
+BAG = Path(__file__).resolve().parents[1] / "bags" / "one-static-hierarchical.mcap"
+WINDOW_S = 2.0  # rerun the first seconds only (CI time); 60 frames, 20 MPC solves
+SOLVER_TOL = 1e-6  # [m/s, rad/s]: same inputs, same synchronous solver -> same twist
+
+pytestmark = pytest.mark.skipif(not BAG.exists(), reason="shipped bag missing: run `make bags`")
+
+
+@pytest.fixture(scope="module")
+def reader():
+    with BagReader(BAG) as r:
+        yield r
+
+
+def test_rerun_reproduces_the_recorded_commands(reader):
+    res = rerun_bag(reader, duration_s=WINDOW_S)
+    assert res["recorded_controller"] == res["controller"] == "hierarchical"
+    assert res["clock"] == "lockstep"
+    assert res["commands_compared"] >= int(WINDOW_S * 30) - 2
+    assert res["commands_only_recorded"] == 0 and res["commands_only_new"] == 0
+    assert res["max_abs_diff"] <= SOLVER_TOL, res["per_component"]
+
+
+def test_changing_a_gain_changes_the_commands(reader):
+    res = rerun_bag(reader, sets=["control.mpc.q_terminal=25.0"], duration_s=WINDOW_S)
+    assert res["commands_compared"] >= int(WINDOW_S * 30) - 2
+    assert res["max_abs_diff"] > 1e-4, res
+
+
+def test_rerun_cli_writes_the_summary(tmp_path):
+    out = tmp_path / "rerun.json"
+    assert (
+        cli.main(["rerun", str(BAG), "--controller", "ibvs", "--duration", "1", "--summary", str(out)]) == 0
+    )
+    res = json.loads(out.read_text())
+    assert res["controller"] == "ibvs" and res["recorded_controller"] == "hierarchical"
+    assert set(res["per_component"]) == {"vx", "vy", "vz", "wx", "wy", "wz"}
+    assert res["max_abs_diff"] > 1e-4  # another controller answers differently
+
+
+def test_apply_sets(reader):
+    sc = reader.scenario()
+    changed = apply_sets(sc, ["control.cbf.gamma=2.5", "occluders[0].size_m=0.12", "description=x y"])
+    assert (
+        changed.control.cbf.gamma == 2.5
+        and changed.occluders[0].size_m == 0.12
+        and changed.description == "x y"
+    )
+    assert changed.control.mpc == sc.control.mpc
+    with pytest.raises(InvalidArgumentError, match="no such scenario key"):
+        apply_sets(sc, ["control.cbf.gama=2"])
+    with pytest.raises(InvalidArgumentError, match="out of range"):
+        apply_sets(sc, ["occluders[7].size_m=0.1"])
