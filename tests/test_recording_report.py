@@ -67,3 +67,28 @@ def test_overlay_zone_is_the_d_min_margin_and_target_box_only_when_detected():
     img2 = draw_overlay(blank_canvas(640, 480), {0: target, 1: occ}, {1: occ}, d_min, None)
     green2 = (img2[:, :, 1] > 150) & (img2[:, :, 0] < 60) & (img2[:, :, 2] < 60)
     assert green2.sum() == 0  # target not detected: no box
+
+
+@pytest.mark.skipif(not BAG.exists(), reason="shipped bag missing: run `make bags`")
+def test_bag_without_scenario_metadata_is_matched_by_its_world(tmp_path):
+    import msgpack
+
+    from common.errors import BagError
+    from common.recording.bag import BagReader, BagWriter
+    from common.recording.summary import bag_scenario
+
+    with BagReader(BAG) as r:
+        world = next(iter(r.messages([r.key_for("/robot/world")])))
+    for name, change in (("same", None), ("other", 0.5)):
+        msg = msgpack.unpackb(world.payload)
+        if change:
+            msg["tags"]["1"]["size_m"] = change
+        path = tmp_path / f"{name}.mcap"
+        with BagWriter(path, {"robot_id": "fr3"}) as w:  # no scenario: like `sightline run --record`
+            w.write(world.key, msgpack.packb(msg), world.log_time_ns)
+        with BagReader(path) as r:
+            if change:
+                with pytest.raises(BagError, match="pass --scenario"):
+                    bag_scenario(r)
+            else:
+                assert bag_scenario(r).name == "one-static"

@@ -85,16 +85,44 @@ def robot_id_of(reader: BagReader) -> str:
     return DEFAULT_ROBOT_ID
 
 
+def match_shipped_scenario(reader: BagReader, tol_m: float = 1e-3):
+    """The shipped scenario whose tags (ids, sizes, positions at t = 0) equal the bag's first robot/world
+    message, or None. For bags recorded without ``--scenario`` (``sightline run --record``)."""
+    from common.scenario import list_scenarios, load_scenario
+
+    worlds = reader.decoded("/robot/world")
+    if not worlds:
+        return None
+    tags = worlds[0][1].get("tags") or {}
+    hits = []
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        if {str(t.id) for t in sc.tags} != set(tags):
+            continue
+        ok = True
+        for t in sc.tags:
+            rec = tags[str(t.id)]
+            p = rec.get("p") or ()
+            ok &= abs(float(rec.get("size_m", -1.0)) - t.size_m) < 1e-9
+            ok &= len(p) == 3 and max(abs(float(a) - b) for a, b in zip(p, t.position, strict=True)) < tol_m
+        if ok:
+            hits.append(sc)
+    return hits[0] if len(hits) == 1 else None
+
+
 def bag_scenario(reader: BagReader, override: str | None = None):
-    """The scenario of a bag: ``override`` (name or file) if given, else the bag's metadata."""
+    """The scenario of a bag: ``override`` (name or file) if given, else the bag's metadata, else the
+    shipped scenario whose tags match the recorded world (see :func:`match_shipped_scenario`)."""
     from common.scenario import load_scenario
 
     if override:
         return load_scenario(override)
-    sc = reader.scenario()
+    sc = reader.scenario() or match_shipped_scenario(reader)
     if sc is None:
         raise BagError(
-            str(reader.path), "no scenario in the bag's metadata (sightline.scenario); pass --scenario NAME"
+            str(reader.path),
+            "no scenario in the bag's metadata (sightline.scenario) and no shipped scenario matches its "
+            "recorded world; pass --scenario NAME|FILE",
         )
     return sc
 
