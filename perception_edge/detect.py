@@ -1,13 +1,14 @@
 """tag36h11 detection + PnP: corners, pose and corner depths of every known tag in a grey image.
 
 Detector choice (measured on this machine, 1280x720, four tags, one thread; docs/benchmarks.md):
-OpenCV ArUco's ArUco-3 mode (``useAruco3Detection``: candidates are searched on a down-scaled image
-whose size follows the smallest tag expected, then decoded at full resolution) with a single
-adaptive-threshold window is ~2 ms, an order of magnitude below the default three-window full-res
-search (~13 ms, ~19 ms with CORNER_REFINE_SUBPIX). Its corners are then refined here by fitting
-the four edges (refine.py): ~0.05 px instead of ~0.2 px (SUBPIX) or ~0.6 px (none). If the fast
-pass misses a tag that the previous frame had, the default full-resolution detector runs once on
-the whole image (fallback) so that no tag is lost to the fast path's settings.
+OpenCV ArUco (DICT_APRILTAG_36h11) without its own corner refinement, driven so that it looks at few
+pixels: a whole-image search (1/2 + 1/4 resolution for mid/large tags, full resolution for small
+ones) every ``full_every`` frames, and in between only the boxes around last frame's tags, each at a
+resolution that brings the tag to ~50-100 px (``_candidates``). Corners are then refined by fitting
+the four edges of the black square (refine.py): ~0.03-0.05 px median instead of ~0.2 px (ArUco
+CORNER_REFINE_SUBPIX, ~18 ms/frame alone) or ~0.6 px (no refinement). The ArUco-3 mode
+(``useAruco3Detection``) was faster still but missed tags in a distance/angle sweep; pupil-apriltags
+(AprilTag 3) was not needed (no extra dependency) and would need a corner re-order and -0.5 px.
 
 OpenCV reports corners TL TR BR BL with pixel centres at integer coordinates, the convention of
 common/tags.py and of the intrinsics, so no order change or half-pixel shift is needed (AprilTag 3

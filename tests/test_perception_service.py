@@ -93,7 +93,7 @@ class Edge:
         return self.proc.returncode, err
 
 
-@pytest.fixture(params=["synthetic"])
+@pytest.fixture(params=["synthetic", "rendered"])
 def edge(request):
     e = Edge(request.param)
     e.mode = request.param
@@ -135,3 +135,25 @@ def test_malformed_world_is_counted_not_fatal(edge):
     assert edge.proc.poll() is None
     code, _ = edge.close()
     assert code == 0
+
+
+@pytest.mark.parametrize("edge", ["rendered"], indirect=True)
+def test_stale_world_messages_are_dropped_newest_wins(edge):
+    edge.frame_for(100)
+    burst = [1000 + k for k in range(40)]
+    for stamp in burst:  # far faster than render + detect: most wait in the one-slot queue
+        edge.world.put(pack(four_tag_scene(stamp_ns=stamp)))
+    captures = []
+    deadline = time.monotonic() + 10
+    while (not captures or captures[-1] != burst[-1]) and time.monotonic() < deadline:
+        try:
+            payload, att = edge.frames.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        capture = decode_attachment(att.to_bytes())[1]
+        if capture in burst:
+            captures.append(capture)
+    assert captures and captures[-1] == burst[-1]  # the newest world message is always answered
+    assert captures == sorted(captures) and len(captures) < len(burst)  # in order, stale ones skipped
+    d = edge.diag_until(lambda d: d["frames_dropped"] >= len(burst) - len(captures))
+    assert d["frames_dropped"] > 0
