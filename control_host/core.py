@@ -1,0 +1,373 @@
+"""The transport-free control core: one feature frame in, one camera twist out (Fig. 1, control host).
+
+Per frame (30 Hz), in this order:
+  1. drop stale or out-of-order frames (older than ``estimator.stale_frame_s`` on arrival);
+  2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
+     from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
+  3. EKF (Remark 1): propagate every tracked tag with the *last command sent* V(k-1), then correct the
+     tags seen in this frame. Occluders are matched by tag ID; an unseen one is kept on its prediction for
+     ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
+  4. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
+     that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
+  5. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
+     subject to (33);
+  6. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
+
+Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
+``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
+Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
+``mpc_threaded`` is on (then the MPC result a frame sees depends on wall-clock solve time).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.features_wire import TagRecord, corner_depths
+from common.scenario import Scenario
+from control_host.ibvs import Ibvs
+
+CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
+_USES_MPC = {"hierarchical", "mpc"}
+_USES_CBF = {"hierarchical", "ibvs-cbf"}
+ZERO6 = np.zeros(6)
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """What the core answers to one frame."""
+
+    twist: np.ndarray  # (6,) camera twist to command, camera frame [m/s, rad/s]
+    flags: tuple[str, ...]  # what was unusual about this frame (target_lost, stale_frame, ...)
+    diag: dict = field(default_factory=dict)  # the control/diag message body (see docs/protocol.md)
+    publish: bool = True  # False: the frame was dropped (stale/out of order); send no command
+
+
+# -- adapters to the core/mpc teammates' modules (imported lazily: IBVS alone needs neither) --------------
+def build_tracker(scenario: Scenario):
+    """TagTracker (Remark 1 EKF per corner) from the scenario's estimator spec."""
+    from control_host.estimation import TagTracker
+
+    return TagTracker(scenario.intrinsics, scenario.control.estimator, target_id=scenario.target.id)
+
+
+def build_cbf(scenario: Scenario):
+    """CbfFilter (37) from the scenario's CBF spec and d_min."""
+    from control_host.cbf import CbfFilter, CbfParams
+
+    ctl = scenario.control
+    params = CbfParams.from_spec(ctl.cbf, ctl.d_min_px, sample_period_s=1.0 / scenario.camera.rate_hz)
+    return CbfFilter(params, scenario.intrinsics)
+
+
+def build_mpc(scenario: Scenario, deterministic: bool = True):
+    """Mpc (19) from the scenario's MPC spec and d_min.
+
+    ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
+    was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
+    """
+    from control_host.mpc import Mpc, MpcParams
+
+    ctl = scenario.control
+    overrides = {"time_budget_s": 10.0} if deterministic else {}
+    return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
+
+
+@dataclass(frozen=True)
+class MpcRequest:
+    """The MPC problem data of one 10 Hz step (the latest estimate)."""
+
+    t: float  # time of the estimate [s]
+    target_eta: np.ndarray  # (4,3) eta_bar [px, px, m]
+    target_w: np.ndarray  # (4,3) estimated point velocity [m/s]
+    occluders: dict  # {id: ((4,3) eta_bar, (4,3) w)}
+    desired: np.ndarray  # (4,2) [px]
+
+
+@dataclass(frozen=True)
+class MpcOutcome:
+    """The part of an MpcResult the core uses (plain data, safe to hand across threads)."""
+
+    t: float  # time of the estimate it was solved from [s]
+    v0: np.ndarray  # V(0|k) (6,) [m/s, rad/s]
+    success: bool
+    fallback: bool
+    status: str
+    iterations: int
+    solve_time_s: float  # wall time of the whole solve call [s]
+    error: str = ""  # exception text if the solver raised (v0 is then zero)
+
+
+class MpcRunner:
+    """Runs the MPC synchronously (deterministic) or in its own thread (latest request wins)."""
+
+    def __init__(self, mpc, threaded: bool = False):
+        self.mpc = mpc
+        self.threaded = threaded
+        self._cond = threading.Condition()
+        self._pending: MpcRequest | None = None
+        self._result: MpcOutcome | None = None
+        self._closed = False
+        self._thread = None
+        if threaded:
+            self._thread = threading.Thread(target=self._loop, name="mpc", daemon=True)
+            self._thread.start()
+
+    def solve(self, req: MpcRequest) -> MpcOutcome:
+        t0 = time.perf_counter()
+        try:
+            r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
+        except Exception as exc:  # a solver crash must never take the control loop down
+            return MpcOutcome(req.t, ZERO6.copy(), False, True, "error", 0, time.perf_counter() - t0, repr(exc))
+        return MpcOutcome(req.t, np.asarray(r.v0, dtype=float).copy(), bool(r.success), bool(r.fallback),
+                          str(r.status), int(r.iterations), time.perf_counter() - t0)
+
+    def submit(self, req: MpcRequest) -> None:
+        if not self.threaded:
+            self._result = self.solve(req)
+            return
+        with self._cond:
+            self._pending = req  # a request not yet started is superseded by the newer one
+            self._cond.notify()
+
+    def poll(self) -> MpcOutcome | None:
+        """The newest result not returned before, or None."""
+        with self._cond:
+            out, self._result = self._result, None
+        return out
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                req, self._pending = self._pending, None
+            out = self.solve(req)
+            with self._cond:
+                self._result = out
+
+
+def _vec(x) -> list[float]:
+    return [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
+
+
+class ControlCore:
+    """EKF + MPC + CBF-QP (or IBVS) for one scenario. Not thread-safe: call ``on_frame`` from one thread."""
+
+    def __init__(self, scenario: Scenario, controller: str = "hierarchical", mpc_threaded: bool = False):
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+        self.scenario = scenario
+        self.controller = controller
+        self.intrinsics = scenario.intrinsics
+        ctl = scenario.control
+        self.est = ctl.estimator
+        self.desired = np.asarray(ctl.desired_px, dtype=float)  # (4,2) [px]
+        self.sizes = {t.id: t.size_m for t in scenario.tags}  # [m]
+        self.target_id = scenario.target.id
+        self.occluder_ids = tuple(t.id for t in scenario.occluders)
+        self.frame_period_s = 1.0 / scenario.camera.rate_hz
+        self.tracker = build_tracker(scenario)
+        self.cbf = build_cbf(scenario)  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
+        self.ibvs = Ibvs(self.intrinsics, self.desired, ctl.ibvs.gain, ctl.mpc.v_max)
+        self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=not mpc_threaded), threaded=mpc_threaded) if controller in _USES_MPC else None
+        lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
+        self._robot_limits = (0.98 * lin, 0.98 * ang)  # stay strictly inside what the robot accepts
+        self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
+        self._last_capture_ns: int | None = None
+        self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
+        self._v_mpc = ZERO6.copy()
+        self.frames = 0
+
+    # -- public ---------------------------------------------------------------------------------------
+    @property
+    def last_twist(self) -> np.ndarray:
+        return self._last_twist.copy()
+
+    def prebuild(self) -> None:
+        """Build the MPC problems for every occluder count now, so the first frames are not slow."""
+        if self.mpc_runner is not None and hasattr(self.mpc_runner.mpc, "prebuild"):
+            self.mpc_runner.mpc.prebuild()
+
+    def close(self) -> None:
+        if self.mpc_runner is not None:
+            self.mpc_runner.close()
+
+    def on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+        """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
+
+        Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
+        """
+        try:
+            return self._on_frame(records, int(capture_ns), int(now_ns))
+        except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
+            diag = {"t": capture_ns * 1e-9, "stamp_ns": int(now_ns), "frame_stamp_ns": int(capture_ns),
+                    "controller": self.controller}
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, [f"internal_error:{type(exc).__name__}"], diag)
+
+    def _estimate(self, t: float, meas: dict[int, np.ndarray]) -> None:
+        self.tracker.predict_all(t, self._last_twist)
+        for tag_id, eta in meas.items():
+            self.tracker.update(tag_id, eta, t)
+
+    def _on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+        flags: list[str] = []
+        t = capture_ns * 1e-9  # [s]
+        diag = {"t": t, "stamp_ns": int(now_ns), "frame_stamp_ns": int(capture_ns), "controller": self.controller}
+        if self._last_capture_ns is not None and capture_ns <= self._last_capture_ns:
+            return self._dropped("out_of_order", diag)
+        if (now_ns - capture_ns) * 1e-9 > self.est.stale_frame_s:
+            return self._dropped("stale_frame", diag)
+        self._last_capture_ns = capture_ns
+        self.frames += 1
+
+        meas, bad = self._measurements(records, flags)
+        diag["seen"] = sorted(meas)
+        if bad:
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
+
+        # Remark 1: propagate with the command actually sent over the last period, then correct.
+        try:
+            self._estimate(t, meas)
+        except Exception as exc:  # a diverged filter must not stop the loop: restart it from this frame
+            flags.append(f"estimator_reset:{type(exc).__name__}")
+            self.tracker = build_tracker(self.scenario)
+            self._estimate(t, meas)
+
+        target = self.tracker.get(self.target_id)
+        if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
+            self._mpc_due_s = None  # re-plan as soon as the target is back
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
+        if self.target_id not in meas:
+            flags.append("target_predicted")
+        target_eta = meas.get(self.target_id, np.asarray(target.eta_bar, dtype=float))
+        target_w = np.asarray(target.w, dtype=float)
+
+        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for j in self.occluder_ids:
+            tr = self.tracker.get(j)
+            if tr is None or (j not in meas and tr.age_s > self.est.occluder_keep_s):
+                continue
+            if j not in meas:
+                flags.append(f"occluder_predicted:{j}")
+            occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
+
+        # Nominal input.
+        mpc_ms = None
+        if self.mpc_runner is not None:
+            mpc_ms = self._update_mpc(t, target_eta, target_w, occluders, flags, diag)
+            v_nom = self._v_mpc
+        else:
+            step = self.ibvs.step(target_eta)
+            v_nom = step.twist
+            if step.scaled:
+                flags.append("ibvs_scaled")
+
+        # CBF-QP (37): the filter of hierarchical / ibvs-cbf; evaluated in the other modes for h_j only.
+        cbf_ms = None
+        v_cbf = v_nom
+        if self.cbf is not None:
+            res = self.cbf.filter(v_nom, target_eta, {j: eta for j, (eta, _w) in occluders.items()})
+            cbf_ms = 1e3 * float(res.solve_time_s)
+            diag["h"] = {str(j): float(h) for j, h in res.h.items()}
+            diag["active"] = [str(j) for j, a in res.active.items() if a]
+            if self.controller in _USES_CBF:
+                v_cbf = np.asarray(res.v_cbf, dtype=float)
+                flags.extend(f"cbf_{f}" for f in res.flags)
+                if res.infeasible:
+                    flags.append("cbf_infeasible")
+                if res.nonfinite:
+                    flags.append("cbf_nonfinite")
+        command = v_cbf if self.controller in _USES_CBF else v_nom
+        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+
+    # -- internals ------------------------------------------------------------------------------------
+    def _measurements(self, records: Sequence[TagRecord], flags: list[str]) -> tuple[dict[int, np.ndarray], bool]:
+        meas: dict[int, np.ndarray] = {}
+        bad = False
+        for rec in records:
+            size = self.sizes.get(rec.tag_id)
+            if size is None:
+                flags.append(f"unknown_tag:{rec.tag_id}")
+                continue
+            try:
+                corners = np.asarray(rec.corners, dtype=float).reshape(4, 2)  # [px]
+                depth = np.asarray(corner_depths(rec, size), dtype=float).reshape(4)  # [m]
+            except Exception:  # a malformed record: count it, never crash
+                bad = True
+                continue
+            if not (np.all(np.isfinite(corners)) and np.all(np.isfinite(depth))) or np.any(depth <= 0.0):
+                bad = True
+                continue
+            meas[rec.tag_id] = np.column_stack((corners, depth))
+        return meas, bad
+
+    def _update_mpc(self, t, target_eta, target_w, occluders, flags, diag) -> float | None:
+        """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""
+        if self._mpc_due_s is None or t >= self._mpc_due_s - 0.5 * self.frame_period_s:
+            self._mpc_due_s = t + self.scenario.control.mpc.dt
+            self.mpc_runner.submit(MpcRequest(t, target_eta.copy(), target_w.copy(), dict(occluders), self.desired))
+        result = self.mpc_runner.poll()
+        if result is None:
+            return None
+        if result.error:
+            flags.append("mpc_error")
+            self._v_mpc = ZERO6.copy()
+        else:
+            self._v_mpc = np.asarray(result.v0, dtype=float)
+            if not result.success:
+                flags.append("mpc_failed")
+            if result.fallback:
+                flags.append("mpc_fallback")
+        diag["mpc_status"] = result.status
+        diag["mpc_iterations"] = result.iterations
+        return 1e3 * result.solve_time_s
+
+    def _dropped(self, reason: str, diag: dict) -> ControlOutput:
+        diag.update(flags=[reason], v_mpc=_vec(ZERO6), v_cbf=_vec(ZERO6), mpc_ms=None, cbf_ms=None)
+        return ControlOutput(twist=ZERO6.copy(), flags=(reason,), diag=diag, publish=False)
+
+    def _finish(self, command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag) -> ControlOutput:
+        command = np.asarray(command, dtype=float)
+        if not np.all(np.isfinite(command)):
+            command = ZERO6.copy()
+            flags.append("nonfinite_output")
+        command = self._into_robot_limits(command, flags)
+        self._last_twist = command.copy()
+        v_nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
+        v_cbf = np.where(np.isfinite(v_cbf), v_cbf, 0.0)
+        diag.update(
+            v_mpc=_vec(self._v_mpc if self.mpc_runner is not None else v_nom),
+            v_nominal=_vec(v_nom),
+            v_cbf=_vec(v_cbf),
+            twist=_vec(command),
+            mpc_ms=mpc_ms,
+            cbf_ms=cbf_ms,
+            flags=list(flags),
+        )
+        diag.setdefault("h", {})
+        diag.setdefault("active", [])
+        return ControlOutput(twist=command, flags=tuple(flags), diag=diag, publish=True)
+
+    def _into_robot_limits(self, twist: np.ndarray, flags: list[str]) -> np.ndarray:
+        lin_max, ang_max = self._robot_limits
+        lin, ang = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
+        ratio = max(lin / lin_max, ang / ang_max, 1.0)
+        if ratio > 1.0:
+            flags.append("robot_limit_scaled")
+        return twist / ratio
+

@@ -1,0 +1,199 @@
+"""``sightline control``: the control host service, a thin Zenoh adapter around :class:`ControlCore`.
+
+perception/features (72-byte records + 16-byte attachment) -> ControlCore.on_frame -> control/cmd and
+control/diag. Every start draws a random session id; ``seq`` grows by one per command. A frame that
+cannot be decoded is counted by reason (``bad_length``, ``non_finite``, ``unknown_id``, ...), logged
+(rate-limited) and not answered: an undecodable frame never turns into a command.
+
+Clocks: in ``lockstep`` the frames carry sim time, so "now" is the frame's own capture time and the
+command's stamp equals it; in ``realtime`` "now" is the wall clock, the MPC runs in its own thread, and if
+frames stop for ``target_timeout_s`` the service commands zero at the camera rate (the robot's watchdog
+is the second line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import random
+import signal
+import threading
+import time
+
+import numpy as np
+
+from common import protocol
+from common.features_wire import FrameDecoder
+from common.scenario import load_scenario
+from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from control_host.core import CONTROLLERS, ControlCore
+
+log = logging.getLogger("sightline.control")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="three-static", help="shipped scenario name or TOML file")
+    parser.add_argument("--controller", choices=CONTROLLERS, default="hierarchical")
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    parser.add_argument("--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time")
+    add_zenoh_args(parser)
+
+
+class ControlNode:
+    """Zenoh plumbing: subscribe, decode, call the core, publish. ``spin`` runs until ``stop`` is set."""
+
+    def __init__(self, session, keys, core: ControlCore, clock: str):
+        import zenoh
+
+        self.session, self.keys, self.core, self.clock = session, keys, core, clock
+        self.session_id = random.SystemRandom().randrange(1, 2**31)
+        self.seq = 0
+        self.known_ids = set(core.sizes)
+        self.decoder = FrameDecoder(known_ids=self.known_ids)
+        self.frames_in = 0
+        self.frames_missed = 0  # gaps in the edge's frame_seq (or Zenoh miss notifications)
+        self.superseded = 0  # realtime: frames skipped because a newer one was already waiting
+        self.commands = 0
+        self._last_frame_seq: int | None = None
+        self._last_capture_ns: int | None = None
+        self._last_frame_wall = time.monotonic()
+        self._zeroed = True
+        self._q: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.cmd_pub = session.declare_publisher(
+            keys.control_cmd, express=True, priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        self.diag_pub = session.declare_publisher(keys.control_diag)
+        self.sub, self._miss_listener = self._subscribe(keys.perception_features)
+        self.token = session.liveliness().declare_token(keys.liveliness("control"))
+
+    def _subscribe(self, key: str):
+        """Advanced subscriber with a sample-miss listener when available, else a plain one."""
+
+        def on_sample(sample) -> None:
+            att = sample.attachment
+            self._q.put((sample.payload.to_bytes(), None if att is None else att.to_bytes()))
+
+        try:
+            import zenoh.ext as zext
+
+            sub = zext.declare_advanced_subscriber(self.session, key, on_sample)
+            listener = sub.sample_miss_listener(self._on_miss)
+            return sub, listener
+        except Exception as exc:  # older zenoh or unstable API missing: the seq gaps still count misses
+            log.info("advanced subscriber unavailable (%s); using a plain subscriber", exc)
+            return self.session.declare_subscriber(key, on_sample), None
+
+    def _on_miss(self, miss) -> None:
+        log.warning("zenoh reports %d missed feature frame(s)", miss.nb)
+
+    # -- main loop --------------------------------------------------------------------------------------
+    def spin(self, max_runtime_s: float | None = None) -> None:
+        end = None if max_runtime_s is None else time.monotonic() + max_runtime_s
+        while not self.stop.is_set() and (end is None or time.monotonic() < end):
+            try:
+                item = self._q.get(timeout=self.core.frame_period_s)
+            except queue.Empty:
+                self._idle()
+                continue
+            if self.clock == "realtime":
+                while True:  # answer only the newest frame; older ones are already late
+                    try:
+                        newer = self._q.get_nowait()
+                    except queue.Empty:
+                        break
+                    self.superseded += 1
+                    item = newer
+            self.handle(*item)
+
+    def handle(self, payload: bytes, attachment: bytes | None) -> None:
+        self.frames_in += 1
+        decoded = self.decoder.decode(payload, attachment)
+        if decoded is None:
+            err = self.decoder.last_error
+            n = self.decoder.rejected[err.reason]
+            if n <= 5 or n % 100 == 0:
+                log.warning("rejected feature frame (%s, %d so far): %s", err.reason, n, err.detail)
+            return
+        frame_seq, capture_ns, records = decoded
+        if self._last_frame_seq is not None and frame_seq > self._last_frame_seq + 1:
+            self.frames_missed += frame_seq - self._last_frame_seq - 1
+        self._last_frame_seq = frame_seq
+        now_ns = capture_ns if self.clock == "lockstep" else time.time_ns()
+        out = self.core.on_frame(records, capture_ns, now_ns)
+        if out.publish:
+            self._last_capture_ns = capture_ns
+            self._last_frame_wall = time.monotonic()
+            self._send(out.twist, now_ns, capture_ns, list(out.flags))
+        self._publish_diag(out.diag)
+
+    def _idle(self) -> None:
+        """Realtime only: frames stopped -> command zero (once per frame period while it lasts)."""
+        if self.clock != "realtime" or self._last_capture_ns is None:
+            return
+        if time.monotonic() - self._last_frame_wall > self.core.est.target_timeout_s:
+            self._send(np.zeros(6), time.time_ns(), self._last_capture_ns, ["no_frames"])
+
+    def _send(self, twist: np.ndarray, stamp_ns: int, frame_stamp_ns: int, flags: list[str]) -> None:
+        self.seq += 1
+        msg = {
+            "session": self.session_id,
+            "seq": self.seq,
+            "stamp_ns": int(stamp_ns),
+            "frame_stamp_ns": int(frame_stamp_ns),
+            "twist": [float(v) for v in twist],
+            "controller": self.core.controller,
+            "flags": flags,
+        }
+        self.cmd_pub.put(protocol.pack(msg))
+        self.commands += 1
+
+    def _publish_diag(self, diag: dict) -> None:
+        body = dict(diag)
+        body["counters"] = {
+            "frames": self.frames_in,
+            "commands": self.commands,
+            "missed": self.frames_missed,
+            "superseded": self.superseded,
+            **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
+        }
+        self.diag_pub.put(protocol.pack(body))
+
+    def close(self) -> None:
+        for ent in (self._miss_listener, self.sub, self.token, self.cmd_pub, self.diag_pub):
+            try:
+                if ent is not None:
+                    ent.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self.core.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh
+
+    scenario = load_scenario(args.scenario)
+    core = ControlCore(scenario, args.controller, mpc_threaded=(args.clock == "realtime"))
+    core.prebuild()  # before the liveliness token: the launcher starts the robot once we are ready
+    set_low_latency_runtime()
+    session = zenoh.open(config_from_args(args))
+    node = ControlNode(session, keys_from_args(args), core, args.clock)
+
+    def on_term(signum, _frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    log.info("control %s on %s, session %d", args.controller, scenario.name, node.session_id)
+    try:
+        node.spin(args.max_runtime)
+    finally:
+        node.close()
+        session.close()
+        log.warning(
+            "control done: frames %d, commands %d, missed %d, superseded %d, rejected %s",
+            node.frames_in, node.commands, node.frames_missed, node.superseded, dict(node.decoder.rejected),
+        )
+    return 0

@@ -1,0 +1,142 @@
+"""ControlCore (transport-free): determinism, finiteness, target loss, non-finite input, stale frames.
+
+Frames come from the real in-process Simulation and the edge's synthetic pipeline (true projections).
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from common.features_wire import TagRecord
+from common.scenario import load_scenario
+from control_host.core import CONTROLLERS, ControlCore
+from perception_edge.pipeline import EdgePipeline
+from robot_sim.sim import Simulation
+
+SCENARIO = load_scenario("two-static")
+FRAME_NS = int(round(1e9 / SCENARIO.camera.rate_hz))
+
+
+def _closed_loop(controller: str, frames: int):
+    """Run the loop in-process; returns the inputs fed to the core and its outputs."""
+    sim = Simulation(SCENARIO)
+    pipe = EdgePipeline.from_scenario(SCENARIO, "synthetic")
+    core = ControlCore(SCENARIO, controller)
+    inputs, outputs = [], []
+    for _ in range(frames):
+        fr = pipe.process(sim.world_message())
+        out = core.on_frame(list(fr.records), fr.capture_ns, fr.capture_ns)
+        inputs.append((list(fr.records), fr.capture_ns))
+        outputs.append(out)
+        sim.set_command(out.twist)
+        sim.camera_period_step()
+    core.close()
+    return inputs, outputs
+
+
+@pytest.fixture(scope="module")
+def hierarchical_run():
+    return _closed_loop("hierarchical", 45)
+
+
+def _finite(x) -> bool:
+    if isinstance(x, dict):
+        return all(_finite(v) for v in x.values())
+    if isinstance(x, (list, tuple)):
+        return all(_finite(v) for v in x)
+    if isinstance(x, float):
+        return math.isfinite(x)
+    return True
+
+
+def test_same_inputs_give_the_same_commands(hierarchical_run):
+    inputs, outputs = hierarchical_run
+    replay = ControlCore(SCENARIO, "hierarchical")
+    again = [replay.on_frame(recs, cap, cap) for recs, cap in inputs]
+    replay.close()
+    for a, b in zip(outputs, again, strict=True):
+        assert np.array_equal(a.twist, b.twist)
+        assert a.flags == b.flags
+    assert sum(o.diag["mpc_ms"] is not None for o in outputs) == 15  # 10 Hz of 30 Hz frames
+
+
+def test_every_output_is_finite_and_within_robot_limits(hierarchical_run):
+    _inputs, outputs = hierarchical_run
+    moved = 0
+    for out in outputs:
+        assert out.publish
+        assert np.all(np.isfinite(out.twist))
+        assert np.linalg.norm(out.twist[:3]) < SCENARIO.robot.max_linear_speed
+        assert np.linalg.norm(out.twist[3:]) < SCENARIO.robot.max_angular_speed
+        assert _finite(out.diag)
+        assert set(out.diag["h"]) == {str(t.id) for t in SCENARIO.occluders}
+        moved += np.linalg.norm(out.twist) > 1e-4
+    assert moved > len(outputs) // 2  # it does servo
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_lost_target_is_predicted_then_zero(hierarchical_run, controller):
+    inputs, _ = hierarchical_run
+    core = ControlCore(SCENARIO, controller)
+    recs, cap = inputs[0]
+    out = core.on_frame(recs, cap, cap)
+    without_target = [r for r in recs if r.tag_id != 0]
+    timeout_ns = SCENARIO.control.estimator.target_timeout_s * 1e9
+    k, saw_predicted = 1, False
+    while k * FRAME_NS <= timeout_ns + 2 * FRAME_NS:
+        out = core.on_frame(without_target, cap + k * FRAME_NS, cap + k * FRAME_NS)
+        if k * FRAME_NS < timeout_ns - FRAME_NS:
+            assert "target_predicted" in out.flags
+            saw_predicted = True
+        k += 1
+    core.close()
+    assert saw_predicted
+    assert "target_lost" in out.flags
+    assert np.array_equal(out.twist, np.zeros(6))
+
+
+def test_non_finite_record_gives_zero_and_a_flag(hierarchical_run):
+    inputs, _ = hierarchical_run
+    core = ControlCore(SCENARIO, "ibvs")
+    recs, cap = inputs[0]
+    assert np.linalg.norm(core.on_frame(recs, cap, cap).twist) > 0
+    bad = dataclasses.replace(recs[0], corners=((math.nan, 1.0),) + tuple(recs[0].corners[1:]))
+    out = core.on_frame([bad, *recs[1:]], cap + FRAME_NS, cap + FRAME_NS)
+    assert "nonfinite_input" in out.flags
+    assert np.array_equal(out.twist, np.zeros(6))
+    assert np.array_equal(core.last_twist, np.zeros(6))  # the EKF is told the truth: zero was sent
+    bad_pose = dataclasses.replace(recs[0], position=(0.0, 0.0, math.inf))
+    out = core.on_frame([bad_pose], cap + 2 * FRAME_NS, cap + 2 * FRAME_NS)
+    assert "nonfinite_input" in out.flags and np.array_equal(out.twist, np.zeros(6))
+    core.close()
+
+
+def test_stale_and_out_of_order_frames_are_dropped(hierarchical_run):
+    inputs, _ = hierarchical_run
+    core = ControlCore(SCENARIO, "ibvs")
+    (recs, cap), (recs2, cap2) = inputs[1], inputs[2]
+    stale_ns = int(SCENARIO.control.estimator.stale_frame_s * 1e9)
+    out = core.on_frame(recs, cap, cap + stale_ns + 1)
+    assert not out.publish and out.flags == ("stale_frame",)
+    assert core.on_frame(recs2, cap2, cap2).publish
+    old = core.on_frame(recs, cap, cap2)
+    assert not old.publish and old.flags == ("out_of_order",)
+    core.close()
+
+
+def test_unknown_tags_are_ignored_and_flagged(hierarchical_run):
+    inputs, _ = hierarchical_run
+    recs, cap = inputs[0]
+    stranger = TagRecord.from_arrays(42, cap, np.asarray(recs[0].corners) + 5.0, recs[0].position, recs[0].quaternion)
+    core = ControlCore(SCENARIO, "ibvs")
+    ref = ControlCore(SCENARIO, "ibvs")
+    out = core.on_frame([*recs, stranger], cap, cap)
+    assert "unknown_tag:42" in out.flags
+    np.testing.assert_array_equal(out.twist, ref.on_frame(recs, cap, cap).twist)
+
+
+def test_rejects_unknown_controller():
+    with pytest.raises(ValueError, match="controller"):
+        ControlCore(SCENARIO, "pid")
