@@ -86,6 +86,12 @@ def feature_frames(reader: BagReader) -> list[tuple[int, dict]]:
     return out
 
 
+def world_messages(bag: str | Path) -> dict[int, dict]:
+    """{stamp_ns: robot/world message} of a bag (what the camera emulator renders a frame from)."""
+    with BagReader(bag) as reader:
+        return {int(msg.get("stamp_ns", -1)): msg for _m, msg in reader.decoded("/robot/world")}
+
+
 def plot_distances(truth: TruthSeries, d_min: float, title: str, path: Path) -> None:
     import matplotlib
 
@@ -168,10 +174,43 @@ def timing_table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _camera_image(renderer, world: dict | None, size: tuple[int, int]):
+    """The emulated camera image of a recorded robot/world message (BGR, ``size``), or None."""
+    import cv2
+
+    if renderer is None or world is None:
+        return None
+    try:
+        from perception_edge.world import parse_world
+
+        grey = renderer.render_clean(parse_world(world))
+    except Exception:  # a malformed world message: fall back to the plain canvas for this frame
+        return None
+    return cv2.cvtColor(cv2.resize(grey, size, interpolation=cv2.INTER_AREA), cv2.COLOR_GRAY2BGR)
+
+
+def _renderer():
+    try:
+        from perception_edge.render import TagRenderer
+    except ImportError:
+        return None
+    return TagRenderer()
+
+
 def write_video(
-    frames, truth: TruthSeries, scenario, path: Path, scale: float = 0.5, progress: bool = False
+    frames,
+    truth: TruthSeries,
+    scenario,
+    path: Path,
+    scale: float = 0.5,
+    progress: bool = False,
+    worlds: dict | None = None,
 ) -> int:
-    """MP4 (mp4v) camera view with the Fig. 5 overlay; returns the number of frames written."""
+    """MP4 (mp4v) camera view with the Fig. 5 overlay; returns the number of frames written.
+
+    ``worlds``: {stamp_ns: robot/world message}; a frame whose world is known is drawn by the perception
+    edge's camera emulator (:class:`perception_edge.render.TagRenderer`, the real tag patterns), else
+    on a plain canvas from the truth polygons."""
     import cv2
     from tqdm import tqdm
 
@@ -184,10 +223,13 @@ def write_video(
         raise OSError(f"cannot open an mp4v video writer for {path}")
     d_min = scenario.control.d_min_px
     desired = np.asarray(scenario.control.desired_px, dtype=float)
+    renderer = _renderer() if worlds else None
     n = 0
     try:
         for cap, detected in tqdm(frames, desc="video", unit="frame", disable=not progress, leave=False):
-            img = blank_canvas(*size)
+            img = _camera_image(renderer, (worlds or {}).get(cap), size)
+            rendered = img is not None
+            img = img if rendered else blank_canvas(*size)
             k = (
                 int(np.clip(np.searchsorted(truth.stamp_ns, cap), 0, len(truth.stamp_ns) - 1))
                 if truth.tags
@@ -196,7 +238,8 @@ def write_video(
             tags = truth.tags[k] if k >= 0 else {}
             front = truth.in_front[k] if k >= 0 else {}
             visible = {i: c for i, c in tags.items() if front.get(i, True)}
-            draw_tags(img, visible, scale)
+            if not rendered:
+                draw_tags(img, visible, scale)
             dmin = min(
                 (float(v[k]) for v in truth.distances.values() if k >= 0 and np.isfinite(v[k])),
                 default=math.nan,
@@ -226,8 +269,10 @@ def make_report(
     video: bool = True,
     video_scale: float = 0.5,
     progress: bool = False,
+    plain_canvas: bool = False,
 ) -> dict:
-    """Write the report files; returns {name: path} plus the summary under ``summary``."""
+    """Write the report files; returns {name: path} plus the summary under ``summary_data``.
+    ``plain_canvas``: draw the video on a plain canvas instead of the camera emulator's images."""
     bag = Path(bag)
     out = Path(out_dir) if out_dir else bag.with_name(bag.stem + "-report")
     out.mkdir(parents=True, exist_ok=True)
@@ -253,7 +298,8 @@ def make_report(
     files["timing"].write_text(timing_table(summary))
     if video and frames:
         files["video"] = out / "camera.mp4"
-        write_video(frames, truth, scenario, files["video"], video_scale, progress)
+        worlds = None if plain_canvas else world_messages(bag)
+        write_video(frames, truth, scenario, files["video"], video_scale, progress, worlds)
     return {**{k: str(v) for k, v in files.items()}, "summary_data": summary}
 
 
@@ -265,6 +311,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=None, help="scenario if the bag has none in its metadata")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4")
     parser.add_argument(
+        "--plain-canvas", action="store_true", help="video on a plain canvas, not emulated images"
+    )
+    parser.add_argument(
         "--video-scale", type=float, default=0.5, help="video size relative to the camera image"
     )
 
@@ -273,7 +322,13 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     res = make_report(
-        args.file, args.output, args.scenario, not args.no_video, args.video_scale, sys.stderr.isatty()
+        args.file,
+        args.output,
+        args.scenario,
+        not args.no_video,
+        args.video_scale,
+        sys.stderr.isatty(),
+        args.plain_canvas,
     )
     s = res.pop("summary_data")
     mins = ", ".join(f"{k}: {'-' if v is None else f'{v:.2f}'}" for k, v in s["min_distance_px"].items())
