@@ -186,6 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
     parser.add_argument("--diag-period", type=float, default=1.0, help="perception/diag period [s]")
+    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)")
 
 
 def make_pipeline(mode: str, scenario: Scenario | None, seed: int | None) -> EdgePipeline:
@@ -198,6 +199,10 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario = load_scenario(args.scenario) if args.scenario else None
+    if args.pipeline == "rendered":
+        import cv2
+
+        cv2.setNumThreads(max(1, int(args.threads)))
     pipeline = make_pipeline(args.pipeline, scenario, args.seed)
     set_low_latency_runtime()
     keys = keys_from_args(args)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.camera import CameraIntrinsics
 from common.errors import DecodeError
@@ -125,3 +127,36 @@ def test_parse_world_from_bytes():
     assert view.stamp_ns == 5 and [t.tag_id for t in view.tags] == [0, 1, 2, 3]
     with pytest.raises(DecodeError):
         parse_world(b"\xc1garbage")
+
+
+_JSONISH = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=5) | st.binary(max_size=5),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=3) | st.integers(-1000, 1000), inner, max_size=5),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.fixed_dictionaries({}, optional={
+    "v": st.just(1) | _JSONISH, "stamp_ns": _JSONISH, "seq": _JSONISH, "intrinsics": _JSONISH,
+    "camera": _JSONISH | st.fixed_dictionaries({"p": _JSONISH, "q": _JSONISH}), "tags": _JSONISH, "target_id": _JSONISH,
+}))
+def test_fuzz_world_messages_only_raise_decode_error(msg):
+    for world in (msg, pack(msg)):
+        try:
+            synthetic_records(world)
+        except DecodeError:
+            pass
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.dictionaries(st.sampled_from(["0", "1", "7", "x", "-1", "600"]), _JSONISH | st.fixed_dictionaries(
+    {"size_m": _JSONISH | st.floats(0.01, 1), "p": _JSONISH | st.lists(st.floats(-2, 2), min_size=3, max_size=3),
+     "q": _JSONISH | st.lists(st.floats(-1, 1), min_size=4, max_size=4)}), max_size=4))
+def test_fuzz_tag_tables_only_raise_decode_error(tags):
+    world = four_tag_scene()
+    world["tags"] = tags
+    try:
+        synthetic_records(world)
+    except DecodeError:
+        pass
