@@ -62,7 +62,7 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
     p = cv2.aruco.DetectorParameters()
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     subpix = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
-    render_ms, detect_ms, full_ms, subpix_ms = [], [], [], []
+    render_ms, detect_ms, full_ms, subpix_ms, full_cpu = [], [], [], [], []
     render_cpu, detect_cpu = [], []  # thread CPU time: what one core spends, without the waits of a shared machine
     err, full_err, subpix_err, subpix_cpu = [], [], [], []
     expected = found = 0
@@ -82,9 +82,10 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         found += sum(d.tag_id in truth for d in dets)
         err += [e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
         if k % 4 == 0:  # references on every 4th frame (keeps the run short)
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             fd = full.detect(img, intr)
             full_ms.append((time.perf_counter() - t0) * 1e3)
+            full_cpu.append((time.thread_time() - c0) * 1e3)
             subpix_t0 = time.thread_time()
             full_err += [e for d in fd if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
             t0 = time.perf_counter()
@@ -106,7 +107,9 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         "detector": "OpenCV ArUco tag36h11, 1/2+1/4-res pyramid + tracked ROIs + full search every "
         f"{tracked.full_every} frames, edge-fit corners, IPPE_SQUARE",
         "full_searches": tracked.stats.full_searches,
-        "reference_full_strategy": {"detect_pnp_ms": _stats(full_ms), "corner_error_px": _err_stats(full_err)},
+        "reference_full_strategy": {
+            "detect_pnp_ms": _stats(full_ms), "detect_pnp_cpu_ms": _stats(full_cpu), "corner_error_px": _err_stats(full_err)
+        },
         "reference_aruco_subpix": {
             "detect_ms": _stats(subpix_ms), "detect_cpu_ms": _stats(subpix_cpu), "corner_error_px": _err_stats(subpix_err)
         },
