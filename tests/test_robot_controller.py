@@ -9,7 +9,7 @@ import pytest
 
 from common import protocol
 from common.scenario import load_scenario
-from robot_sim.model import Q_MAX, Q_MIN, TAU_MAX
+from robot_sim.model import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
 from robot_sim.sim import Simulation
 from robot_sim.watchdog import CommandGate
 
@@ -63,19 +63,35 @@ def test_twist_tracking_error_decays_after_a_step(sim):
 
 
 def test_joint_and_torque_limits_hold_when_commanded_into_a_limit(sim):
-    # spin about the optical axis: joint 7 runs into its limit after ~1.3 s
+    # spin about the optical axis: joint 7 alone would hit its limit after ~1.3 s; near the limit it is
+    # weighted down and the other joints take over; limits, speeds and torques hold throughout
     V = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-    q_lo, q_hi, tau_max = np.inf, -np.inf, 0.0
+    q_lo, q_hi, tau_max, dq_max = np.inf, -np.inf, 0.0, 0.0
     for _ in range(3000):
         sim.set_command(V)
         sim.step(1)
         q = sim.data.qpos[:7]
         q_lo, q_hi = min(q_lo, float(np.min(q - Q_MIN))), max(q_hi, float(np.max(q - Q_MAX)))
         tau_max = max(tau_max, float(np.max(np.abs(sim.controller.tau) / TAU_MAX)))
+        dq_max = max(dq_max, float(np.max(np.abs(sim.data.qvel[:7]) / DQ_MAX)))
     assert q_lo >= 0.0 and q_hi <= 0.0
-    assert tau_max <= 1.0
-    assert abs(sim.data.qpos[6] - Q_MAX[6]) < 0.1  # it did reach the limit region and stayed there
-    assert abs(sim.data.qvel[6]) < 0.05
+    assert tau_max <= 1.0 and dq_max <= 1.0
+    assert Q_MAX[6] - 0.3 < sim.data.qpos[6] < Q_MAX[6]  # joint 7 went into its limit band, not past it
+    # the rotation is still (almost) followed by the other joints
+    assert sim.controller.measured_cam[5] > 0.9
+
+
+def test_singular_stretch_degrades_smoothly(sim):
+    # drive the camera away from the base until the arm is stretched out: no violent motion, bounded speeds
+    V = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.0])  # along the optical axis = world +x (away from the base)
+    speed = []
+    for _ in range(4000):
+        sim.set_command(V)
+        sim.step(1)
+        speed.append(np.linalg.norm(sim.controller.measured_cam[:3]))
+    assert max(speed) < 0.6  # bounded: at most a transient overshoot while crossing the singular region
+    assert speed[-1] < 0.1  # at the workspace boundary it has slowed down
+    assert np.all(np.abs(sim.data.qvel[:7]) < DQ_MAX)
 
 
 def test_watchdog_decelerates_to_zero_and_holds(sim):
