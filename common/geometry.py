@@ -150,21 +150,24 @@ def _support_solve(p0, p1, s, t, d1, d2):
 def _refine(p0, p1, s, t, alpha, beta, d1, d2):
     """One step of iterative refinement of the support-restricted KKT solution (same 2x2 reduction).
 
-    Minimises 1/2 D^T H D + g^T D s.t. E D = 1 - E x over the supports, g = H x the objective gradient;
-    this removes the rounding left by the ill-conditioned (cond ~ spread^2 / delta) 2x2 solve.
+    Minimises 1/2 D^T H D + g^T D s.t. E D = 1 - E x over the supports (g = H x). The gradient g/2 is
+    used minus its support mean (the simplex multiplier), computed from centred points, so the step
+    does not reintroduce the rounding of the large multiplier it is meant to remove.
     """
-    theta = p0.T @ alpha.T
-    theta = theta.T - np.einsum("ml,mlk->mk", beta, p1)
-    rho_a = s * (np.einsum("ik,mk->mi", p0, theta) + d1 * alpha)  # g/2 on the support
-    rho_b = t * (-np.einsum("mlk,mk->ml", p1, theta) + d2 * beta)
-    ea = 1.0 - alpha.sum(axis=1)
-    eb = 1.0 - beta.sum(axis=1)
+    theta = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
     ns = s.sum(axis=1)
     nt = t.sum(axis=1)
     cs = (s @ p0) / ns[:, None]
     ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
     r0 = (p0[None, :, :] - cs[:, None, :]) * s[:, :, None]
     r1 = (p1 - ct[:, None, :]) * t[:, :, None]
+    # g/2 - mean over the support:  alpha: eta.theta + d1 alpha ; beta: -eta.theta + d2 beta
+    ra = s * (np.einsum("mik,mk->mi", r0, theta) + d1 * alpha)
+    rb = t * (-np.einsum("mlk,mk->ml", r1, theta) + d2 * beta)
+    ra -= s * (ra.sum(axis=1) / ns)[:, None]  # exact zero mean (rounding of the centroids)
+    rb -= t * (rb.sum(axis=1) / nt)[:, None]
+    ea = 1.0 - alpha.sum(axis=1)
+    eb = 1.0 - beta.sum(axis=1)
     sxx = (
         1.0
         + np.einsum("mi,mi->m", r0[:, :, 0], r0[:, :, 0]) / d1
@@ -182,17 +185,15 @@ def _refine(p0, p1, s, t, alpha, beta, d1, d2):
     rhs = (
         cs * ea[:, None]
         - ct * eb[:, None]
-        - np.einsum("mik,mi->mk", r0, rho_a) / d1
-        + np.einsum("mlk,ml->mk", r1, rho_b) / d2
+        - np.einsum("mik,mi->mk", r0, ra) / d1
+        + np.einsum("mlk,ml->mk", r1, rb) / d2
     )
     det = sxx * syy - sxy * sxy
     dth = np.empty_like(rhs)
     dth[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
     dth[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
-    mean_a = rho_a.sum(axis=1) / ns
-    mean_b = rho_b.sum(axis=1) / nt
-    da = s * ((ea / ns)[:, None] - np.einsum("mik,mk->mi", r0, dth) / d1 + (mean_a[:, None] - rho_a) / d1)
-    db = t * ((eb / nt)[:, None] + np.einsum("mlk,mk->ml", r1, dth) / d2 + (mean_b[:, None] - rho_b) / d2)
+    da = s * ((ea / ns)[:, None] - (np.einsum("mik,mk->mi", r0, dth) + ra) / d1)
+    db = t * ((eb / nt)[:, None] + (np.einsum("mlk,mk->ml", r1, dth) - rb) / d2)
     alpha = np.maximum(alpha + da, 0.0)
     beta = np.maximum(beta + db, 0.0)
     theta = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
@@ -248,48 +249,31 @@ def _quadprog_support(p0, p1, d1, d2):
     return (x[:n0] > 1e-9).astype(float), (x[n0:] > 1e-9).astype(float)
 
 
-def solve_relaxed_batch(target, occluders, delta1: float = 0.1, delta2: float = 0.1, theta0=None):
-    """Vectorised core of :func:`relaxed_distance` for M occluders with the same point count.
-
-    Semismooth Newton on the 2-D dual (ascent on g with backtracking, so it cannot cycle), exact once the
-    supports are right. target (N0,2) [px]; occluders (M,Nj,2) [px]; theta0: optional warm start (M,2)
-    [px] (e.g. the previous frame's theta). Returns (value (M,), alpha, beta, theta (M,2), s, t,
-    violation (M,), newton_iterations). No validation.
-    """
-    centre = target.mean(axis=0)
-    p0 = target - centre
-    p1 = occluders - centre
-    m = p1.shape[0]
-    if theta0 is None:
-        theta, _, _ = _support_solve(
-            p0, p1, np.ones((m, p0.shape[0])), np.ones((m, p1.shape[1])), delta1, delta2
-        )
-    else:
-        theta = np.array(theta0, dtype=float).reshape(m, 2)
-    g, al, be, gam = _dual(p0, p1, theta, delta1, delta2)
+def _newton(p0, p1, theta, d1, d2, max_iter, out, todo):
+    """Semismooth Newton on the concave dual g (backtracking ascent, so it cannot cycle) for the
+    problems in ``todo`` (bool mask); writes converged supports/solutions into ``out``; returns done."""
+    idx = np.flatnonzero(todo)
+    q1 = p1[idx]
+    theta = theta[idx].copy()
+    m = idx.size
+    g, al, be, gam = _dual(p0, q1, theta, d1, d2)
     done = np.zeros(m, dtype=bool)
-    s_out = np.zeros((m, p0.shape[0]))
-    t_out = np.zeros((m, p1.shape[1]))
-    th_out = np.zeros((m, 2))
-    a_out = np.zeros((m, p0.shape[0]))
-    b_out = np.zeros((m, p1.shape[1]))
-    viol = np.full(m, np.inf)
-    iterations = 0
-    for iterations in range(1, MAX_NEWTON + 1):
+    for _ in range(max_iter):
         s = (al > 0.0).astype(float)
         t = (be > 0.0).astype(float)
-        th_hat, a, b = _support_solve(p0, p1, s, t, delta1, delta2)
+        th_hat, a, b = _support_solve(p0, q1, s, t, d1, d2)
         v = _violation(s, t, a, b)
         new = (v <= KKT_TOL) & ~done
         if new.any():
-            s_out[new], t_out[new], th_out[new], a_out[new], b_out[new] = (
+            k = idx[new]
+            out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = (
                 s[new],
                 t[new],
                 th_hat[new],
                 a[new],
                 b[new],
             )
-            viol[new] = v[new]
+            out["viol"][k] = v[new]
             done |= new
         if done.all():
             break
@@ -299,27 +283,72 @@ def solve_relaxed_batch(target, occluders, delta1: float = 0.1, delta2: float = 
         pending = ~done
         for _ in range(40):  # backtracking (Armijo) on the concave dual
             cand = theta + tau[:, None] * d
-            gc, alc, bec, gamc = _dual(p0, p1, cand, delta1, delta2)
+            gc, alc, bec, gamc = _dual(p0, q1, cand, d1, d2)
             ok = pending & (gc >= g + 1e-4 * tau * slope)
             theta[ok], g[ok], al[ok], be[ok], gam[ok] = cand[ok], gc[ok], alc[ok], bec[ok], gamc[ok]
             pending &= ~ok
             if not pending.any():
                 break
             tau = np.where(pending, 0.5 * tau, tau)
-    for k in np.flatnonzero(~done):  # safeguard, should not happen (counted by the tests)
-        s_out[k], t_out[k] = _quadprog_support(p0, p1[k], delta1, delta2)
-        th, a, b = _support_solve(p0, p1[k : k + 1], s_out[k : k + 1], t_out[k : k + 1], delta1, delta2)
-        th_out[k], a_out[k], b_out[k] = th[0], a[0], b[0]
-        viol[k] = _violation(s_out[k : k + 1], t_out[k : k + 1], a, b)[0]
+    result = np.zeros(todo.shape, dtype=bool)
+    result[idx] = done
+    return result
+
+
+def _quadprog_route(p0, p1, d1, d2, out, todo):
+    """Supports from quadprog, then the exact support solve; returns which passed the KKT check."""
+    for k in np.flatnonzero(todo):
+        s, t = _quadprog_support(p0, p1[k], d1, d2)
+        th, a, b = _support_solve(p0, p1[k : k + 1], s[None], t[None], d1, d2)
+        out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = s, t, th[0], a[0], b[0]
+        out["viol"][k] = _violation(s[None], t[None], a, b)[0]
+    return todo & (out["viol"] <= KKT_TOL)
+
+
+def solve_relaxed_batch(
+    target, occluders, delta1: float = 0.1, delta2: float = 0.1, theta0=None, refine: int = 2
+):
+    """Vectorised core of :func:`relaxed_distance` for M occluders with the same point count.
+
+    Warm (theta0 (M,2) [px], e.g. the previous frame's theta): a few semismooth Newton steps on the 2-D
+    dual, exact once the supports are right (usually the first step). Cold, or if that does not settle:
+    supports from one quadprog solve, checked by the exact support KKT test, and Newton (up to
+    MAX_NEWTON steps) from there if that check fails. refine: iterative-refinement steps (relative KKT
+    residual ~1e-13 after 2). target (N0,2) [px]; occluders (M,Nj,2) [px]. No validation.
+    Returns (value (M,), alpha, beta, theta (M,2), s, t, violation (M,), cold (M,) bool).
+    """
+    centre = target.mean(axis=0)
+    p0 = target - centre
+    p1 = occluders - centre
+    m, n0, n1 = p1.shape[0], p0.shape[0], p1.shape[1]
+    out = {
+        "s": np.zeros((m, n0)),
+        "t": np.zeros((m, n1)),
+        "th": np.zeros((m, 2)),
+        "a": np.zeros((m, n0)),
+        "b": np.zeros((m, n1)),
+        "viol": np.full(m, np.inf),
+    }
+    every = np.ones(m, dtype=bool)
+    done = np.zeros(m, dtype=bool)
+    if theta0 is not None:
+        done = _newton(p0, p1, np.array(theta0, dtype=float).reshape(m, 2), delta1, delta2, 3, out, every)
+    cold = ~done
+    if cold.any():
+        done |= _quadprog_route(p0, p1, delta1, delta2, out, cold)
+    if not done.all():
+        _newton(p0, p1, out["th"], delta1, delta2, MAX_NEWTON, out, ~done)
+    s_out, t_out, a_out, b_out, viol = out["s"], out["t"], out["a"], out["b"], out["viol"]
     alpha = np.where(s_out > 0, np.maximum(a_out, 0.0), 0.0)
     beta = np.where(t_out > 0, np.maximum(b_out, 0.0), 0.0)
-    alpha, beta, theta = _refine(p0, p1, s_out, t_out, alpha, beta, delta1, delta2)
+    for _ in range(refine):
+        alpha, beta, theta = _refine(p0, p1, s_out, t_out, alpha, beta, delta1, delta2)
     value = (
         np.einsum("mk,mk->m", theta, theta)
         + delta1 * np.einsum("mi,mi->m", alpha, alpha)
         + delta2 * np.einsum("ml,ml->m", beta, beta)
     )
-    return value, alpha, beta, theta, s_out, t_out, viol, iterations
+    return value, alpha, beta, theta, s_out, t_out, viol, cold
 
 
 def _check_relaxed_args(target, occluder, delta1, delta2):
