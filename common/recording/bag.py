@@ -414,6 +414,17 @@ class BagReader:
                 out.append((m, obj))
         return out
 
+    def derived(self, topic: str) -> Iterator[tuple[int, dict]]:
+        """(log_time_ns, JSON object) of a derived Foxglove channel (e.g. ``/foxglove/cmd``)."""
+        names = {c.topic for c in self.channels.values()}
+        if topic not in names:
+            return
+        try:
+            for _s, _c, msg in self._reader.iter_messages(topics=[topic], log_time_order=False):
+                yield int(msg.log_time), json.loads(msg.data)
+        except (ValueError, OSError, KeyError) as exc:
+            raise BagError(str(self.path), f"corrupt chunk ({type(exc).__name__}: {exc})") from None
+
     def verify(self) -> int:
         """Read every chunk (CRC-checked); returns the message count. Raises BagError if corrupt."""
         n = 0
