@@ -69,26 +69,28 @@ def test_overlay_zone_is_the_d_min_margin_and_target_box_only_when_detected():
     assert green2.sum() == 0  # target not detected: no box
 
 
-@pytest.mark.skipif(not BAG.exists(), reason="shipped bag missing: run `make bags`")
 def test_bag_without_scenario_metadata_is_matched_by_its_world(tmp_path):
     import msgpack
 
     from common.errors import BagError
     from common.recording.bag import BagReader, BagWriter
     from common.recording.summary import bag_scenario
+    from common.scenario import load_scenario
 
-    with BagReader(BAG) as r:
-        world = next(iter(r.messages([r.key_for("/robot/world")])))
+    sc = load_scenario("two-static")
+    tags = {
+        str(t.id): {"size_m": t.size_m, "p": list(t.position), "q": [0.0, 0.0, 0.0, 1.0]} for t in sc.tags
+    }
     for name, change in (("same", None), ("other", 0.5)):
-        msg = msgpack.unpackb(world.payload)
+        world = {"v": 1, "seq": 0, "t": 0.0, "stamp_ns": 0, "tags": json.loads(json.dumps(tags))}
         if change:
-            msg["tags"]["1"]["size_m"] = change
+            world["tags"]["1"]["size_m"] = change
         path = tmp_path / f"{name}.mcap"
         with BagWriter(path, {"robot_id": "fr3"}) as w:  # no scenario: like `sightline run --record`
-            w.write(world.key, msgpack.packb(msg), world.log_time_ns)
+            w.write("sightline/fr3/robot/world", msgpack.packb(world), 1)
         with BagReader(path) as r:
             if change:
                 with pytest.raises(BagError, match="pass --scenario"):
                     bag_scenario(r)
             else:
-                assert bag_scenario(r).name == "one-static"
+                assert bag_scenario(r).name == "two-static"
