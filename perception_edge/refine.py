@@ -38,7 +38,7 @@ def _side_lines(image: np.ndarray, quads: np.ndarray, stations: int, reach: floa
     d = side / length[..., None]
     # outward normal: the quad is clockwise in the image (TL TR BR BL, v down), so (dv, -du) points out
     n = np.stack((d[..., 1], -d[..., 0]), axis=2)
-    r = np.clip(reach * length.min(axis=1) / TAG_CELLS, 1.25, 16.0)  # (T,) [px]
+    r = np.clip(reach * length.min(axis=1) / TAG_CELLS, 2.0, 16.0)  # (T,) [px]; >= 2 px for blurred edges
     k = int(np.clip(2 * np.ceil(r.max() / _STEP) + 1, 7, _MAX_SAMPLES))
     s = np.linspace(-1.0, 1.0, k)[None, :] * r[:, None]  # (T,k) offsets across the edge [px]
     t = np.linspace(0.1, 0.9, stations)  # stations along the side (fraction of its length)

@@ -10,11 +10,13 @@ into the tag's bounding box (``warpPerspective`` with BORDER_TRANSPARENT = the m
 outside the texture keep what is behind). Pixel centres are at integer coordinates on both sides (the
 OpenCV convention of the intrinsics), so the black-square corners land exactly on K-projected truth.
 Tags are painted far to near (centre depth): nearer tags hide farther ones. A tag seen from behind is
-drawn as a plain grey plate (it still occludes). The texture is regenerated at a cell size close to
-the tag's on-screen cell size (mip-level choice), so that bilinear sampling neither aliases nor blurs.
+drawn as a plain grey plate (it still occludes). The texture is regenerated at a cell size no larger than
+the tag's on-screen cell size along its most foreshortened side (mip-level choice), so that bilinear
+sampling never draws an edge sharper than a pixel (no aliasing).
 
-Sensor model, in camera order: scene x exposure (saturating) -> Gaussian blur (optics, sigma
-``blur_px``) -> additive Gaussian read noise (std ``image_noise`` grey levels; from a bank of
+Sensor model, in camera order: Gaussian blur (optics, sigma ``blur_px``) -> x exposure (saturating
+at 255: an over-exposed white quiet zone clips the edge ramp and biases corners inwards, as in a real
+camera) -> additive Gaussian read noise (std ``image_noise`` grey levels; from a bank of
 pre-drawn noise fields, since drawing 1 M normals costs ~8 ms a frame) -> uint8.
 """
 
@@ -95,8 +97,11 @@ class TagRenderer:
         y1 = min(h_img, int(np.ceil(corners_px[:, 1].max())) + 2)
         if x1 <= x0 or y1 <= y0:
             return  # entirely outside the image
-        side_px = float(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=0), axis=1).max())
-        cell = int(np.clip(np.ceil(side_px / PRINTED_CELLS), 2, MAX_CELL_PX))
+        # texels no smaller than pixels along the most foreshortened side: bilinear sampling then
+        # draws every edge as a >= 1 px ramp (a camera pixel integrates; a point-sampled edge narrower
+        # than a pixel would alias by up to 1/4 px)
+        side_px = float(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=0), axis=1).min())
+        cell = int(np.clip(np.floor(side_px / PRINTED_CELLS), 2, MAX_CELL_PX))
         if tag.faces_camera():
             tex = self.texture(tag.tag_id, cell)
         else:
@@ -126,13 +131,13 @@ class TagRenderer:
         return img
 
     def render(self, view: WorldView) -> np.ndarray:
-        """The camera image: clean render, then exposure, blur and noise (PerceptionSpec)."""
+        """The camera image: clean render, then blur, exposure and noise (PerceptionSpec)."""
         img = self.render_clean(view)
         spec = self.spec
+        if spec.blur_px > 0:  # optics first: the lens blurs radiance, the sensor saturates after
+            img = cv2.GaussianBlur(img, (0, 0), float(spec.blur_px))
         if spec.exposure != 1.0:
             img = cv2.convertScaleAbs(img, alpha=float(spec.exposure))
-        if spec.blur_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), float(spec.blur_px))
         if spec.image_noise > 0:
             noisy = cv2.add(img, self._noise_field(img.shape[1], img.shape[0]), dtype=cv2.CV_16S)
             img = cv2.convertScaleAbs(noisy)  # saturates to 0..255

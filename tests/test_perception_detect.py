@@ -174,3 +174,15 @@ def test_refine_recovers_from_a_coarse_quad(renderer):
     assert ok and np.abs(refined - truth).max() < 0.3
     _, ok = refine_corners(np.full_like(img, 128), coarse)  # no edges: keeps the coarse quad
     assert not ok
+
+
+def test_blur_and_noise_degrade_gracefully():
+    renderer = TagRenderer(PerceptionSpec(image_noise=4.0, blur_px=1.0, exposure=0.8), seed=5)
+    errors = []
+    for d in (0.5, 1.0, 2.0):
+        for ax, ay, roll in POSES[::2]:
+            view = _view([PlacedTag(0, 0.1, (0.03, -0.02, d), facing_rotation(ax, ay, roll))])
+            (det,) = TagDetector({0: 0.1}).detect(renderer.render(view), view.intrinsics)
+            assert det.refined
+            errors += list(np.linalg.norm(det.corners - _truth(view)[0], axis=1))
+    assert np.median(errors) <= 0.2 and max(errors) <= 1.0
