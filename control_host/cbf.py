@@ -43,6 +43,7 @@ from common.geometry import solve_relaxed_batch
 from common.scenario import CbfSpec
 from common.validation import positive
 
+MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
 
 
@@ -179,7 +180,7 @@ class _Qp:
         x0 = np.zeros(self.nv)
         x0[:6] = v_warm
         self.solver.warm_start(x=x0)
-        return self.solver.solve()
+        return self.solver.solve(raise_error=False)
 
 
 class CbfFilter:
@@ -268,8 +269,8 @@ class CbfFilter:
         t0 = time.perf_counter()
         try:
             v_nom = np.asarray(v_nominal, dtype=float).reshape(6)
-            if not np.all(np.isfinite(v_nom)):
-                raise InvalidArgumentError("v_nominal", "contains NaN or inf")
+            if not np.all(np.isfinite(v_nom)) or np.any(np.abs(v_nom) > MAX_ABS_TWIST):
+                raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
             tgt = _clean_points(target, "target")
             occ = {int(k): _clean_points(v, f"occluders[{k}]") for k, v in dict(occluders).items()}
         except (InvalidArgumentError, ValueError, TypeError) as exc:

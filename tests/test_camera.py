@@ -69,7 +69,9 @@ def test_rates_match_rigid_body_finite_differences(v, om, u, xy, z):
     model = J @ twist - S @ w_cam
     scale = np.maximum(np.abs(fd), [1.0, 1.0, 1e-3])
     assert np.all(np.abs(model - fd) <= 1e-6 * scale), (model, fd)
-    np.testing.assert_allclose(feature_rates(eta0[None], twist, w_cam[None], INTR)[0], model, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(
+        feature_rates(eta0[None], twist, w_cam[None], INTR)[0], model, rtol=1e-12, atol=1e-9
+    )
 
 
 def test_each_twist_column_separately():
@@ -88,7 +90,9 @@ def test_each_twist_column_separately():
 def test_image_rows_are_the_first_two_rows():
     eta = np.array([[100.0, 50.0, 1.0], [900.0, 700.0, 0.3]])
     np.testing.assert_array_equal(image_interaction_matrix(eta, INTR), interaction_matrix(eta, INTR)[:, :2])
-    np.testing.assert_array_equal(image_point_velocity_matrix(eta, INTR), point_velocity_matrix(eta, INTR)[:, :2])
+    np.testing.assert_array_equal(
+        image_point_velocity_matrix(eta, INTR), point_velocity_matrix(eta, INTR)[:, :2]
+    )
 
 
 def test_reduces_to_paper_form_with_one_focal_length_and_centred_pixels():

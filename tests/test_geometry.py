@@ -41,7 +41,9 @@ def quadprog_relaxed(a, b, d1=D1, d2=D2):
     E = np.zeros((n0 + n1, 2))
     E[:n0, 0] = 1.0
     E[n0:, 1] = 1.0
-    return quadprog.solve_qp(H, np.zeros(n0 + n1), np.hstack((E, np.eye(n0 + n1))), np.r_[1.0, 1.0, np.zeros(n0 + n1)], meq=2)[1]
+    return quadprog.solve_qp(
+        H, np.zeros(n0 + n1), np.hstack((E, np.eye(n0 + n1))), np.r_[1.0, 1.0, np.zeros(n0 + n1)], meq=2
+    )[1]
 
 
 # ----------------------------------------------------------------------------- point-set strategies
@@ -170,7 +172,7 @@ def test_nonsmooth_point_every_encapsulating_active_set_gives_the_same_gradient(
         shift = rng.normal(size=2)
         shift *= 120.0 / np.linalg.norm(shift)
 
-        def supports(t):
+        def supports(t, a=a, b0=b0, shift=shift):
             r = relaxed_distance(a, b0 + t * shift)
             return r, (r.active_alpha, r.active_beta)
 
