@@ -128,7 +128,16 @@ class PerceptionService:
             "tags_seen": {str(k): v for k, v in sorted(self.tags_seen.items())},
             "frames_dropped": self.frames_dropped,
             "malformed": dict(self.malformed),
+            "detector": self._detector_counts(),
         }
+
+    def _detector_counts(self) -> dict:
+        det = self.pipeline.detector
+        if det is None:
+            return {}
+        st = det.stats
+        return {"full_searches": st.full_searches, "roi_searches": st.roi_searches, "unknown_ids": st.unknown_ids,
+                "unrefined": st.unrefined, "pnp_failures": st.pnp_failures}
 
     def _publish_diag(self) -> None:
         try:

@@ -116,6 +116,7 @@ def test_world_in_feature_frame_out(edge):
     assert seq2 > seq
     d = edge.diag_until(lambda d: d["frames"] >= 2)
     assert d["mode"] == edge.mode and d["tags_seen"]["0"] >= 2 and d["detect_ms_median"] > 0
+    assert (d["detector"].get("full_searches", 0) >= 1) == (edge.mode == "rendered")
     code, err = edge.close()
     assert code == 0, err[-2000:]
 
