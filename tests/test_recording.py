@@ -30,8 +30,9 @@ from mcap.writer import Writer
 from common import cli
 from common.errors import BagError
 from common.features_wire import TagRecord, decode_attachment, decode_frame, encode_attachment, encode_frame
-from common.recording.bag import FEATURES_ENCODING, MSGPACK_ENCODING, BagReader, BagWriter
+from common.recording.bag import BagReader, BagWriter
 from common.recording.bagtool import recover_bag
+from common.recording.format import FEATURES_ENCODING, MSGPACK_ENCODING
 from common.recording.keymatch import key_matches
 from common.recording.record import Recorder
 from common.recording.replay import Replayer

@@ -18,7 +18,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from common.errors import BagError
-from common.recording.bag import COUNTS_METADATA, END_METADATA, ROLE_RAW, BagReader
+from common.recording.bag import BagReader
+from common.recording.format import COUNTS_METADATA, END_METADATA, ROLE_RAW
 
 RECOVERY_METADATA = "sightline.recovery"
 
