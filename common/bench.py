@@ -14,6 +14,7 @@ TARGETS = {
     "sim": "robot_sim.bench",
     "perception": "perception_edge.bench",
     "transport": "common.bench_transport",
+    "recording": "common.recording.bench",
 }
 
 
