@@ -1,0 +1,230 @@
+"""Separate hosts on one machine: network namespaces, veth pairs and a bridge (Linux, root).
+
+``NetnsLab(("edge", "control", "robot"))`` makes one namespace per role, each with one interface
+``eth0`` (a veth pair whose other end is on a bridge in the root namespace) and its own IP; the root
+namespace gets the bridge's IP (it hosts the user-space relay of common/relay.py and the monitor).
+A service runs inside its host with :meth:`NetnsLab.exec_argv` (``ip netns exec NS ...``) and can only
+talk over the veth links (each namespace has its own loopback).
+
+Impairments: the kernel here has no netem, so loss is nftables on the **netdev ingress** hook of the
+receiving host's eth0 (dropping on output makes the sender's ``sendto()`` fail with EPERM and Zenoh closes
+the link); delay/jitter/reordering/duplication are the relay's job.
+
+Cleanup is unconditional: ``__exit__`` deletes every namespace (which destroys its veth end, hence the
+pair) and the bridge, and kills what still runs inside; :func:`cleanup_stale` removes labs left behind
+by a process that died (their names carry the owner's pid).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from common.errors import SightlineError
+
+NS_PREFIX = "sightline"
+_NS_RE = re.compile(rf"^{NS_PREFIX}(\d+)-")
+
+
+class NetnsError(SightlineError, RuntimeError):
+    """A namespace/veth/nftables command failed. ``command`` is what was run."""
+
+    def __init__(self, command: Sequence[str], detail: str):
+        self.command = list(command)
+        super().__init__(f"{' '.join(command)}: {detail.strip()}")
+
+
+def _run(cmd: Sequence[str], check: bool = True, input_text: str | None = None) -> subprocess.CompletedProcess:
+    p = subprocess.run(list(cmd), capture_output=True, text=True, input=input_text)
+    if check and p.returncode != 0:
+        raise NetnsError(cmd, p.stderr or p.stdout)
+    return p
+
+
+def netns_unavailable_reason() -> str | None:
+    """None if namespaces can be made here; otherwise why not (for pytest.skip)."""
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return "network namespaces need root (ip netns add)"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2)"
+    name = f"{NS_PREFIX}{os.getpid()}-probe"
+    p = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    if p.returncode != 0:
+        return f"ip netns add is not permitted here: {p.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    p = subprocess.run(["ip", "link", "add", f"slprobe{os.getpid() % 1000}", "type", "bridge"], capture_output=True, text=True)
+    if p.returncode != 0:
+        return f"cannot create a bridge: {p.stderr.strip()}"
+    subprocess.run(["ip", "link", "del", f"slprobe{os.getpid() % 1000}"], capture_output=True)
+    return None
+
+
+def nft_unavailable_reason() -> str | None:
+    """None if nftables can drop packets on the netdev ingress hook; otherwise why not."""
+    if shutil.which("nft") is None:
+        return "nftables is not installed (Debian: apt-get install -y nftables)"
+    return None
+
+
+@dataclass(frozen=True)
+class Host:
+    """One namespaced host: its namespace, IP and the root-side veth end on the bridge."""
+
+    role: str
+    ns: str
+    ip: str
+    veth_root: str
+
+
+class NetnsLab:
+    """Namespaces + veth + bridge for ``roles``; a context manager that always cleans up."""
+
+    def __init__(self, roles: Sequence[str] = ("edge", "control", "robot"), subnet_id: int | None = None):
+        self.roles = tuple(roles)
+        self.owner = os.getpid()
+        tag = self.owner % 0xFFFF
+        self.subnet_id = subnet_id if subnet_id is not None else 10 + self.owner % 240
+        self.prefix = f"10.201.{self.subnet_id}"
+        self.bridge = f"slb{tag:x}"
+        self.bridge_ip = f"{self.prefix}.1"
+        self.hosts = {
+            role: Host(role, f"{NS_PREFIX}{self.owner}-{role}", f"{self.prefix}.{10 + i}", f"sl{tag:x}{i}")
+            for i, role in enumerate(self.roles)
+        }
+        self._up = False
+
+    # ------------------------------------------------------------ lifecycle
+    def __enter__(self) -> NetnsLab:
+        try:
+            self.create()
+        except BaseException:
+            self.destroy()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.destroy()
+
+    def create(self) -> None:
+        _run(["ip", "link", "add", self.bridge, "type", "bridge"])
+        _run(["ip", "addr", "add", f"{self.bridge_ip}/24", "dev", self.bridge])
+        _run(["ip", "link", "set", self.bridge, "up"])
+        for h in self.hosts.values():
+            peer = h.veth_root + "p"
+            _run(["ip", "netns", "add", h.ns])
+            _run(["ip", "link", "add", h.veth_root, "type", "veth", "peer", "name", peer])
+            _run(["ip", "link", "set", peer, "netns", h.ns])
+            _run(["ip", "link", "set", h.veth_root, "master", self.bridge])
+            _run(["ip", "link", "set", h.veth_root, "up"])
+            self.ns_run(h.role, ["ip", "link", "set", peer, "name", "eth0"])
+            self.ns_run(h.role, ["ip", "addr", "add", f"{h.ip}/24", "dev", "eth0"])
+            self.ns_run(h.role, ["ip", "link", "set", "eth0", "up"])
+            self.ns_run(h.role, ["ip", "link", "set", "lo", "up"])
+        self._up = True
+
+    def destroy(self) -> None:
+        """Kill what runs in the namespaces, delete them and the bridge. Safe to call twice."""
+        for h in self.hosts.values():
+            _kill_ns_pids(h.ns)
+            _run(["ip", "netns", "del", h.ns], check=False)
+            _run(["ip", "link", "del", h.veth_root], check=False)
+        _run(["ip", "link", "del", self.bridge], check=False)
+        self._up = False
+
+    # ------------------------------------------------------------ running things
+    def ip(self, role: str) -> str:
+        return self.hosts[role].ip
+
+    def exec_argv(self, role: str, argv: Sequence[str]) -> list[str]:
+        """argv that runs ``argv`` inside the host of ``role``."""
+        return ["ip", "netns", "exec", self.hosts[role].ns, *map(str, argv)]
+
+    def ns_run(self, role: str, argv: Sequence[str], check: bool = True, input_text: str | None = None):
+        return _run(self.exec_argv(role, argv), check=check, input_text=input_text)
+
+    # ------------------------------------------------------------ impairments (nftables, netdev ingress)
+    def _table(self) -> str:
+        return "sightline_impair"
+
+    def set_ingress_drop(self, role: str, percent: float, match: str | Sequence[str]) -> None:
+        """Drop ``percent`` % of the packets matching ``match`` arriving at ``role``'s eth0 (replaces
+        any previous rule). ``match`` is an nft expression, e.g. ``udp dport 7448`` or ``ip saddr 10.0.0.2``;
+        percent 100 cuts the link.
+        """
+        if not 0.0 <= percent <= 100.0:
+            raise ValueError(f"percent must be in [0, 100], got {percent}")
+        reason = nft_unavailable_reason()
+        if reason:
+            raise NetnsError(["nft"], reason)
+        self.clear_ingress_drop(role)
+        # numgen random mod 10000 < N: loss in steps of 0.01 %
+        threshold = int(round(percent * 100))
+        drop = "drop" if threshold >= 10000 else f"numgen random mod 10000 < {threshold} drop"
+        rules = "".join(f"    {m} counter {drop}\n" for m in ([match] if isinstance(match, str) else match))
+        script = (
+            f"table netdev {self._table()} {{\n"
+            f"  chain ingress {{ type filter hook ingress device eth0 priority 0; policy accept;\n"
+            f"{rules}  }}\n}}\n"
+        )
+        self.ns_run(role, ["nft", "-f", "-"], input_text=script)
+
+    def clear_ingress_drop(self, role: str) -> None:
+        if shutil.which("nft") is not None:
+            self.ns_run(role, ["nft", "delete", "table", "netdev", self._table()], check=False)
+
+    def dropped_packets(self, role: str) -> int | None:
+        """Packets the ingress rule of ``role`` has dropped so far (None without a rule)."""
+        p = self.ns_run(role, ["nft", "list", "table", "netdev", self._table()], check=False)
+        if p.returncode != 0:
+            return None
+        counts = [int(x) for x in re.findall(r"counter packets (\d+)", p.stdout)]
+        return sum(counts) if counts else None
+
+
+def _ns_pids(ns: str) -> list[int]:
+    p = _run(["ip", "netns", "pids", ns], check=False)
+    return [int(x) for x in p.stdout.split()] if p.returncode == 0 else []
+
+
+def _kill_ns_pids(ns: str) -> None:
+    for pid in _ns_pids(ns):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def list_lab_namespaces() -> list[str]:
+    p = _run(["ip", "netns", "list"], check=False)
+    return [line.split()[0] for line in p.stdout.splitlines() if line.startswith(NS_PREFIX)]
+
+
+def cleanup_stale() -> list[str]:
+    """Delete namespaces (and their bridge) of labs whose owner process is gone. Returns their names."""
+    removed = []
+    for ns in list_lab_namespaces():
+        m = _NS_RE.match(ns)
+        if not m:
+            continue
+        owner = int(m.group(1))
+        if _pid_exists(owner):
+            continue
+        _kill_ns_pids(ns)
+        _run(["ip", "netns", "del", ns], check=False)
+        _run(["ip", "link", "del", f"slb{owner % 0xFFFF:x}"], check=False)
+        removed.append(ns)
+    return removed
+
+
+def _pid_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
