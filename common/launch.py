@@ -152,9 +152,9 @@ def run_loop(opts: RunOptions) -> dict:
             if missing:
                 log.warning("no liveliness from %s after 60 s; starting the robot anyway", ", ".join(missing))
             pg.spawn("robot", argv["robot"] + _zenoh_flags("robot", ports, opts.robot_id) + opts.extra_args.get("robot", []))
-            extra["ended_by"] = _supervise(opts, pg, monitor, duration, t_wall0 + wall_limit)
+            extra["ended_by"] = _supervise(opts, pg, monitor, duration, t_wall0 + wall_limit, extra)
             time.sleep(0.3)  # let the last truth/state samples arrive before the summary
-            extra["services"] = {n: {"argv": s.argv, "returncode_before_stop": s.returncode(),
+            extra["services"] = {n: {"argv": s.argv, "pid": s.pid, "returncode_before_stop": s.returncode(),
                                      "log_tail": s.log_tail(8) if s.returncode() not in (None, 0) else ""}
                                  for n, s in pg.services.items()}
         if "record" in names:
@@ -176,8 +176,9 @@ def _json_default(o):
         return str(o)
 
 
-def _supervise(opts: RunOptions, pg: ProcessGroup, monitor: RunMonitor, duration: float, deadline: float) -> str:
-    """Wait for the end of the run; returns why it ended."""
+def _supervise(opts: RunOptions, pg: ProcessGroup, monitor: RunMonitor, duration: float, deadline: float,
+               info: dict) -> str:
+    """Wait for the end of the run; returns why it ended (``info`` gets ``control_killed_at_s``)."""
     from tqdm import tqdm
 
     bar = tqdm(total=round(duration, 2), unit="s", desc=f"{opts.scenario}/{opts.controller}",
@@ -194,6 +195,7 @@ def _supervise(opts: RunOptions, pg: ProcessGroup, monitor: RunMonitor, duration
             if opts.kill_control_at is not None and killed_at is None and t >= opts.kill_control_at:
                 pg["control"].kill()
                 killed_at = t
+                info["control_killed_at_s"] = t
                 log.warning("killed the control process at sim t = %.2f s", t)
             if killed_at is not None and monitor.watchdog_stopped.is_set():
                 return "watchdog_stopped_after_control_kill"

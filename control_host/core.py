@@ -282,7 +282,8 @@ class ControlCore:
         v_cbf = v_nom
         if self.cbf is not None:
             res = self.cbf.filter(v_nom, target_eta, {j: eta for j, (eta, _w) in occluders.items()})
-            cbf_ms = 1e3 * float(res.solve_time_s)
+            if self.controller in _USES_CBF:  # timing of the filter only where it is in the loop
+                cbf_ms = 1e3 * float(res.solve_time_s)
             diag["h"] = {str(j): float(h) for j, h in res.h.items()}
             diag["active"] = [str(j) for j, a in res.active.items() if a]
             if self.controller in _USES_CBF:
