@@ -138,12 +138,26 @@ def recorded_controller(reader: BagReader) -> str:
 
 
 def clock_of(reader: BagReader) -> str:
-    """``lockstep`` (stamps are sim time) or ``realtime`` (wall clock), from metadata or the stamps."""
+    """``lockstep`` (stamps are sim time) or ``realtime`` (wall clock): metadata, else the robot/world
+    messages' own ``clock`` field, else guessed from the size of the stamps."""
     c = reader.info.get("clock")
     if c:
         return c
+    for _m, msg in reader.decoded("/robot/world")[:1]:
+        if msg.get("clock") in ("lockstep", "realtime"):
+            return msg["clock"]
     for m in reader.messages([k for k in reader.keys if k.endswith("/robot/truth")][:1]):
         return "lockstep" if m.publish_time_ns < 10**17 else "realtime"  # 1e17 ns ~ 3 years after epoch
+    return ""
+
+
+def perception_of(reader: BagReader) -> str:
+    """``rendered`` / ``synthetic``: metadata, else the perception/diag messages' ``mode``."""
+    p = reader.info.get("perception")
+    if p:
+        return p
+    for _m, msg in reader.decoded("/perception/diag")[:1]:
+        return str(msg.get("mode", ""))
     return ""
 
 
@@ -158,7 +172,7 @@ def summary_from_bag(reader: BagReader, scenario=None, progress: bool = False) -
         Keys(robot_id_of(reader)),
         scenario,
         recorded_controller(reader),
-        reader.info.get("perception", ""),
+        perception_of(reader),
         clock_of(reader),
     )
     session.play(progress)
