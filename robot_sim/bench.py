@@ -7,7 +7,8 @@ Measures, in one process:
 - ``truth``: one truth message (projection of every tag + exact distances), as the service builds it
   500 times per sim second.
 Each is repeated ``--repeats`` times over ``--seconds`` of sim time; medians and p99 are over repeats for
-rates and over per-step samples for step times. real_time_factor = sim seconds per wall second (median).
+rates and over per-step samples for step times. real_time_factor = sim seconds per wall second (median);
+real_time_factor_cpu = sim seconds per CPU second of the thread (what an unloaded core would give).
 """
 
 from __future__ import annotations
@@ -31,10 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _sim_run(name: str, seconds: float) -> tuple[float, np.ndarray, float]:
+    """(sim s per wall s, per-step wall times [s], sim s per CPU s of this thread)."""
     sim = Simulation(load_scenario(name))
     n = int(round(seconds * 1000))
     per_step = np.empty(n)
-    t_all = time.perf_counter()
+    t_all, cpu0 = time.perf_counter(), time.thread_time()
     for k in range(n):
         if k % 33 == 0:  # a new command each camera period, as the control host would send
             s = np.sin(k * 1e-3)
@@ -42,8 +44,8 @@ def _sim_run(name: str, seconds: float) -> tuple[float, np.ndarray, float]:
         t0 = time.perf_counter()
         sim.step(1)
         per_step[k] = time.perf_counter() - t0
-    wall = time.perf_counter() - t_all
-    return seconds / wall, per_step, sim.controller.measured_cam[1]
+    wall, cpu = time.perf_counter() - t_all, time.thread_time() - cpu0
+    return seconds / wall, per_step, seconds / max(cpu, 1e-9)
 
 
 def _reference(name: str, seconds: float) -> float:
@@ -67,10 +69,11 @@ def _truth(name: str, count: int = 500) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    rtf, steps, ref = [], [], []
+    rtf, rtf_cpu, steps, ref = [], [], [], []
     for _ in range(args.repeats):
-        r, per_step, _ = _sim_run(args.scenario, args.seconds)
+        r, per_step, r_cpu = _sim_run(args.scenario, args.seconds)
         rtf.append(r)
+        rtf_cpu.append(r_cpu)
         steps.append(per_step)
         ref.append(_reference(args.scenario, args.seconds))
     all_steps = np.concatenate(steps) * 1e6
@@ -84,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         "repeats": args.repeats,
         "real_time_factor": rtf_med,
         "real_time_factor_min": float(np.min(rtf)),
+        "real_time_factor_cpu": float(np.median(rtf_cpu)),  # sim s per CPU s (insensitive to load)
         "step_us_median": float(np.median(all_steps)),
         "step_us_p99": float(np.percentile(all_steps, 99)),
         "reference_mj_step_rtf": float(np.median(ref)),

@@ -57,7 +57,7 @@ def dh_chain(q) -> np.ndarray:
 CONFIGS = [
     np.zeros(7) + np.array([0, 0, 0, -1.0, 0, 1.0, 0]),  # q4, q6 moved inside their ranges
     np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4]),  # "ready"
-    np.array([0.1701, -0.1881, 0.254, -2.2881, 0.7364, 3.793, 1.7831]),  # scenarios' start
+    np.array([0.169, -0.056, 0.267, -2.6327, 0.5049, 4.2014, 2.1085]),  # scenarios' start
     np.array([1.2, 0.7, -1.5, -2.0, 2.1, 2.9, -2.5]),
     np.array([-2.0, -1.2, 2.5, -0.5, -2.3, 0.9, 2.9]),
 ]
