@@ -94,3 +94,33 @@ def test_bag_without_scenario_metadata_is_matched_by_its_world(tmp_path):
                     bag_scenario(r)
             else:
                 assert bag_scenario(r).name == "two-static"
+
+
+@pytest.mark.skipif(not (BAGS / "manifest.json").exists(), reason="shipped bags missing: run `make bags`")
+def test_shipped_bags_match_their_manifest():
+    from common.recording.bag import BagReader
+    from common.recording.shipped import SCENARIOS
+
+    entries = json.loads((BAGS / "manifest.json").read_text())
+    assert sorted(e["scenario"] for e in entries) == sorted(SCENARIOS)
+    total = 0
+    for e in entries:
+        path = BAGS / e["file"]
+        assert path.stat().st_size == e["bytes"]
+        total += e["bytes"]
+        with BagReader(path) as r:
+            assert r.counts == e["counts"]
+            assert r.scenario().name == e["scenario"]
+            assert r.info["controller"] == e["controller"] and r.info["shipped"] == "true"
+            assert r.verify() > sum(e["counts"].values())  # raw + attachment + Foxglove channels, CRC-checked
+    assert total < 10e6  # "a few MB in all"
+
+
+def test_report_cli_errors_clearly_on_an_unfinished_bag(tmp_path, capsys):
+    from common import cli
+
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(BAG.read_bytes()[:100_000] if BAG.exists() else b"\x89MCAP0\r\n" + bytes(100))
+    assert cli.main(["report", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "recover" in err
