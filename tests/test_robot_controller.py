@@ -14,6 +14,15 @@ from robot_sim.sim import Simulation
 from robot_sim.watchdog import CommandGate
 
 
+def _rodrigues(w) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = np.asarray(w) / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
 def drive(sim: Simulation, V, steps: int) -> None:
     """Command V every 10 ms (a controller at 100 Hz keeps the 100 ms watchdog fed) for ``steps`` ms."""
     for _ in range(steps // 10):
@@ -44,10 +53,16 @@ def test_constant_twist_is_tracked_within_2_percent(sim, twist):
         sim.step(1)
         worst = max(worst, np.linalg.norm(sim.controller.measured_cam - V) / np.linalg.norm(V))
     assert worst < 0.02
-    # and the camera really moved that way (first-order check of the integrated motion, camera frame)
-    p1, _ = sim.camera_pose()
-    if np.linalg.norm(V[3:]) == 0:
-        np.testing.assert_allclose(R0.T @ (p1 - p0), V[:3] * 1.2, rtol=0.02, atol=1e-4)
+    # and the camera really moved that way: integrate the ideal camera kinematics independently
+    # (p' = R v, R' = R [omega]x, twist in the camera frame) over the same 1.2 s and compare poses
+    p, R = p0.copy(), R0.copy()
+    for _ in range(1200):
+        p = p + R @ V[:3] * 1e-3
+        R = R @ _rodrigues(V[3:] * 1e-3)
+    p1, R1 = sim.camera_pose()
+    assert np.linalg.norm(p1 - p) < 0.02 * max(np.linalg.norm(V[:3]) * 1.2, 0.01)
+    angle = math.acos(min(1.0, (np.trace(R.T @ R1) - 1.0) / 2.0))
+    assert angle < 0.02 * max(np.linalg.norm(V[3:]) * 1.2, 0.01)
 
 
 def test_twist_tracking_error_decays_after_a_step(sim):
