@@ -464,3 +464,37 @@ def relaxed_distance_kkt(target, occluder, delta1: float = 0.1, delta2: float = 
         active_beta=sol.active_beta,
         kkt_residual=kkt_residual(p0, p1, np.maximum(z[2 : 2 + n0], 0), np.maximum(z[2 + n0 :], 0), d1, d2),
     )
+
+
+def check_supports_stacked(points, mask, delta1: float, delta2: float):
+    """Warm path of the relaxed QP for M pairs with N target and N occluder points, few numpy calls.
+
+    points (M,2,N,2): [:,0] the target points, [:,1] the occluder points [px]; mask (M,2,N) 0/1 supports
+    (e.g. last frame's). Solves the support system of every pair and checks its KKT conditions.
+    Returns (theta (M,2) [px], weights (M,2,N) = (alpha, beta), value (M,) [px^2], ok (M,) bool); rows
+    with ok False must be re-solved (:func:`solve_relaxed_batch`). No validation, no refinement
+    (relative KKT residual ~1e-10, ample for the CBF).
+    """
+    m = points.shape[0]
+    q = points * _SIGN  # signed points: alpha-part negated so both parts share one formula
+    dinv = np.array([1.0 / delta1, 1.0 / delta2])[None, :, None]
+    n = mask.sum(axis=2)[..., None]  # (M,2,1)
+    c = (mask[:, :, None, :] @ q)[:, :, 0, :] / n  # (M,2,2) support centroids (signed)
+    r = q - c[:, :, None, :]
+    wm = mask * dinv
+    rf = r.reshape(m, -1, 2)
+    A = (rf * wm.reshape(m, -1, 1)).transpose(0, 2, 1) @ rf  # Sigma_S / d1 + Sigma_T / d2
+    A[:, 0, 0] += 1.0
+    A[:, 1, 1] += 1.0
+    rhs = -(c[:, 0] + c[:, 1])  # c_S - c_T in unsigned coordinates
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 0, 1]
+    tr = (A[:, 0, 0] + A[:, 1, 1])[:, None]
+    theta = (tr * rhs - (A @ rhs[:, :, None])[:, :, 0]) / det[:, None]  # adj(A) = tr(A) I - A
+    f = (r @ theta[:, None, :, None])[..., 0] * dinv + 1.0 / n  # support formulas (M,2,N)
+    ok = np.where(mask > 0.0, -f, f).reshape(m, -1).max(axis=1) <= KKT_TOL
+    w = np.maximum(f, 0.0) * mask
+    value = (theta * theta).sum(axis=1) + ((w * w) * (1.0 / dinv)).reshape(m, -1).sum(axis=1)
+    return theta, w, value, ok
+
+
+_SIGN = np.array([-1.0, 1.0])[None, :, None, None]

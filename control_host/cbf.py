@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.geometry import solve_relaxed_batch
+from common.geometry import check_supports_stacked, solve_relaxed_batch
 from common.scenario import CbfSpec
 from common.validation import positive
 
@@ -192,6 +192,8 @@ class CbfFilter:
         self._bounds = None if params.v_max is None else np.asarray(params.v_max, dtype=float)
         self._qps: dict[tuple[int, bool], _Qp] = {}
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
+        self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
+        self._idx: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._v_prev = np.zeros(6)
 
     def _qp(self, n_cons: int, slack: bool) -> _Qp:
@@ -225,33 +227,30 @@ class CbfFilter:
         v = np.asarray(x[:6], dtype=float)
         return v if np.all(np.isfinite(v)) and n == x.shape[0] else None
 
-    # ------------------------------------------------------------------ jacobians (eq. 21)
-    def _jbar(self, e: np.ndarray):
-        """Jbar (N,2,6) and Sbar (N,2,3) of eq. (21) for points e (N,3); no validation."""
-        intr = self.intrinsics
-        fx, fy = intr.fx, intr.fy
-        ux = e[:, 0] - intr.cx
-        uy = e[:, 1] - intr.cy
-        iz = 1.0 / e[:, 2]
-        xn, yn = ux / fx, uy / fy
-        n = e.shape[0]
-        J = np.zeros((n, 2, 6))
-        J[:, 0, 0] = -fx * iz
-        J[:, 0, 2] = ux * iz
-        J[:, 0, 3] = fx * xn * yn
-        J[:, 0, 4] = -fx * (1.0 + xn * xn)
-        J[:, 0, 5] = fx * yn
-        J[:, 1, 1] = -fy * iz
-        J[:, 1, 2] = uy * iz
-        J[:, 1, 3] = fy * (1.0 + yn * yn)
-        J[:, 1, 4] = -fy * xn * yn
-        J[:, 1, 5] = -fy * xn
-        S = np.zeros((n, 2, 3))
-        S[:, 0, 0] = -fx * iz
-        S[:, 0, 2] = ux * iz
-        S[:, 1, 1] = -fy * iz
-        S[:, 1, 2] = uy * iz
-        return J, S
+    def _terms_single(self, v_nom, tgt, pts, j):
+        """Generic path for one occluder with its own point count (no stacking)."""
+        p = self.params
+        n0, n = tgt.shape[0], pts.shape[0]
+        val, al, be, th, *_ = solve_relaxed_batch(
+            tgt[:, :2], pts[None, :, :2], p.delta1, p.delta2, theta0=self._theta.get(j), refine=1
+        )
+        self._theta[j] = th[0]
+        allp = np.concatenate((tgt, pts))
+        J = self._jbar_flat(allp)
+        wsig = np.concatenate((al[0], -be[0]))
+        G = 2.0 * wsig[:, None] * th[0][None, :]  # (P,2)
+        psi1 = G.reshape(-1) @ J.reshape(-1, 6)
+        gs = np.einsum("pk,pkc->pc", G, J[:, :, :3])
+        h = val[0] - p.h_offset
+        psi0 = p.gamma * h - p.W * math.sqrt(n0 + n) * np.linalg.norm(gs)
+        if p.margin > 0.0:
+            delta = p.margin
+        else:
+            jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
+            speed = np.linalg.norm(jv, axis=1) + p.W * np.linalg.norm(J[:, :, :3], axis=(1, 2))
+            s = speed.max()
+            delta = p.sample_period_s * (p.gamma * np.linalg.norm(G) * s + 2.0 * s * s)
+        return np.array([h]), np.array([psi0]), psi1[None, :], np.array([delta])
 
     def _zero(self, flags, t0, h=None) -> CbfResult:
         return CbfResult(
@@ -281,8 +280,87 @@ class CbfFilter:
         except Exception as exc:  # never raise on a bad state: a stop is the safe answer
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
 
-    def _filter(self, v_nom, tgt, occ, t0) -> CbfResult:
+    def _jbar_flat(self, e: np.ndarray) -> np.ndarray:
+        """Jbar of eq. (21) for points e (P,3) as (P,2,6); its first three columns are Sbar."""
+        intr = self.intrinsics
+        fx, fy = intr.fx, intr.fy
+        ux = e[:, 0] - intr.cx
+        uy = e[:, 1] - intr.cy
+        iz = 1.0 / e[:, 2]
+        uxy = ux * uy
+        zero = np.zeros_like(ux)
+        cols = (
+            -fx * iz, zero, ux * iz, uxy * (1.0 / fy), -(fx + ux * ux * (1.0 / fx)), uy * (fx / fy),
+            zero, -fy * iz, uy * iz, fy + uy * uy * (1.0 / fy), uxy * (-1.0 / fx), ux * (-fy / fx),
+        )  # fmt: skip
+        return np.stack(cols, axis=1).reshape(-1, 2, 6)
+
+    def _index(self, m: int, n: int):
+        key = (m, n)
+        if key not in self._idx:
+            rows = np.repeat(np.arange(m), n)
+            cols = n + np.arange(m * n)
+            self._idx[key] = (rows, cols)
+        return self._idx[key]
+
+    def _distances_stacked(self, tgt, pts, ids):
+        """Relaxed distances of the target against M occluders with as many points: warm supports
+        checked in one vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
         p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        stacked = np.empty((m, 2, n, 2))
+        stacked[:, 0] = tgt[:, :2]
+        stacked[:, 1] = pts[:, :, :2]
+        warm = [self._support.get(j) for j in ids]
+        if all(x is not None and x.shape == (2, n) for x in warm):
+            theta, w, value, ok = check_supports_stacked(stacked, np.stack(warm), p.delta1, p.delta2)
+        else:
+            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
+            ok = np.zeros(m, dtype=bool)
+        if not ok.all():
+            bad = np.flatnonzero(~ok)
+            th0 = [self._theta.get(ids[k]) for k in bad]
+            theta0 = np.stack(th0) if all(t is not None for t in th0) else None
+            val, al, be, th, s, t, *_ = solve_relaxed_batch(
+                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, theta0=theta0, refine=1
+            )
+            theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
+            for k, b in enumerate(bad):
+                self._support[ids[b]] = np.stack((s[k], t[k]))
+        for k, j in enumerate(ids):
+            self._theta[j] = theta[k]
+        return theta, w, value
+
+    def _terms(self, v_nom, tgt, pts, ids):
+        """h (M,), psi_0 (M,), psi_1 (M,6), Delta (M,) of eqs. (32), (33) and Remark 6, vectorised."""
+        p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        n0 = tgt.shape[0]
+        allp = np.concatenate((tgt, pts.reshape(-1, 3)))
+        J = self._jbar_flat(allp)  # (P,2,6)
+        theta, w, value = self._distances_stacked(tgt, pts, ids)
+        wm = np.zeros((m, allp.shape[0]))  # signed weights: alpha on the target, -beta on own points
+        wm[:, :n0] = w[:, 0]
+        rows, cols = self._index(m, n)
+        wm[rows, cols] = -w[:, 1].ravel()
+        G = (2.0 * wm)[:, :, None] * theta[:, None, :]  # (M,P,2) = dF/deta (eq. 30 / Danskin)
+        psi1 = G.reshape(m, -1) @ J.reshape(-1, 6)  # (33b)
+        gs = G.transpose(1, 0, 2) @ J[:, :, :3]  # (P,M,3) blocks of dF/deta S_j
+        gs_norm = np.sqrt((gs * gs).sum(axis=(0, 2)))
+        h = value - p.h_offset
+        psi0 = p.gamma * h - (p.W * math.sqrt(n0 + n)) * gs_norm  # (33a)
+        if p.margin > 0.0:
+            delta = np.full(m, p.margin)
+        else:
+            jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
+            sn = J[:, :, :3]
+            speed = np.sqrt((jv * jv).sum(axis=1)) + p.W * np.sqrt((sn * sn).sum(axis=(1, 2)))
+            s = np.maximum(speed[:n0].max(), speed[n0:].reshape(m, n).max(axis=1))
+            grad_norm = np.sqrt((G * G).sum(axis=(1, 2)))
+            delta = p.sample_period_s * (p.gamma * grad_norm * s + 2.0 * s * s)
+        return h, psi0, psi1, delta
+
+    def _filter(self, v_nom, tgt, occ, t0) -> CbfResult:
         flags: list[str] = []
         if not occ:
             v = v_nom if self._bounds is None else np.clip(v_nom, -self._bounds, self._bounds)
@@ -290,49 +368,23 @@ class CbfFilter:
                 flags.append("bounded")
             self._v_prev = v
             return CbfResult(v, {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
-        Jt, St = self._jbar(tgt)
         ids = sorted(occ)
-        n0 = tgt.shape[0]
-        psi0, psi1, hval, margin = {}, {}, {}, {}
-        groups: dict[int, list[int]] = {}
-        for j in ids:
-            groups.setdefault(occ[j].shape[0], []).append(j)
-        for nj, members in groups.items():
-            pts = np.stack([occ[j] for j in members])  # (G,Nj,3)
-            warm = [self._theta.get(j) for j in members]
-            theta0 = np.stack(warm) if all(w is not None for w in warm) else None
-            value, alpha, beta, theta, *_ = solve_relaxed_batch(
-                tgt[:, :2], pts[:, :, :2], p.delta1, p.delta2, theta0=theta0
-            )
-            Jo, So = self._jbar(pts.reshape(-1, 3))
-            Jo = Jo.reshape(len(members), nj, 2, 6)
-            So = So.reshape(len(members), nj, 2, 3)
-            gt = 2.0 * alpha[:, :, None] * theta[:, None, :]  # (G,N0,2) dF/deta_0
-            go = -2.0 * beta[:, :, None] * theta[:, None, :]  # (G,Nj,2)
-            p1 = np.einsum("gik,ikc->gc", gt, Jt) + np.einsum("glk,glkc->gc", go, Jo)
-            gs_t = np.einsum("gik,ikc->gic", gt, St)  # (G,N0,3) blocks of dF/deta S_j
-            gs_o = np.einsum("glk,glkc->glc", go, So)
-            gs_norm = np.sqrt(np.einsum("gic,gic->g", gs_t, gs_t) + np.einsum("glc,glc->g", gs_o, gs_o))
-            h = value - p.h_offset
-            p0 = p.gamma * h - p.W * math.sqrt(n0 + nj) * gs_norm
-            if p.margin > 0.0:
-                dm = np.full(len(members), p.margin)
-            else:
-                speed_t = np.linalg.norm(Jt @ v_nom, axis=1) + p.W * np.linalg.norm(St, axis=(1, 2), ord=2)
-                speed_o = np.linalg.norm(Jo @ v_nom, axis=-1) + p.W * np.linalg.norm(
-                    So.reshape(-1, 2, 3), axis=(1, 2), ord=2
-                ).reshape(len(members), nj)
-                s = np.maximum(speed_t.max(), speed_o.max(axis=1))
-                grad_norm = np.sqrt(np.einsum("gik,gik->g", gt, gt) + np.einsum("glk,glk->g", go, go))
-                dm = p.sample_period_s * (p.gamma * grad_norm * s + 2.0 * s * s)
-            for k, j in enumerate(members):
-                self._theta[j] = theta[k].copy()
-                hval[j], psi0[j], psi1[j], margin[j] = float(h[k]), float(p0[k]), p1[k].copy(), float(dm[k])
         for j in list(self._theta):
             if j not in occ:
-                del self._theta[j]
-        rows = np.stack([psi1[j] for j in ids])
-        rhs = np.array([margin[j] - psi0[j] for j in ids])
+                self._theta.pop(j, None)
+                self._support.pop(j, None)
+        sizes = {occ[j].shape[0] for j in ids}
+        if len(sizes) == 1 and tgt.shape[0] in sizes:
+            h_a, psi0_a, psi1_a, delta_a = self._terms(v_nom, tgt, np.stack([occ[j] for j in ids]), ids)
+        else:  # mixed point counts: one pass per occluder (the stacked form needs N0 = Nj)
+            parts = [self._terms_single(v_nom, tgt, occ[j], j) for j in ids]
+            h_a, psi0_a, psi1_a, delta_a = (np.concatenate([x[k] for x in parts]) for k in range(4))
+        hval = {j: float(h_a[k]) for k, j in enumerate(ids)}
+        psi0 = {j: float(psi0_a[k]) for k, j in enumerate(ids)}
+        psi1 = {j: psi1_a[k] for k, j in enumerate(ids)}
+        margin = {j: float(delta_a[k]) for k, j in enumerate(ids)}
+        rows = psi1_a
+        rhs = delta_a - psi0_a
         norms = np.linalg.norm(rows, axis=1)
         scale = np.where(norms > 1e-12, norms, 1.0)
         rows_n = rows / scale[:, None]

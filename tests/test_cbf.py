@@ -58,18 +58,39 @@ def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy
     target = tag((cx, cy), ht, zt)
     occ = tag((cx + dx, cy + dy), ho, zo)
     v_nom = np.asarray(v)
-    res = f.filter(v_nom, target, {3: occ})
+    jitter = np.array([1.5, -0.7, 0.0])
+    f.filter(v_nom, target + jitter, {3: occ - jitter, 5: occ + [300.0, 0.0, 0.0]})  # warms the supports
+    res = f.filter(v_nom, target, {3: occ, 5: occ + [300.0, 0.0, 0.0]})  # the warm (stacked) path
     h, psi0, psi1 = reference_psi(params, target, occ, v_nom)
     assert res.h[3] == pytest.approx(h, rel=1e-9, abs=1e-6)
     assert res.psi0[3] == pytest.approx(psi0, rel=1e-6, abs=1e-6)
     np.testing.assert_allclose(res.psi1[3], psi1, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(psi1).max()))
     assert not res.nonfinite
     if not res.infeasible:
+        _, psi0b, psi1b = reference_psi(params, target, occ + [300.0, 0.0, 0.0], v_nom)
+        assert psi0b + psi1b @ res.v_cbf - params.margin >= -1e-6 * max(1.0, np.linalg.norm(psi1b))
         lhs = psi0 + psi1 @ res.v_cbf - params.margin
         assert lhs >= -1e-6 * max(1.0, np.linalg.norm(psi1))  # (37) holds to 1e-6 (normalised row)
         assert np.all(np.abs(res.v_cbf) <= np.asarray(params.v_max) + 1e-9)
-        if psi0 + psi1 @ v_nom - params.margin >= 0.0:
+        if min(psi0 + psi1 @ v_nom, psi0b + psi1b @ v_nom) >= params.margin and np.all(
+            np.abs(v_nom) <= np.asarray(params.v_max)
+        ):
             np.testing.assert_array_equal(res.v_cbf, v_nom)  # nominal already safe: passed unchanged
+
+
+def test_mixed_point_counts_use_the_generic_path():
+    params = CbfParams(d_min=20.0, margin=10.0)
+    f = CbfFilter(params, INTR)
+    target = tag((600.0, 360.0), 50.0, 0.6)
+    tri = tag((760.0, 360.0), 30.0, 0.4)[:3]
+    quad = tag((400.0, 360.0), 30.0, 0.4)
+    v_nom = np.array([0.01, 0.02, 0.0, 0.0, 0.1, 0.0])
+    res = f.filter(v_nom, target, {1: tri, 2: quad})
+    for j, occ in ((1, tri), (2, quad)):
+        h, psi0, psi1 = reference_psi(params, target, occ, v_nom)
+        assert res.h[j] == pytest.approx(h, rel=1e-9)
+        assert res.psi0[j] == pytest.approx(psi0, rel=1e-6)
+        np.testing.assert_allclose(res.psi1[j], psi1, rtol=1e-6, atol=1e-6 * np.abs(psi1).max())
 
 
 def test_active_constraint_is_the_exact_projection():
