@@ -19,7 +19,7 @@ from common.errors import SightlineError
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "bags"
 SCENARIOS = ("one-static", "two-static", "three-static", "dynamic")
-DEFAULT_DURATION_S = 8.0  # [s] of sim time per bag
+DEFAULT_DURATION_S = 6.0  # [s] of sim time per bag (15 s runs would be ~14 MB for the four)
 
 
 def bag_name(scenario: str, controller: str) -> str:
