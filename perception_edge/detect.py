@@ -36,6 +36,7 @@ from perception_edge.refine import refine_quads
 ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
 STRATEGIES = ("tracked", "full")
 ROI_GROW, ROI_MARGIN_PX = 0.25, 16.0  # tracked box = last quad's box grown by 25 % of its side + 16 px
+LOST_GROW = 0.5  # box of a recently lost tag: grown by 50 % of its side + 16 px
 SMALL_PERIMETER_RATE = 0.35  # max perimeter / max(w, h) of the full-res small-tag pass (110 px at 1280)
 
 
@@ -100,6 +101,7 @@ class TagDetector:
         refine: bool = True,
         strategy: str = "tracked",
         full_every: int = 10,
+        keep_lost: int = 30,
         default_size_m: float = 0.1,
     ):
         if strategy not in STRATEGIES:
@@ -115,11 +117,16 @@ class TagDetector:
         self.full_every = max(1, int(full_every))
         self.default_size_m = default_size_m
         self.stats = DetectorStats()
-        self._previous: dict[int, np.ndarray] = {}
+        self.keep_lost = int(keep_lost)
+        self._previous: dict[int, np.ndarray] = {}  # tags of the last frame: quad [px]
+        self._before: dict[int, np.ndarray] = {}  # the same tags one frame earlier (velocity)
+        self._lost: dict[int, tuple[np.ndarray, int]] = {}  # recently lost tags: last quad, frames since
         self._since_full = self.full_every  # first frame: full search
 
     def _detect_in(self, image, found: dict[int, np.ndarray], scale: int = 1, offset=(0, 0), small=False, roi=False):
         """Detect in ``image`` shrunk by ``scale`` (INTER_AREA); quads back in full-res pixels."""
+        if min(image.shape[:2]) < 8 * scale:
+            return  # an (almost) empty box at the image border
         if scale > 1:
             image = cv2.resize(image, (image.shape[1] // scale, image.shape[0] // scale), interpolation=cv2.INTER_AREA)
         detector = self._aruco_roi if roi else self._aruco_small if small else self._aruco
@@ -135,34 +142,60 @@ class TagDetector:
         """Coarse quads by id.
 
         * search frames (strategy ``full``; ``tracked``: every ``full_every`` frames, when nothing is
-          tracked, or after a tracked tag was lost): whole image at 1/2 resolution (INTER_AREA; tags
-          of side >= ~40 px), 1/4 resolution (large tags, whose cells full-res adaptive thresholds of
-          <= 23 px miss) and full resolution for small tags (side <= ~110 px);
-        * tracked frames: only inside the box of each of last frame's tags (grown by 25 % + 16 px for
-          motion), at a resolution that brings the tag to ~50-100 px. A new tag therefore shows up
-          within ``full_every`` frames (1/3 s at 30 Hz by default).
+          tracked, and in the same frame when a tracked tag is not found in its box): the whole image
+          at 1/2 resolution (INTER_AREA; tags of side >= ~40 px), 1/4 resolution (large tags, whose
+          cells full-res adaptive thresholds of <= 23 px miss) and full resolution for small tags
+          (side <= ~110 px);
+        * tracked frames: only inside the box of each of last frame's tags (moved by its last
+          frame-to-frame motion, grown by 25 % + 16 px) and of each tag lost in the last
+          ``keep_lost`` frames (grown by 50 %), at a resolution that brings the tag to ~50-100 px.
+          A new tag shows up within ``full_every`` frames (1/3 s at 30 Hz by default), a tag that
+          re-emerges where it was hidden at once.
         """
         found: dict[int, np.ndarray] = {}
         h, w = image.shape
         self._since_full += 1
-        if self.strategy == "full" or self._since_full >= self.full_every or not self._previous:
-            self._detect_in(image, found, scale=2)
-            self._detect_in(image, found, scale=4)
-            self._detect_in(image, found, small=True)
-            self._since_full = 0
-            self.stats.full_searches += 1
+        if self.strategy == "full" or self._since_full >= self.full_every or not (self._previous or self._lost):
+            self._search_all(image, found)
             return found
-        for tag_id, quad in self._previous.items():
+        boxes = [(i, self._predicted(i, q), ROI_GROW) for i, q in self._previous.items()]
+        boxes += [(i, q, LOST_GROW) for i, (q, _) in self._lost.items() if i not in self._previous]
+        for tag_id, quad, grow in boxes:
             if tag_id in found:
                 continue
-            x0, y0, x1, y1 = _bbox(quad, ROI_GROW, ROI_MARGIN_PX, w, h)
+            x0, y0, x1, y1 = _bbox(quad, grow, ROI_MARGIN_PX, w, h)
             side = float(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).max())
             scale = 1 if side < 100 else 2 if side < 200 else 4
             self.stats.roi_searches += 1
             self._detect_in(image[y0:y1, x0:x1], found, scale=scale, offset=(x0, y0), roi=True)
-        if not self._previous.keys() <= found.keys():
-            self._since_full = self.full_every  # a tag was lost: search the whole next frame
+        if not self._previous.keys() <= found.keys():  # a tracked tag left its box: search everything now
+            self._search_all(image, found)
         return found
+
+    def _search_all(self, image: np.ndarray, found: dict[int, np.ndarray]) -> None:
+        self._detect_in(image, found, scale=2)
+        self._detect_in(image, found, scale=4)
+        self._detect_in(image, found, small=True)
+        self._since_full = 0
+        self.stats.full_searches += 1
+
+    def _predicted(self, tag_id: int, quad: np.ndarray) -> np.ndarray:
+        """Constant-velocity guess of this frame's quad from the last two frames [px]."""
+        before = self._before.get(tag_id)
+        return quad if before is None else 2.0 * quad - before
+
+    def _remember(self, detections: list[Detection]) -> None:
+        """Last frame's tags, and the boxes of tags lost during the last ``keep_lost`` frames (a target
+        hidden by an occluder is searched where it disappeared, so it is re-found the frame it re-emerges)."""
+        current = {d.tag_id: d.corners for d in detections}
+        for tag_id, quad in self._previous.items():
+            if tag_id not in current:
+                self._lost[tag_id] = (quad, 0)
+        self._lost = {
+            i: (q, n + 1) for i, (q, n) in self._lost.items() if i not in current and n + 1 <= self.keep_lost
+        }
+        self._before = {i: q for i, q in self._previous.items() if i in current}
+        self._previous = current
 
     def detect(
         self, image: np.ndarray, intrinsics: CameraIntrinsics, sizes: Mapping[int, float] | None = None
@@ -195,7 +228,7 @@ class TagDetector:
             if det is not None:
                 out.append(det)
                 self.stats.per_id[tag_id] = self.stats.per_id.get(tag_id, 0) + 1
-        self._previous = {d.tag_id: d.corners for d in out}
+        self._remember(out)
         return out
 
     def _pose(self, tag_id: int, corners: np.ndarray, size_m: float, K: np.ndarray, refined: bool):

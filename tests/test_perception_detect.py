@@ -186,3 +186,20 @@ def test_blur_and_noise_degrade_gracefully():
             assert det.refined
             errors += list(np.linalg.norm(det.corners - _truth(view)[0], axis=1))
     assert np.median(errors) <= 0.2 and max(errors) <= 1.0
+
+
+def test_target_reemerging_from_occlusion_is_found_at_once(renderer):
+    det = TagDetector({0: 0.1, 1: 0.1}, full_every=1000)  # no periodic whole-image search
+    path = [0.25, 0.20, 0.10, 0.05, 0.0, 0.0, 0.05, 0.10, 0.15, 0.20]  # occluder x [m]: over and back
+    seen = []
+    for x in path:
+        view = parse_world(_occlusion_scene(x))
+        seen.append(0 in [d.tag_id for d in det.detect(renderer.render(view), view.intrinsics)])
+        covered = tag_visibility(view)[0].covered
+        if covered == 0.0:
+            assert seen[-1], (x, "uncovered target must be reported")
+        elif covered > 0.15:
+            assert not seen[-1], (x, covered)
+    assert seen[0] and not seen[4] and seen[-1]
+    # the first frame, and the frames where a tracked tag left its box (the occluder moves 65 px a frame)
+    assert det.stats.full_searches < len(path)
