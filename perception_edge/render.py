@@ -33,7 +33,7 @@ ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
 PRINTED_CELLS = TAG_CELLS + 2 * QUIET_CELLS  # 10 cells across the printed tag
 NEAR_M = 0.02  # tags with a printed corner nearer than this are not drawn (no near-plane clipping) [m]
 BACK_GREY = 110  # grey level of a tag plate seen from behind
-NOISE_BANK = 6  # pre-drawn noise fields
+NOISE_BANK = 4  # pre-drawn noise fields
 MAX_CELL_PX = 64  # texture cell size cap [px]
 
 
@@ -74,7 +74,7 @@ class TagRenderer:
             bg = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
             mid = cv2.resize(rng.normal(0, 12, size=(height // 6, width // 6)).astype(np.float32), (width, height))
             bg = np.clip(bg + mid, 0, 255).astype(np.uint8)
-            self._backgrounds[key] = bg
+            self._backgrounds = {key: bg}  # one image size at a time: a size change frees the old assets
         return bg
 
     def _noise_field(self, width: int, height: int) -> np.ndarray:
@@ -85,7 +85,7 @@ class TagRenderer:
                 n = np.empty((height, width), np.int16)
                 cv2.randn(n, 0, float(self.spec.image_noise))
                 bank.append(n)
-            self._noise[(width, height)] = bank
+            self._noise = {(width, height): bank}
         return bank[int(self.rng.integers(len(bank)))]
 
     # -- drawing -------------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from collections import Counter, deque
 
 import numpy as np
 
-from common.errors import DecodeError
+from common.errors import DecodeError, TransportError
 from common.features_wire import encode_attachment, encode_frame
 from common.protocol import now_ns, pack
 from common.scenario import Scenario, load_scenario
@@ -223,7 +223,10 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    session = zenoh.open(config_from_args(args))
+    try:
+        session = zenoh.open(config_from_args(args))
+    except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, ...
+        raise TransportError(f"cannot open the Zenoh session: {exc}") from None
     service = PerceptionService(session, keys, pipeline, args.diag_period).start()
     log.info("perception (%s) up: %s -> %s", args.pipeline, keys.robot_world, keys.perception_features)
     try:

@@ -19,6 +19,7 @@ from common.protocol import finite_floats, unpack
 from common.tags import QUIET_CELLS, TAG_CELLS, matrix_to_quat, quat_to_matrix, tag_corners_local
 
 MAX_TAGS = 64
+MAX_SIDE_PX = 4096  # larger images are refused (the renderer's buffers scale with the image)
 
 
 @dataclass(frozen=True)
@@ -101,8 +102,8 @@ def parse_world(message) -> WorldView:
     intr_d = _table(msg, "intrinsics")
     try:
         vals = {k: _num(intr_d, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
-        if not (vals["width"].is_integer() and vals["height"].is_integer()) or max(vals["width"], vals["height"]) > 8192:
-            raise DecodeError("bad_field", "intrinsics width/height must be integers <= 8192")
+        if not (vals["width"].is_integer() and vals["height"].is_integer()) or max(vals["width"], vals["height"]) > MAX_SIDE_PX:
+            raise DecodeError("bad_field", f"intrinsics width/height must be integers <= {MAX_SIDE_PX}")
         vals["width"], vals["height"] = int(vals["width"]), int(vals["height"])
         intr = CameraIntrinsics(**vals)
     except SightlineError as exc:

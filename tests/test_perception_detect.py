@@ -203,3 +203,26 @@ def test_target_reemerging_from_occlusion_is_found_at_once(renderer):
     assert seen[0] and not seen[4] and seen[-1]
     # the first frame, and the frames where a tracked tag left its box (the occluder moves 65 px a frame)
     assert det.stats.full_searches < len(path)
+
+
+def test_random_worlds_never_raise():
+    # edge-on, huge, tiny, behind/at the camera, odd intrinsics: the edge must survive all of them
+    from common.tags import quat_to_matrix
+
+    rng = np.random.default_rng(0)
+    pipe = EdgePipeline("rendered")
+    for k in range(60):
+        tags = []
+        for i in range(int(rng.integers(0, 5))):
+            q = rng.normal(size=4)
+            p = rng.normal(size=3) * [0.5, 0.5, 1.0] + [0, 0, rng.choice([0.0, 0.5, 1.0])]
+            if k % 7 == 0:
+                p[2] = rng.uniform(-0.01, 0.05)
+            tags.append(PlacedTag(i, float(rng.uniform(0.005, 1.0)), p, quat_to_matrix(q / np.linalg.norm(q))))
+        w, h = int(rng.integers(16, 800)), int(rng.integers(16, 600))
+        intr = CameraIntrinsics(float(rng.uniform(50, 2000)), float(rng.uniform(50, 2000)),
+                                float(rng.uniform(-100, w + 100)), float(rng.uniform(-100, h + 100)), w, h)
+        result = pipe.process(world_message(tags, intr, stamp_ns=k))
+        assert result.capture_ns == k
+        for r in result.records:
+            assert np.all(np.isfinite(r.corners_array)) and r.position[2] > 0
