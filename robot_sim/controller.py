@@ -12,8 +12,9 @@ rotation of the frame: d/dt (R v) = omega x (R v) for a constant camera-frame co
 pseudo-inverse (W: joint weights going to ~0 within ``limit_band`` of a position limit, so the task moves
 to the other joints; lambda grows when the smallest singular value of the weighted Jacobian drops below
 ``singular_sigma``), N = I - J^+ J, and qdd_posture a PD pull of the redundant joint towards the posture.
-The task acceleration is bounded (``task_accel_max``) and the camera speed is capped at the commanded
-speed + ``speed_margin``: a command the arm cannot follow (singularity, limits) degrades into slow,
+The task acceleration is bounded (``task_accel_max``), joint speeds while tracking stay below
+``track_speed_fraction`` x the FR3 limits, and the camera speed is capped at the commanded speed +
+``speed_margin``: a command the arm cannot follow (singularity, limits) degrades into slow,
 smooth motion instead of violent motion.
 
 Saturation, in this order: the joint acceleration is limited so that the next joint velocity stays within
@@ -53,6 +54,7 @@ class ControllerGains:
     max_damping: float = 2.5e-3  # lambda^2 at a singularity (lambda = 0.05)
     task_accel_max: tuple[float, float] = (2.0, 6.0)  # bound on the task accel [m/s^2, rad/s^2]
     speed_margin: tuple[float, float] = (0.05, 0.2)  # camera speed cap above the command [m/s, rad/s]
+    track_speed_fraction: float = 0.6  # joint speeds while tracking are kept below this x DQ_MAX
 
 
 class VelocityController:
@@ -95,6 +97,7 @@ class VelocityController:
         self._qlo = Q_MIN + self.g.limit_margin
         self._qhi = Q_MAX - self.g.limit_margin
         self._two_a = 2.0 * np.minimum(DDQ_MAX, self.g.accel_limit)
+        self._dq_track = self.g.track_speed_fraction * DQ_MAX  # joint speed budget while tracking [rad/s]
         self._qdd_cap = 2.0 * DDQ_MAX  # transient bound on commanded joint acceleration [rad/s^2]
 
     # --- mode switches ---------------------------------------------------------------------------
@@ -172,8 +175,8 @@ class VelocityController:
         """Bound qdd so that the next dq respects the velocity limits, the position-limit braking envelope
         |dq| <= sqrt(2 a d) (d: distance to the limit margin) and a Cartesian speed cap (commanded speed
         + ``speed_margin``): near singularities the camera must not move much faster than commanded."""
-        hi = np.minimum(DQ_MAX, np.sqrt(d_hi * self._two_a))
-        lo = np.minimum(DQ_MAX, np.sqrt(d_lo * self._two_a))
+        hi = np.minimum(self._dq_track, np.sqrt(d_hi * self._two_a))
+        lo = np.minimum(self._dq_track, np.sqrt(d_lo * self._two_a))
         dq_next = np.maximum(np.minimum(dq + qdd * self.dt, hi), -lo)
         v = (J @ dq_next).reshape(2, 3)
         speed = np.sqrt((v * v).sum(axis=1))  # |v| [m/s], |omega| [rad/s] of the camera

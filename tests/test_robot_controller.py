@@ -100,12 +100,14 @@ def test_joint_and_torque_limits_hold_when_commanded_into_a_limit(sim):
 def test_singular_stretch_degrades_smoothly(sim):
     # drive the camera away from the base until the arm is stretched out: no violent motion, bounded speeds
     V = np.array([0.0, 0.0, 0.3, 0.0, 0.0, 0.0])  # along the optical axis = world +x (away from the base)
-    speed = []
+    speed, spin = [], []
     for _ in range(4000):
         sim.set_command(V)
         sim.step(1)
         speed.append(np.linalg.norm(sim.controller.measured_cam[:3]))
-    assert max(speed) < 0.8  # bounded: a transient overshoot while crossing the singular region
+        spin.append(np.linalg.norm(sim.controller.measured_cam[3:]))
+    assert max(spin) < 0.25  # no rotation was commanded: at most the 0.2 rad/s speed-cap margin
+    assert max(speed) < 0.35  # never much faster than commanded, also while crossing the singular region
     assert speed[-1] < 0.1  # at the workspace boundary it has slowed down
     assert np.all(np.abs(sim.data.qvel[:7]) < DQ_MAX)
 
