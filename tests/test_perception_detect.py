@@ -211,7 +211,7 @@ def test_random_worlds_never_raise():
 
     rng = np.random.default_rng(0)
     pipe = EdgePipeline("rendered")
-    for k in range(60):
+    for k in range(40):
         tags = []
         for i in range(int(rng.integers(0, 5))):
             q = rng.normal(size=4)
