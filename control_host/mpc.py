@@ -25,6 +25,7 @@ from common.camera import CameraIntrinsics
 from common.scenario import MpcSpec
 from control_host.mpc_model import centred, dual_init, propagate_fixed_depth_np, propagate_np
 from control_host.mpc_problem import N0, Built, ProblemConfig, build_fast, build_reference, param_layout
+from control_host.mpc_sqp import GaussNewtonSqp, limit_blas_threads
 
 ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -46,6 +47,8 @@ class MpcParams:
     formulation: str = "fast"  # "fast" (ours) | "reference" (the paper's transcription, cold)
     warm_start: bool = True  # shifted previous primal + dual (fast only)
     tol: float = 1e-6  # IPOPT tol
+    solver: str = "sqp"  # fast formulation: "sqp" (Gauss-Newton SQP + quadprog, IPOPT rescue) | "ipopt"
+    sqp_max_iter: int = 15
 
     @classmethod
     def from_spec(cls, spec: MpcSpec, d_min: float, **overrides) -> MpcParams:
@@ -107,6 +110,9 @@ class Mpc:
         self._prev: dict | None = None  # last accepted solution (V, per-id blocks, duals)
         self._V_prev: np.ndarray | None = None  # last returned plan (N,6), also after fallbacks
         self._build_s = 0.0  # accumulated problem build time [s]
+        self._sqp: dict[int, GaussNewtonSqp] = {}
+        if params.solver == "sqp":
+            limit_blas_threads(1)
 
     # ----------------------------------------------------------------------------------------------
     def problem(self, occ_points: tuple[int, ...], warm: bool | None = None) -> Built:
@@ -186,7 +192,7 @@ class Mpc:
         V_seq[-1] = 0.0
         # fixed depths z(n|k): Euler (11) with the previous plan (Remark 2); also the warm-start geometry
         objs = [(centred(tgt, intr), tw)] + [(centred(e, intr), w) for e, w in occ.values()]
-        preds = [propagate_np(e, w, V_seq, p.dt, intr) for e, w in objs]
+        preds = self._propagate_all(objs, V_seq)
         lay = param_layout(N, occ_points)
         par = np.empty(lay["size"].stop)
         par[lay["tgt_uv"]] = objs[0][0][:, :2].ravel()
@@ -200,22 +206,18 @@ class Mpc:
 
         warm = warm_start and p.warm_start and p.formulation == "fast" and self._prev is not None
         prob = self.problem(occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False)
-        preds0 = preds if warm else [propagate_np(e, w, np.zeros((N, 6)), p.dt, intr) for e, w in objs]
+        preds0 = preds if warm else self._propagate_all(objs, np.zeros((N, 6)))
         x0, lam_x0, lam_g0 = self._initial_guess(prob, ids, preds, preds0, V_seq, warm)
-        sol = prob.solver(x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg,
-                          lam_x0=lam_x0, lam_g0=lam_g0)
-        stats = prob.solver.stats()
-        status, iters = str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1))
-        x = np.asarray(sol["x"]).ravel()
-        g = np.asarray(sol["g"]).ravel()
+        x, g, f, lam_x, lam_g, status, iters, how = self._run(prob, x0, lam_x0, lam_g0, par, self._ball_guess(ids))
         elapsed = time.perf_counter() - t0 - self._build_s
-        if status not in ACCEPTED:
-            return self._fallback(f"solver_failed: {status}", t0, (tgt, tw, occ_all, des), iters)
+        state = (tgt, tw, occ_all, des)
+        if x is None:
+            return self._fallback(f"solver_failed: {status}", t0, state, iters)
         viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
         if not np.all(np.isfinite(x)) or viol > 1e-4:
-            return self._fallback(f"bad_solution: violation {viol:.3g}", t0, (tgt, tw, occ_all, des), iters)
+            return self._fallback(f"bad_solution: violation {viol:.3g}", t0, state, iters)
         if elapsed > p.time_budget_s:
-            return self._fallback(f"late: {elapsed * 1e3:.1f} ms", t0, (tgt, tw, occ_all, des), iters)
+            return self._fallback(f"late: {elapsed * 1e3:.1f} ms", t0, state, iters)
         V = x[prob.idx_V]
         blocks = x[prob.idx_occ]  # (M,N,5)
         dual_bounds = {k: -blocks[j, :, 2] - blocks[j, :, 3] for j, k in enumerate(ids)}
@@ -223,26 +225,87 @@ class Mpc:
         unavoidable = [k for k in ids if slack[k][0] >= p.d_min - 0.5]
         if unavoidable:  # the hulls are predicted to touch at the very next stage whatever V does
             return self._fallback(f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})",
-                                  t0, (tgt, tw, occ_all, des), iters)
+                                  t0, state, iters)
         pred = np.asarray(prob.predicted(x, par)).reshape(2, N + 1, N0)
         pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
         c = np.array([intr.cx, intr.cy])
-        pred_occ = {k: propagate_fixed_depth_np(objs[j + 1][0][:, :2], objs[j + 1][1], preds[j + 1][:N, :, 2], V,
-                                                p.dt, intr) + c for j, k in enumerate(ids)}
+        pred_occ = self._predict_occluders(objs, preds, V) if ids else []
+        pred_occ = {k: pred_occ[j] + c for j, k in enumerate(ids)}
         depths = {"target": preds[0][:N, :, 2].copy(), **{k: preds[j + 1][:N, :, 2].copy() for j, k in enumerate(ids)}}
         self._prev = {"ids": ids, "V": V.copy(), "blocks": {k: blocks[j].copy() for j, k in enumerate(ids)},
-                      "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel(),
-                      "prob": prob}
+                      "lam_x": lam_x, "lam_g": lam_g, "prob": prob,
+                      "ball": {k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {}}
         self._V_prev = V.copy()
-        flags = ("warm",) if warm else ("cold",)
+        flags = (("warm",) if warm else ("cold",)) + how
         if culled:
             flags += ("occluders_truncated",)
         if any(np.any(s > 1e-3) for s in slack.values()):
             flags += ("slack_active",)
         return MpcResult(V=V, v0=V[0].copy(), predicted_target=pred_abs, dual_bounds=dual_bounds, slack=slack,
                          status=status, success=True, fallback=False, iterations=iters,
-                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=flags, objective=float(sol["f"]),
+                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=flags, objective=f,
                          culled=culled, predicted_occluders=pred_occ, depths=depths)
+
+    def _run(self, prob: Built, x0, lam_x0, lam_g0, par, ball_mult0):
+        """Solve: Gauss-Newton SQP (+ exact certificate polish), IPOPT if the SQP does not converge.
+        Returns (x, g, f, lam_x, lam_g, status, iterations, how-flags); x is None on failure."""
+        p = self.params
+        iters, how = 0, ()
+        self._ball = None
+        if p.solver == "sqp" and prob.gn is not None:
+            sqp = self._sqp.get(id(prob))
+            if sqp is None:
+                sqp = self._sqp[id(prob)] = GaussNewtonSqp(prob, p.d_min, max_iter=p.sqp_max_iter)
+            out = sqp.solve(x0, par, ball_mult0)
+            iters = out.iterations
+            if out.converged:
+                x = out.x
+                r, g = (np.asarray(v).ravel() for v in sqp.fr(x, par))
+                viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
+                if viol <= 1e-6:
+                    self._ball = out.ball_mult
+                    zx, zg = np.zeros_like(x), np.zeros_like(g)
+                    return x, g, float(r @ r), zx, zg, "sqp_converged", iters, ("sqp",)
+            how = ("ipopt_rescue",)
+            x0 = out.x  # IPOPT continues from the SQP iterate
+        sol = prob.solver(x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg,
+                          lam_x0=lam_x0, lam_g0=lam_g0)
+        stats = prob.solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        iters += int(stats.get("iter_count", 0))
+        if status not in ACCEPTED:
+            return None, None, None, None, None, status, iters, how
+        x = np.asarray(sol["x"]).ravel()
+        return (x, np.asarray(sol["g"]).ravel(), float(sol["f"]), np.asarray(sol["lam_x"]).ravel(),
+                np.asarray(sol["lam_g"]).ravel(), status, iters, how + ("ipopt",))
+
+    def _propagate_all(self, objs, V_seq) -> list:
+        """Euler (11) of every object's points at once (one stacked array); list of (N+1,Nj,3)."""
+        e = np.concatenate([o[0] for o in objs])
+        w = np.concatenate([o[1] for o in objs])
+        out = propagate_np(e, w, V_seq, self.params.dt, self.intr)
+        cuts = np.cumsum([0] + [o[0].shape[0] for o in objs])
+        return [out[:, cuts[k]:cuts[k + 1]] for k in range(len(objs))]
+
+    def _predict_occluders(self, objs, preds, V) -> list:
+        """Occluder points (N+1,Nj,2) centred, with the problem's own model (depths held fixed)."""
+        N = self.params.horizon
+        uv = np.concatenate([o[0][:, :2] for o in objs[1:]])
+        w = np.concatenate([o[1] for o in objs[1:]])
+        z = np.concatenate([pr[:N, :, 2] for pr in preds[1:]], axis=1)
+        out = propagate_fixed_depth_np(uv, w, z, V, self.params.dt, self.intr)
+        cuts = np.cumsum([0] + [o[0].shape[0] for o in objs[1:]])
+        return [out[:, cuts[k]:cuts[k + 1]] for k in range(len(objs) - 1)]
+
+    def _ball_guess(self, ids):
+        """Shifted multipliers of ||nu||^2 <= 1 from the previous SQP solve (zero for new occluders)."""
+        N = self.params.horizon
+        out = np.zeros((len(ids), N))
+        prev = self._prev["ball"] if self._prev is not None else {}
+        for j, k in enumerate(ids):
+            if k in prev:
+                out[j] = _shift(prev[k])
+        return out
 
     def _initial_guess(self, prob: Built, ids, preds, preds0, V_seq, warm: bool):
         """x0 (and duals): the shifted previous solution where known, else a consistent cold guess

@@ -73,17 +73,18 @@ def _step(ux, uy, zn, Vn, wi, cfg: ProblemConfig):
     return ux + cfg.dt * du, uy + cfg.dt * dv
 
 
-def _cost_terms(tgt_states, V, desired, cfg: ProblemConfig):
-    """(19a): tgt_states[n] = (2, 4) matrix of target points at stage n."""
+def _residuals(tgt_states, V, desired, cfg: ProblemConfig):
+    """(19a) as a sum of squares r^T r: tgt_states[n] = (2, 4) matrix of target points at stage n."""
     N = cfg.horizon
-    R = ca.DM(np.asarray(cfg.r))
-    J = 0
-    for n in range(N + 1):
-        e = ca.vec(tgt_states[n] - desired)
-        J += (cfg.q if n < N else cfg.q_terminal) * ca.dot(e, e)
-    for n in range(N):
-        J += ca.dot(R, V[:, n] ** 2)
-    return J
+    sqrt_r = ca.DM(np.sqrt(np.asarray(cfg.r)))
+    res = [np.sqrt(cfg.q if n < N else cfg.q_terminal) * ca.vec(tgt_states[n] - desired) for n in range(N + 1)]
+    res += [sqrt_r * V[:, n] for n in range(N)]
+    return ca.vertcat(*res)
+
+
+def _cost_terms(tgt_states, V, desired, cfg: ProblemConfig):
+    r = _residuals(tgt_states, V, desired, cfg)
+    return ca.dot(r, r)
 
 
 @dataclass
@@ -101,6 +102,9 @@ class Built:
     idx_occ: np.ndarray  # (M,N,5) indices into x of (nu0, nu1, xi, zeta, delta)
     idx_g_stage: list  # per g block: (N, k) index arrays (for shifting duals); fast only
     predicted: ca.Function  # (x, p) -> target points (2, 4*(N+1)) centred
+    gn: ca.Function | None = None  # fast: (x, p) -> (r, dr/dx, g, dg/dx) for Gauss-Newton SQP
+    fr: ca.Function | None = None  # fast: (x, p) -> (r, g)
+    geo: ca.Function | None = None  # fast: (x, p) -> (2, (N0 + sum Nj) N) all points at stages 1..N
     idx_states: list | None = None  # reference: per object (N+1, npts, 2) indices of the states in x
     idx_lam: list | None = None  # reference: per occluder (N, N0) indices of lambda
     idx_mu: list | None = None  # reference: per occluder (N, Nj) indices of mu
@@ -134,9 +138,11 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     ubg += [np.tile(cfg.fov_hi, N0)] * N
     g_blocks.append(np.arange(k, k + 8 * N).reshape(N, 8))
     k += 8 * N
+    occ_states = []
     for j, nj in enumerate(occ_points):
         uv, w, z = _object_params(P, lay, f"occ{j}", nj, N)
         states = rollout(uv, w, z, nj)
+        occ_states.append(states)
         width = N0 + nj + 2
         for n in range(N):
             nu, xi, zeta, delta = occ[j][0:2, n], occ[j][2, n], occ[j][3, n], occ[j][4, n]
@@ -159,11 +165,17 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     if M:
         lbx[idx_occ[:, :, 4]] = 0.0
         ubx[idx_occ[:, :, 4]] = cfg.d_min
-    nlp = {"x": x, "p": P, "f": J, "g": ca.vertcat(*g)}
+    gvec = ca.vertcat(*g)
+    nlp = {"x": x, "p": P, "f": J, "g": gvec}
     solver = ca.nlpsol("mpc_fast", "ipopt", nlp, solver_opts)
     pred = ca.Function("pred", [x, P], [ca.horzcat(*tgt)])
+    deltas = [occ[j][4, :].T for j in range(M)]
+    r = ca.vertcat(_residuals(tgt, V, desired, cfg), *[np.sqrt(cfg.slack_penalty) * d for d in deltas])
+    gn = ca.Function("gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), gvec, ca.densify(ca.jacobian(gvec, x))])
+    fr = ca.Function("fr", [x, P], [r, gvec])
+    geo = ca.Function("geo", [x, P], [ca.horzcat(*tgt[1:], *[ca.horzcat(*s[1:]) for s in occ_states])])
     return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, g_blocks, pred)
+                 idx_V, idx_occ, g_blocks, pred, gn, fr, geo)
 
 
 def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -237,4 +249,4 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
         idx_mu.append((k + np.arange(nj * N)).reshape(N, nj))
         k += nj * N
     return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, [], pred, idx_states, idx_lam, idx_mu)
+                 idx_V, idx_occ, [], pred, None, None, None, idx_states, idx_lam, idx_mu)

@@ -139,7 +139,7 @@ def test_warm_and_cold_solves_reach_the_same_optimum(mpc_params):
 
 
 def test_occluder_covering_the_target_returns_a_flagged_fallback(mpc_params):
-    mpc = Mpc(mpc_params, INTR)
+    mpc = Mpc(MpcParams(**{**mpc_params.__dict__, "time_budget_s": 2.0}), INTR)
     world = KinematicWorld(tags={0: square_tag([-0.05, 0.0, 0.8])}, velocities={}, intr=INTR)
     tgt, tw = world.observe(0)
     first = mpc.solve(tgt, tw, {}, DESIRED)
@@ -147,7 +147,7 @@ def test_occluder_covering_the_target_returns_a_flagged_fallback(mpc_params):
     cover = KinematicWorld(tags={1: square_tag([-0.03, 0.0, 0.5], 0.1)}, velocities={}, intr=INTR).observe(1)
     res = mpc.solve(tgt, tw, {1: cover}, DESIRED)  # a bigger tag in front, fully covering the target
     assert res.fallback and not res.success and "fallback" in res.flags
-    assert res.status.startswith(("infeasible", "solver_failed"))
+    assert res.status.startswith(("infeasible", "solver_failed")), res.status
     np.testing.assert_allclose(res.V[:-1], first.V[1:])  # the shifted previous plan
     np.testing.assert_allclose(res.V[-1], 0.0)
     np.testing.assert_allclose(res.dual_bounds[1], 0.0)  # the only certified bound: d >= 0

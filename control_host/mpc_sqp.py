@@ -1,0 +1,230 @@
+"""Gauss-Newton SQP for the ``fast`` formulation of problem (19)+(20) (control_host/mpc_problem.py).
+
+Why: IPOPT costs ~1.5 ms per iteration on this 2-core machine whatever the problem size (MUMPS and
+its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
+
+* The cost (19a) + p sum delta^2 is a sum of squares r(x)^T r(x): the Gauss-Newton Hessian
+  2 J_r^T J_r is positive semidefinite. The only constraint curvature kept is that of the convex
+  ball ||nu||^2 <= 1 (2 y_ball I, PSD, y_ball from the previous QP): it stops nu from sliding along
+  the tangent of the linearised ball. A tiny proximal term makes the QP strictly convex in xi, zeta.
+  Each iteration is one dense strictly convex QP solved by quadprog (Goldfarb-Idnani).
+* After every step the certificates are replaced by the *exact optimal* ones for the new V
+  (:func:`exact_certificates`): for two convex point sets the best dual direction nu of (18) is a
+  vertex-vertex direction or an edge normal, so the maximum of -xi-zeta over those candidates is the
+  exact distance (strong duality), and xi = -min Gamma^T nu, zeta = max Lambda^T nu, delta =
+  clip(d_min + xi + zeta, 0, d_min) satisfy (19e)-(19g) and (20) exactly. Certificates thus never
+  violate the constraints, whatever the SQP's accuracy. The step is accepted by backtracking on
+  f + rho * (FOV violation).
+* Screening (deliberately inactive constraints, not a different problem): occluder blocks whose exact
+  certificate has delta = 0 with a margin at every stage are left out of the QP (their constraints
+  are satisfied with zero multipliers, so a KKT point of the reduced problem plus these certificates
+  is a KKT point of (19)); a block enters the QP as soon as its margin drops below SCREEN_MARGIN_PX.
+* CasADi functions are called through zero-copy buffers (a plain call costs ~80 us in conversions).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import quadprog
+
+from control_host.mpc_problem import N0, Built
+
+PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
+PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
+SCREEN_MARGIN_PX = 15.0  # a block enters the QP when its exact bound is within this of d_min [px]
+
+
+def limit_blas_threads(n: int = 1) -> bool:
+    """Limit numpy's bundled OpenBLAS to n threads (what threadpoolctl does, without the dependency).
+
+    Why: the SQP multiplies many small matrices; with the default thread pool OpenBLAS's worker
+    threads fight for the 2 shared cores and a solve takes ~3x longer (measured 30 -> 11 ms CPU)."""
+    import ctypes
+    import glob
+    import os
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so"))
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, sym, None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                return True
+    return False
+
+
+class FnBuffer:
+    """Zero-copy evaluation of a CasADi Function with numpy inputs/outputs (dense outputs)."""
+
+    def __init__(self, fn, n_in: int):
+        self.buf, self.ev = fn.buffer()
+        self.out = []
+        for k in range(fn.n_out()):
+            sp = fn.sparsity_out(k)
+            o = np.zeros((sp.size2(), sp.size1()))  # CasADi is column-major: store transposed
+            self.buf.set_res(k, memoryview(o))
+            self.out.append(o)
+        self.args = [None] * n_in
+
+    def __call__(self, *args):
+        for k, a in enumerate(args):
+            a = np.ascontiguousarray(a, dtype=float)
+            self.args[k] = a  # keep alive
+            self.buf.set_arg(k, memoryview(a))
+        self.ev()
+        return [o.T for o in self.out]
+
+
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    if n not in _PAIRS:
+        _PAIRS[n] = np.triu_indices(n, 1)
+    return _PAIRS[n]
+
+
+def exact_certificates(gam: np.ndarray, lam: np.ndarray, d_min: float):
+    """Optimal certificates of (18) for S (occluder, stage) pairs. gam (S,N0,2), lam (S,Nj,2) [px].
+    Returns nu (S,2), xi (S,), zeta (S,), delta (S,) with -xi-zeta = exact distance (0 if overlapping).
+
+    Candidate directions: every vertex-vertex difference and both normals of every pair within each
+    set (this contains every edge normal of both hulls); the optimum of (18) is one of them."""
+    S = gam.shape[0]
+    diff = (gam[:, :, None, :] - lam[:, None, :, :]).reshape(S, -1, 2)
+    ig, jg = _pairs(gam.shape[1])
+    il, jl = _pairs(lam.shape[1])
+    e = np.concatenate((gam[:, jg] - gam[:, ig], lam[:, jl] - lam[:, il]), axis=1)
+    normal = np.stack((-e[..., 1], e[..., 0]), axis=-1)
+    c = np.concatenate((diff, normal, -normal), axis=1)
+    c /= np.maximum(np.sqrt(c[..., 0] ** 2 + c[..., 1] ** 2), 1e-12)[..., None]
+    lo = np.min(gam @ c.transpose(0, 2, 1), axis=1)  # (S, C): min_i gamma_i . nu
+    hi = np.max(lam @ c.transpose(0, 2, 1), axis=1)  # max_l lambda_l . nu
+    val = lo - hi
+    best = np.argmax(val, axis=1)
+    rows = np.arange(S)
+    bound = val[rows, best]
+    sep = bound > 0.0
+    nu = c[rows, best] * sep[:, None]  # overlapping: the trivial certificate nu = 0 (bound 0)
+    xi = np.where(sep, -lo[rows, best], 0.0)
+    zeta = np.where(sep, hi[rows, best], 0.0)
+    delta = np.clip(d_min + xi + zeta, 0.0, d_min)
+    return nu, xi, zeta, delta
+
+
+@dataclass(frozen=True)
+class SqpOutcome:
+    x: np.ndarray
+    iterations: int
+    converged: bool
+    status: str
+    ball_mult: np.ndarray  # (M,N) multipliers of ||nu||^2 <= 1 (for the next warm start)
+
+
+class GaussNewtonSqp:
+    """One solver per built problem (index sets and constant pieces precomputed)."""
+
+    def __init__(self, built: Built, d_min: float, max_iter: int = 15, tol_v: float = 1e-5):
+        self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
+        self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
+        self.N = built.idx_V.shape[0]
+        self.M = len(built.occ_points)
+        fov = built.idx_g_stage[0].ravel()
+        self.fov_rows = fov
+        self.blk_rows = built.idx_g_stage[1:]  # per occluder (N, width)
+        offs = np.cumsum([0, N0 * self.N] + [nj * self.N for nj in built.occ_points])
+        self.geo_cols = [slice(offs[k], offs[k + 1]) for k in range(self.M + 1)]
+        self.uniform = self.M > 0 and len(set(built.occ_points)) == 1
+
+    def _polish(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Replace every certificate by the exact optimal one for x's V (in place, returns x)."""
+        if self.M == 0:
+            return x
+        G = self.geo(x, p)[0]  # (2, cols)
+        N, M = self.N, self.M
+        gam = G[:, self.geo_cols[0]].T.reshape(N, N0, 2)
+        if self.uniform:  # all occluders with the same point count: one batched call
+            nj = self.b.occ_points[0]
+            lam = G[:, self.geo_cols[1].start:self.geo_cols[-1].stop].T.reshape(M * N, nj, 2)
+            nu, xi, zeta, delta = exact_certificates(np.tile(gam, (M, 1, 1)), lam, self.d_min)
+            x[self.b.idx_occ.reshape(M * N, 5)] = np.column_stack((nu, xi, zeta, delta))
+            return x
+        for j, nj in enumerate(self.b.occ_points):
+            lam = G[:, self.geo_cols[j + 1]].T.reshape(N, nj, 2)
+            nu, xi, zeta, delta = exact_certificates(gam, lam, self.d_min)
+            x[self.b.idx_occ[j]] = np.column_stack((nu, xi, zeta, delta))
+        return x
+
+    def _merit(self, x, p, rho):
+        r, g = self.fr(x, p)
+        r, g = r.ravel(), g.ravel()
+        b = self.b
+        viol = np.sum(np.maximum(b.lbg - g, 0.0)) + np.sum(np.maximum(g - b.ubg, 0.0))
+        return float(r @ r) + rho * viol, float(r @ r), viol
+
+    def solve(self, x0: np.ndarray, p: np.ndarray, ball_mult0: np.ndarray | None = None) -> SqpOutcome:
+        b, N, M = self.b, self.N, self.M
+        x = self._polish(np.clip(x0, b.lbx, b.ubx), p)
+        ball = np.zeros((M, N)) if ball_mult0 is None else np.maximum(ball_mult0, 0.0)
+        rho = 1e4
+        for it in range(1, self.max_iter + 1):
+            # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
+            bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
+            near = np.argwhere(bound < self.d_min + SCREEN_MARGIN_PX)
+            var = np.concatenate([b.idx_V.ravel()] + [b.idx_occ[j, n] for j, n in near])
+            pair_rows = [self.blk_rows[j][n] for j, n in near]
+            rows = np.concatenate([self.fov_rows] + pair_rows)
+            ball_pos = self.fov_rows.shape[0] + np.cumsum([0] + [r_.shape[0] for r_ in pair_rows])[1:] - 2
+            r, Jr, g, Jg = self.gn(x, p)
+            r, g = r.ravel(), g.ravel()
+            Jr_s, Jg_s = Jr[:, var], Jg[np.ix_(rows, var)]
+            H = 2.0 * Jr_s.T @ Jr_s
+            hd = np.zeros(var.shape[0])
+            for k, (j, n) in enumerate(near):
+                base = 6 * N + 5 * k
+                hd[base:base + 2] = PROX_NU + 2.0 * ball[j, n]
+                hd[base + 2:base + 4] = PROX_XZ
+            H[np.diag_indices_from(H)] += hd
+            grad = 2.0 * Jr_s.T @ r
+            lbg, ubg, gs = b.lbg[rows], b.ubg[rows], g[rows]
+            lo, hi = np.isfinite(lbg), np.isfinite(ubg)
+            xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
+            blo, bhi = np.isfinite(lbx), np.isfinite(ubx)
+            eye = np.eye(var.shape[0])
+            C = np.vstack((Jg_s[lo], -Jg_s[hi], eye[blo], -eye[bhi]))
+            c = np.concatenate((lbg[lo] - gs[lo], gs[hi] - ubg[hi], lbx[blo] - xv[blo], xv[bhi] - ubx[bhi]))
+            s = 1.0 / np.sqrt(np.diag(H))  # Jacobi scaling d = s * d_s
+            try:
+                sol = quadprog.solve_qp(H * s[:, None] * s[None, :], -grad * s, (C * s[None, :]).T, c, 0)
+            except ValueError as exc:  # inconsistent linearised constraints
+                return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball)
+            d = sol[0] * s
+            mult = sol[4]
+            rho = max(rho, 1.5 * float(np.max(np.abs(mult), initial=0.0)))
+            # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
+            hi_idx = np.flatnonzero(hi)
+            y_hi = np.zeros(rows.shape[0])
+            y_hi[hi_idx] = mult[np.count_nonzero(lo): np.count_nonzero(lo) + hi_idx.shape[0]]
+            for k, (j, n) in enumerate(near):
+                ball[j, n] = y_hi[ball_pos[k]]
+            phi0, _, _ = self._merit(x, p, rho)
+            alpha = 1.0
+            while True:
+                x_try = x.copy()
+                x_try[var] = np.clip(xv + alpha * d, lbx, ubx)
+                self._polish(x_try, p)
+                phi, _, _ = self._merit(x_try, p, rho)
+                if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
+                    break
+                alpha *= 0.5
+            step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
+            x = x_try
+            if step <= self.tol_v:
+                return SqpOutcome(x, it, True, "converged", ball)
+        return SqpOutcome(x, self.max_iter, False, "max_iter", ball)
