@@ -65,7 +65,7 @@ class NetcheckOptions:
     duplicate_pct: float = 0.0
     cut_after_s: float | None = None  # sim time of the feature-link cut [s]
     kill_control_at_s: float | None = None  # sim time at which the control host is killed [s]
-    restart_control_after_s: float = 1.0  # wall time until it is started again [s]
+    restart_control_after_s: float = 0.5  # wall time until it is started again [s]
     duration_s: float | None = None
     overrides: dict = field(default_factory=dict)  # scenario keys to override, {"estimator": {...}}
     timeout_s: float | None = None
@@ -156,9 +156,10 @@ def _probe_main(argv: list[str]) -> int:
         token = session.liveliness().declare_token(spec["alive"])
         while not stop.wait(0.1):
             pass
+        # write first: closing a session whose peer is cut off can take a lease time
+        Path(spec["out"]).write_text(json.dumps(list(rows)))
         token.undeclare()
         sub.undeclare()
-    Path(spec["out"]).write_text(json.dumps(rows))
     return 0
 
 
@@ -219,6 +220,7 @@ class _Watch:
         self.states: list[tuple[int, float, float]] = []
         self.cmd_latency_ns: list[int] = []  # capture -> command sent (stamps of the command) [ns]
         self.cmd_sessions: dict[int, tuple[int, int]] = {}  # session -> (first seq, last seq)
+        self.cmd_stamps: list[tuple[int, int, int]] = []  # (session, seq, stamp_ns)
 
         def on_state(sample) -> None:
             try:
@@ -242,13 +244,31 @@ class _Watch:
                     self.cmd_latency_ns.append(lat)
                 first, _ = self.cmd_sessions.get(sess, (seq, seq))
                 self.cmd_sessions[sess] = (min(first, seq), seq)
+                self.cmd_stamps.append((sess, seq, int(m["stamp_ns"])))
 
         self.subs = [session.declare_subscriber(keys.robot_state, on_state),
                      session.declare_subscriber(keys.control_cmd, on_cmd)]
 
-    def commands_sent(self) -> int:
+    def commands_sent(self, until_ns: int | None = None) -> int:
+        """Commands the control sent (seq ranges per session), up to ``until_ns`` (send stamp)."""
         with self._lock:
-            return sum(last - first + 1 for first, last in self.cmd_sessions.values())
+            ranges: dict[int, list[int]] = {}
+            for sess, seq, stamp in self.cmd_stamps:
+                if until_ns is None or stamp <= until_ns:
+                    r = ranges.setdefault(sess, [seq, seq])
+                    r[0], r[1] = min(r[0], seq), max(r[1], seq)
+            return sum(hi - lo + 1 for lo, hi in ranges.values())
+
+    def resumed_after_s(self, killed_ns: int) -> float | None:
+        """Wall time from the kill to the first command of a control session started after it [s]."""
+        with self._lock:
+            old = {sess for sess, _, stamp in self.cmd_stamps if stamp < killed_ns}
+            new = [stamp for sess, _, stamp in self.cmd_stamps if sess not in old and stamp >= killed_ns]
+        return round((min(new) - killed_ns) / 1e9, 3) if new else None
+
+    def last_state_ns(self) -> int | None:
+        with self._lock:
+            return self.states[-1][0] if self.states else None
 
     def close(self) -> None:
         for s in self.subs:
@@ -339,7 +359,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     wall_limit = opts.timeout_s or (90.0 + 4.0 * duration)
     t0 = time.monotonic()
     info: dict = {"ended_by": None, "cut_at_s": None, "control_killed_at_s": None, "control_restarted_at_s": None}
-    cut_ns = None
+    cut_ns = killed_ns = None
     try:
         with ProcessGroup(work, env=env) as pg:
             for name in ("relay0", "relay1", "probe", "control"):
@@ -368,11 +388,13 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                 if opts.kill_control_at_s is not None and killed_at is None and t >= opts.kill_control_at_s:
                     pg["control"].kill()
                     killed_at = time.monotonic()
+                    killed_ns = time.time_ns()
                     info["control_killed_at_s"] = t
                 if killed_at is not None and info["control_restarted_at_s"] is None and \
                         time.monotonic() - killed_at >= opts.restart_control_after_s:
                     pg.spawn("control", argv["control"])
                     info["control_restarted_at_s"] = monitor.progress_s()
+                    info["commands_accepted_at_restart"] = _accepted(monitor)
                 dead = [s.name for s in pg.dead() if s.name != "control" or killed_at is None]
                 if dead:
                     info["ended_by"] = f"service_exited:{','.join(dead)}"
@@ -390,9 +412,14 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         monitor.close()
         session.close()
     rows = json.loads(probe_out.read_text()) if probe_out.exists() else []
+    if opts.clock == "lockstep":  # capture stamps are sim time: keep the counts, not the latencies
+        rows = [(seq, 0, 0) for seq, _, _ in rows]
+        watch.cmd_latency_ns.clear()
     counts = summary["counts"]
     rejected = sum(counts.get("commands_rejected", {}).values())
-    sent = watch.commands_sent()
+    # commands sent while the robot still ran (the control keeps answering until it is stopped)
+    last_state = watch.last_state_ns()
+    sent = watch.commands_sent(None if last_state is None else last_state - 20_000_000)
     report = {
         "scenario": summary["scenario"],
         "controller": summary["controller"],
@@ -402,10 +429,15 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                        "duplicate_pct": opts.duplicate_pct, "cut_after_s": opts.cut_after_s},
         **probe_report(rows),
         "capture_to_command_ms": _ms_stats(watch.cmd_latency_ns),
+        **({"latency_note": "lockstep: stamps are sim time, latencies are not wall-clock"}
+           if opts.clock == "lockstep" else {}),
         "commands_sent": sent,
         "commands_lost": max(0, sent - counts.get("commands_accepted", 0) - rejected) if sent else None,
         "commands_rejected": counts.get("commands_rejected", {}),
         "robot_stop_after_cut_ms": stop_time_ms(watch.states, cut_ns) if cut_ns else None,
+        "control_sessions": len(watch.cmd_sessions),
+        "control_resumed_after_kill_s": watch.resumed_after_s(killed_ns) if killed_ns else None,
+        "commands_accepted": counts.get("commands_accepted"),
         "d_min_px": summary["d_min_px"],
         "min_distance_px": summary["min_distance_px"],
         "violation_s": summary["violation_s"],
@@ -418,6 +450,10 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "log_dir": str(work),
     }
     return report
+
+
+def _accepted(monitor) -> int:
+    return int((monitor.last_state.get("counters") or {}).get("accepted", 0))
 
 
 def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
