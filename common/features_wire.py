@@ -121,7 +121,9 @@ def decode_frame(payload, known_ids: Iterable[int] | None = None) -> list[TagRec
         raise DecodeError("bad_length", f"payload of type {type(payload).__name__}") from None
     n, rest = divmod(len(data), RECORD_SIZE)
     if rest or n > MAX_RECORDS:
-        raise DecodeError("bad_length", f"{len(data)} bytes is not a multiple of {RECORD_SIZE} (<= {MAX_RECORDS})")
+        raise DecodeError(
+            "bad_length", f"{len(data)} bytes is not a multiple of {RECORD_SIZE} (<= {MAX_RECORDS})"
+        )
     known = None if known_ids is None else frozenset(int(i) for i in known_ids)
     out: list[TagRecord] = []
     seen: set[int] = set()
@@ -200,7 +202,9 @@ class FrameDecoder:
             seq, capture_ns = decode_attachment(attachment)
             records = decode_frame(payload, self.known_ids)
             if records and records[0].capture_ns != capture_ns:
-                raise DecodeError("capture_mismatch", f"records {records[0].capture_ns} != attachment {capture_ns}")
+                raise DecodeError(
+                    "capture_mismatch", f"records {records[0].capture_ns} != attachment {capture_ns}"
+                )
         except DecodeError as exc:
             self.rejected[exc.reason] += 1
             self.last_error = exc

@@ -37,7 +37,11 @@ RESOLUTIONS = {
 
 def _stats(x) -> dict:
     a = np.asarray(x, dtype=float)
-    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))} if a.size else {"median": None, "p99": None}
+    return (
+        {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
+        if a.size
+        else {"median": None, "p99": None}
+    )
 
 
 def _err_stats(x) -> dict:
@@ -63,7 +67,10 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     subpix = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
     render_ms, detect_ms, full_ms, subpix_ms, full_cpu = [], [], [], [], []
-    render_cpu, detect_cpu = [], []  # thread CPU time: what one core spends, without the waits of a shared machine
+    render_cpu, detect_cpu = (
+        [],
+        [],
+    )  # thread CPU time: what one core spends, without the waits of a shared machine
     err, full_err, subpix_err, subpix_cpu = [], [], [], []
     expected = found = 0
     for k in range(frames):
@@ -80,14 +87,21 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         detect_ms.append((t2 - t1) * 1e3)
         expected += len(truth)
         found += sum(d.tag_id in truth for d in dets)
-        err += [e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
+        err += [
+            e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)
+        ]
         if k % 4 == 0:  # references on every 4th frame (keeps the run short)
             c0, t0 = time.thread_time(), time.perf_counter()
             fd = full.detect(img, intr)
             full_ms.append((time.perf_counter() - t0) * 1e3)
             full_cpu.append((time.thread_time() - c0) * 1e3)
             subpix_t0 = time.thread_time()
-            full_err += [e for d in fd if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
+            full_err += [
+                e
+                for d in fd
+                if d.tag_id in truth
+                for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)
+            ]
             t0 = time.perf_counter()
             corners, ids, _ = subpix.detectMarkers(img)
             subpix_ms.append((time.perf_counter() - t0) * 1e3)
@@ -108,12 +122,21 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         f"{tracked.full_every} frames, edge-fit corners, IPPE_SQUARE",
         "full_searches": tracked.stats.full_searches,
         "reference_full_strategy": {
-            "detect_pnp_ms": _stats(full_ms), "detect_pnp_cpu_ms": _stats(full_cpu), "corner_error_px": _err_stats(full_err)
+            "detect_pnp_ms": _stats(full_ms),
+            "detect_pnp_cpu_ms": _stats(full_cpu),
+            "corner_error_px": _err_stats(full_err),
         },
         "reference_aruco_subpix": {
-            "detect_ms": _stats(subpix_ms), "detect_cpu_ms": _stats(subpix_cpu), "corner_error_px": _err_stats(subpix_err)
+            "detect_ms": _stats(subpix_ms),
+            "detect_cpu_ms": _stats(subpix_cpu),
+            "corner_error_px": _err_stats(subpix_err),
         },
-        "machine": {"nproc": os.cpu_count(), "cpu": _cpu_model(), "opencv": cv2.__version__, "cv2_threads": cv2.getNumThreads()},
+        "machine": {
+            "nproc": os.cpu_count(),
+            "cpu": _cpu_model(),
+            "opencv": cv2.__version__,
+            "cv2_threads": cv2.getNumThreads(),
+        },
     }
 
 
@@ -127,7 +150,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(int(args.threads))
     spec = PerceptionSpec()  # image noise 2 grey levels, no blur, exposure 1
-    out = {name: bench_resolution(RESOLUTIONS[name], args.frames, spec) for name in (args.resolution or RESOLUTIONS)}
+    out = {
+        name: bench_resolution(RESOLUTIONS[name], args.frames, spec)
+        for name in (args.resolution or RESOLUTIONS)
+    }
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -51,7 +51,9 @@ class Detection:
     refined: bool  # edge refinement succeeded (else the detector's corners)
 
     def to_record(self, capture_ns: int) -> TagRecord:
-        return TagRecord.from_arrays(self.tag_id, capture_ns, self.corners, self.position, matrix_to_quat(self.rotation))
+        return TagRecord.from_arrays(
+            self.tag_id, capture_ns, self.corners, self.position, matrix_to_quat(self.rotation)
+        )
 
 
 @dataclass
@@ -123,12 +125,16 @@ class TagDetector:
         self._lost: dict[int, tuple[np.ndarray, int]] = {}  # recently lost tags: last quad, frames since
         self._since_full = self.full_every  # first frame: full search
 
-    def _detect_in(self, image, found: dict[int, np.ndarray], scale: int = 1, offset=(0, 0), small=False, roi=False):
+    def _detect_in(
+        self, image, found: dict[int, np.ndarray], scale: int = 1, offset=(0, 0), small=False, roi=False
+    ):
         """Detect in ``image`` shrunk by ``scale`` (INTER_AREA); quads back in full-res pixels."""
         if min(image.shape[:2]) < 8 * scale:
             return  # an (almost) empty box at the image border
         if scale > 1:
-            image = cv2.resize(image, (image.shape[1] // scale, image.shape[0] // scale), interpolation=cv2.INTER_AREA)
+            image = cv2.resize(
+                image, (image.shape[1] // scale, image.shape[0] // scale), interpolation=cv2.INTER_AREA
+            )
         detector = self._aruco_roi if roi else self._aruco_small if small else self._aruco
         corners, ids, _ = detector.detectMarkers(image)
         if ids is None:
@@ -155,7 +161,11 @@ class TagDetector:
         found: dict[int, np.ndarray] = {}
         h, w = image.shape
         self._since_full += 1
-        if self.strategy == "full" or self._since_full >= self.full_every or not (self._previous or self._lost):
+        if (
+            self.strategy == "full"
+            or self._since_full >= self.full_every
+            or not (self._previous or self._lost)
+        ):
             self._search_all(image, found)
             return found
         boxes = [(i, self._predicted(i, q), ROI_GROW) for i, q in self._previous.items()]

@@ -57,7 +57,9 @@ class EdgePipeline:
             self.detector = TagDetector(self.known_sizes)
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, mode: str = "rendered", seed: int | None = None) -> EdgePipeline:
+    def from_scenario(
+        cls, scenario: Scenario, mode: str = "rendered", seed: int | None = None
+    ) -> EdgePipeline:
         sizes = {t.id: t.size_m for t in scenario.tags}
         return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed)
 

@@ -56,7 +56,9 @@ class TagRenderer:
         key = (tag_id, cell_px)
         tex = self._textures.get(key)
         if tex is None:
-            marker = cv2.aruco.generateImageMarker(self._dictionary, tag_id, TAG_CELLS * cell_px, borderBits=1)
+            marker = cv2.aruco.generateImageMarker(
+                self._dictionary, tag_id, TAG_CELLS * cell_px, borderBits=1
+            )
             q = QUIET_CELLS * cell_px
             tex = cv2.copyMakeBorder(marker, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
             if len(self._textures) > 256:
@@ -72,7 +74,9 @@ class TagRenderer:
             rng = np.random.default_rng(self._seed + 1)
             coarse = rng.uniform(60, 190, size=(max(2, height // 40), max(2, width // 40))).astype(np.float32)
             bg = cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
-            mid = cv2.resize(rng.normal(0, 12, size=(height // 6, width // 6)).astype(np.float32), (width, height))
+            mid = cv2.resize(
+                rng.normal(0, 12, size=(height // 6, width // 6)).astype(np.float32), (width, height)
+            )
             bg = np.clip(bg + mid, 0, 255).astype(np.uint8)
             self._backgrounds = {key: bg}  # one image size at a time: a size change frees the old assets
         return bg

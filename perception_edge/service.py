@@ -99,7 +99,9 @@ class PerceptionService:
             log.exception("processing a world message failed")
             self._reject("internal_error", repr(exc))
             return
-        self._pub.put(encode_frame(result.records), attachment=encode_attachment(self.frames, result.capture_ns))
+        self._pub.put(
+            encode_frame(result.records), attachment=encode_attachment(self.frames, result.capture_ns)
+        )
         self.frames += 1
         self._last_stamp_ns = result.capture_ns
         self._detect_ms.append(result.detect_s * 1e3)
@@ -136,8 +138,13 @@ class PerceptionService:
         if det is None:
             return {}
         st = det.stats
-        return {"full_searches": st.full_searches, "roi_searches": st.roi_searches, "unknown_ids": st.unknown_ids,
-                "unrefined": st.unrefined, "pnp_failures": st.pnp_failures}
+        return {
+            "full_searches": st.full_searches,
+            "roi_searches": st.roi_searches,
+            "unknown_ids": st.unknown_ids,
+            "unrefined": st.unrefined,
+            "pnp_failures": st.pnp_failures,
+        }
 
     def _publish_diag(self) -> None:
         try:
@@ -188,14 +195,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode.choices = None
     mode.metavar = "{rendered,synthetic,peer,client,router}"
     mode.help = "edge mode (rendered: render+detect; synthetic: projected truth) or Zenoh session mode"
-    parser.add_argument("--pipeline", choices=MODES, default="rendered", help="edge mode (same as --mode rendered|synthetic)")
     parser.add_argument(
-        "--scenario", default=None, metavar="NAME|FILE",
+        "--pipeline", choices=MODES, default="rendered", help="edge mode (same as --mode rendered|synthetic)"
+    )
+    parser.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
         help="tag ids/sizes and [perception] settings (default: every tag of the world message, default settings)",
     )
     parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
     parser.add_argument("--diag-period", type=float, default=1.0, help="perception/diag period [s]")
-    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)"
+    )
 
 
 def make_pipeline(mode: str, scenario: Scenario | None, seed: int | None) -> EdgePipeline:
@@ -236,7 +249,9 @@ def run(args: argparse.Namespace) -> int:
         service.close()
         session.close()
     log.info(
-        "perception stopped: %d frames, %d dropped, malformed %s", service.frames, service.frames_dropped,
+        "perception stopped: %d frames, %d dropped, malformed %s",
+        service.frames,
+        service.frames_dropped,
         dict(service.malformed),
     )
     return 0

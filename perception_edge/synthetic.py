@@ -131,6 +131,8 @@ def synthetic_records(
             rng = rng if rng is not None else np.random.default_rng()
             corners = corners + rng.normal(0.0, spec.pixel_noise, size=corners.shape)
         records.append(
-            TagRecord.from_arrays(vis.tag.tag_id, view.stamp_ns, corners, vis.tag.position, vis.tag.quaternion)
+            TagRecord.from_arrays(
+                vis.tag.tag_id, view.stamp_ns, corners, vis.tag.position, vis.tag.quaternion
+            )
         )
     return records

@@ -94,7 +94,11 @@ def camera_tag(tag_id: int, size_m: float, R_wt, p_wt, R_wc, p_wc) -> CameraTag:
 
 def parse_world(message) -> WorldView:
     """Validate a world message (msgpack bytes or a decoded map). Raises DecodeError(reason)."""
-    msg = unpack(message, ("stamp_ns", "intrinsics", "camera", "tags")) if not isinstance(message, dict) else message
+    msg = (
+        unpack(message, ("stamp_ns", "intrinsics", "camera", "tags"))
+        if not isinstance(message, dict)
+        else message
+    )
     if not isinstance(msg, dict):
         raise DecodeError("not_a_map", type(msg).__name__)
     stamp_ns = _num(msg, "stamp_ns", int)
@@ -102,7 +106,10 @@ def parse_world(message) -> WorldView:
     intr_d = _table(msg, "intrinsics")
     try:
         vals = {k: _num(intr_d, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
-        if not (vals["width"].is_integer() and vals["height"].is_integer()) or max(vals["width"], vals["height"]) > MAX_SIDE_PX:
+        if (
+            not (vals["width"].is_integer() and vals["height"].is_integer())
+            or max(vals["width"], vals["height"]) > MAX_SIDE_PX
+        ):
             raise DecodeError("bad_field", f"intrinsics width/height must be integers <= {MAX_SIDE_PX}")
         vals["width"], vals["height"] = int(vals["width"]), int(vals["height"])
         intr = CameraIntrinsics(**vals)

@@ -82,7 +82,9 @@ def _occlusion_scene(occluder_x: float, occluder_z: float = 0.7):
     return world_message([PlacedTag(0, 0.1, (0, 0, 1.0)), PlacedTag(1, 0.1, (occluder_x, 0, occluder_z))])
 
 
-@pytest.mark.parametrize(("occluder_x", "reported"), [(0.25, True), (0.15, True), (0.07, False), (0.0, False)])
+@pytest.mark.parametrize(
+    ("occluder_x", "reported"), [(0.25, True), (0.15, True), (0.07, False), (0.0, False)]
+)
 def test_covered_target_is_not_reported_rendered_and_synthetic(renderer, occluder_x, reported):
     world = _occlusion_scene(occluder_x)
     covered = tag_visibility(parse_world(world))[0].covered
@@ -218,10 +220,18 @@ def test_random_worlds_never_raise():
             p = rng.normal(size=3) * [0.5, 0.5, 1.0] + [0, 0, rng.choice([0.0, 0.5, 1.0])]
             if k % 7 == 0:
                 p[2] = rng.uniform(-0.01, 0.05)
-            tags.append(PlacedTag(i, float(rng.uniform(0.005, 1.0)), p, quat_to_matrix(q / np.linalg.norm(q))))
+            tags.append(
+                PlacedTag(i, float(rng.uniform(0.005, 1.0)), p, quat_to_matrix(q / np.linalg.norm(q)))
+            )
         w, h = int(rng.integers(16, 800)), int(rng.integers(16, 600))
-        intr = CameraIntrinsics(float(rng.uniform(50, 2000)), float(rng.uniform(50, 2000)),
-                                float(rng.uniform(-100, w + 100)), float(rng.uniform(-100, h + 100)), w, h)
+        intr = CameraIntrinsics(
+            float(rng.uniform(50, 2000)),
+            float(rng.uniform(50, 2000)),
+            float(rng.uniform(-100, w + 100)),
+            float(rng.uniform(-100, h + 100)),
+            w,
+            h,
+        )
         result = pipe.process(world_message(tags, intr, stamp_ns=k))
         assert result.capture_ns == k
         for r in result.records:

@@ -24,8 +24,22 @@ KEYS = Keys("pt")
 
 
 def _spawn(mode: str, port: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "common.cli", "perception", "--mode", mode, "--diag-period", "0.2",
-           "-m", "peer", "-l", f"tcp/127.0.0.1:{port}", "--robot-id", KEYS.robot_id]
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "perception",
+        "--mode",
+        mode,
+        "--diag-period",
+        "0.2",
+        "-m",
+        "peer",
+        "-l",
+        f"tcp/127.0.0.1:{port}",
+        "--robot-id",
+        KEYS.robot_id,
+    ]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -44,7 +58,9 @@ class Edge:
             self.session.declare_subscriber(
                 KEYS.perception_features, lambda s: self.frames.put((s.payload.to_bytes(), s.attachment))
             ),
-            self.session.declare_subscriber(KEYS.perception_diag, lambda s: self.diags.put(s.payload.to_bytes())),
+            self.session.declare_subscriber(
+                KEYS.perception_diag, lambda s: self.diags.put(s.payload.to_bytes())
+            ),
             self.session.liveliness().declare_subscriber(
                 KEYS.liveliness("perception"), lambda s: self.alive.put(str(s.kind)), history=True
             ),

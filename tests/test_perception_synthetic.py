@@ -42,7 +42,9 @@ def test_world_camera_pose_is_applied():
     R_ct, p_ct = facing_rotation(0.3, -0.2), np.array([0.05, -0.02, 0.8])
     w = world_message([])
     w["camera"] = {"p": p_wc.tolist(), "q": matrix_to_quat(R_wc).tolist()}
-    w["tags"] = {"0": {"size_m": 0.1, "p": (R_wc @ p_ct + p_wc).tolist(), "q": matrix_to_quat(R_wc @ R_ct).tolist()}}
+    w["tags"] = {
+        "0": {"size_m": 0.1, "p": (R_wc @ p_ct + p_wc).tolist(), "q": matrix_to_quat(R_wc @ R_ct).tolist()}
+    }
     (r,) = synthetic_records(w)
     assert np.allclose(r.position, p_ct, atol=1e-9)
     assert np.allclose(quat_to_matrix(r.quaternion), R_ct, atol=1e-9)
@@ -53,7 +55,12 @@ def test_pixel_noise_has_the_configured_std():
     w = world_message([PlacedTag(0, 0.1, (0, 0, 1.0))])
     rng = np.random.default_rng(1)
     exact = synthetic_records(w)[0].corners_array
-    errs = np.array([synthetic_records(w, PerceptionSpec(pixel_noise=0.5), rng)[0].corners_array - exact for _ in range(300)])
+    errs = np.array(
+        [
+            synthetic_records(w, PerceptionSpec(pixel_noise=0.5), rng)[0].corners_array - exact
+            for _ in range(300)
+        ]
+    )
     assert errs.std() == pytest.approx(0.5, rel=0.1)
     assert abs(errs.mean()) < 0.05
 
@@ -75,8 +82,12 @@ def test_occluder_hides_target_beyond_hide_fraction():
     spec = PerceptionSpec(hide_fraction=0.25)
 
     def ids(occluder_x):
-        return [r.tag_id for r in synthetic_records(
-            world_message([PlacedTag(0, 0.1, (0, 0, 1.0)), PlacedTag(1, 0.1, (occluder_x, 0, 0.7))]), spec)]
+        return [
+            r.tag_id
+            for r in synthetic_records(
+                world_message([PlacedTag(0, 0.1, (0, 0, 1.0)), PlacedTag(1, 0.1, (occluder_x, 0, 0.7))]), spec
+            )
+        ]
 
     # occluder printed extent at 0.7 m: half width 0.0625 m -> 81 px; target half width 45.5 px
     # occluder centre u = x / 0.7 * 910 px, left edge 81 px left of it; target spans -45.5..45.5 px
@@ -85,7 +96,9 @@ def test_occluder_hides_target_beyond_hide_fraction():
     assert ids(0.070) == [1]  # left edge at 10 px: 39 % covered
     assert ids(0.060) == [1]  # 53 % covered
     # the occluder farther than the target does not hide it (it is hidden itself instead)
-    far = synthetic_records(world_message([PlacedTag(0, 0.1, (0, 0, 0.7)), PlacedTag(1, 0.1, (0.06, 0, 1.0))]), spec)
+    far = synthetic_records(
+        world_message([PlacedTag(0, 0.1, (0, 0, 0.7)), PlacedTag(1, 0.1, (0.06, 0, 1.0))]), spec
+    )
     assert [r.tag_id for r in far] == [0]
 
 
@@ -130,17 +143,35 @@ def test_parse_world_from_bytes():
 
 
 _JSONISH = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=5) | st.binary(max_size=5),
-    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=3) | st.integers(-1000, 1000), inner, max_size=5),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=5)
+    | st.binary(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=5)
+        | st.dictionaries(st.text(max_size=3) | st.integers(-1000, 1000), inner, max_size=5)
+    ),
     max_leaves=20,
 )
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.fixed_dictionaries({}, optional={
-    "v": st.just(1) | _JSONISH, "stamp_ns": _JSONISH, "seq": _JSONISH, "intrinsics": _JSONISH,
-    "camera": _JSONISH | st.fixed_dictionaries({"p": _JSONISH, "q": _JSONISH}), "tags": _JSONISH, "target_id": _JSONISH,
-}))
+@given(
+    st.fixed_dictionaries(
+        {},
+        optional={
+            "v": st.just(1) | _JSONISH,
+            "stamp_ns": _JSONISH,
+            "seq": _JSONISH,
+            "intrinsics": _JSONISH,
+            "camera": _JSONISH | st.fixed_dictionaries({"p": _JSONISH, "q": _JSONISH}),
+            "tags": _JSONISH,
+            "target_id": _JSONISH,
+        },
+    )
+)
 def test_fuzz_world_messages_only_raise_decode_error(msg):
     for world in (msg, pack(msg)):
         try:
@@ -150,9 +181,20 @@ def test_fuzz_world_messages_only_raise_decode_error(msg):
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.dictionaries(st.sampled_from(["0", "1", "7", "x", "-1", "600"]), _JSONISH | st.fixed_dictionaries(
-    {"size_m": _JSONISH | st.floats(0.01, 1), "p": _JSONISH | st.lists(st.floats(-2, 2), min_size=3, max_size=3),
-     "q": _JSONISH | st.lists(st.floats(-1, 1), min_size=4, max_size=4)}), max_size=4))
+@given(
+    st.dictionaries(
+        st.sampled_from(["0", "1", "7", "x", "-1", "600"]),
+        _JSONISH
+        | st.fixed_dictionaries(
+            {
+                "size_m": _JSONISH | st.floats(0.01, 1),
+                "p": _JSONISH | st.lists(st.floats(-2, 2), min_size=3, max_size=3),
+                "q": _JSONISH | st.lists(st.floats(-1, 1), min_size=4, max_size=4),
+            }
+        ),
+        max_size=4,
+    )
+)
 def test_fuzz_tag_tables_only_raise_decode_error(tags):
     world = four_tag_scene()
     world["tags"] = tags
