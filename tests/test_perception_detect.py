@@ -236,3 +236,14 @@ def test_random_worlds_never_raise():
         assert result.capture_ns == k
         for r in result.records:
             assert np.all(np.isfinite(r.corners_array)) and r.position[2] > 0
+
+
+def test_same_seed_same_features():
+    # lockstep runs must be reproducible: render noise is seeded and the detector's state is deterministic
+    def run(seed):
+        pipe = EdgePipeline("rendered", SPEC, {0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}, seed=seed)
+        return [pipe.process(four_tag_scene(stamp_ns=k, phase=0.2 * k)).records for k in range(6)]
+
+    a, b, c = run(7), run(7), run(8)
+    assert a == b
+    assert a != c  # a different noise seed moves the sub-pixel corners
