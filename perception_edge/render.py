@@ -17,7 +17,7 @@ sampling never draws an edge sharper than a pixel (no aliasing).
 Sensor model, in camera order: Gaussian blur (optics, sigma ``blur_px``) -> x exposure (saturating
 at 255: an over-exposed white quiet zone clips the edge ramp and biases corners inwards, as in a real
 camera) -> additive Gaussian read noise (std ``image_noise`` grey levels; from a bank of
-pre-drawn noise fields, since drawing 1 M normals costs ~8 ms a frame) -> uint8.
+pre-drawn seeded noise fields, since drawing 1 M normals costs ~8 ms a frame) -> uint8.
 """
 
 from __future__ import annotations
@@ -84,11 +84,13 @@ class TagRenderer:
     def _noise_field(self, width: int, height: int) -> np.ndarray:
         bank = self._noise.get((width, height))
         if bank is None:
-            bank = []
-            for _ in range(NOISE_BANK):
-                n = np.empty((height, width), np.int16)
-                cv2.randn(n, 0, float(self.spec.image_noise))
-                bank.append(n)
+            # seeded numpy, not cv2.randn (OpenCV's global RNG): lockstep runs must be reproducible
+            rng = np.random.default_rng(self._seed + 2)
+            sigma = float(self.spec.image_noise)
+            bank = [
+                np.rint(rng.standard_normal((height, width), dtype=np.float32) * sigma).astype(np.int16)
+                for _ in range(NOISE_BANK)
+            ]
             self._noise = {(width, height): bank}
         return bank[int(self.rng.integers(len(bank)))]
 
