@@ -130,6 +130,7 @@ class PerceptionService:
             "tags_seen": {str(k): v for k, v in sorted(self.tags_seen.items())},
             "frames_dropped": self.frames_dropped,
             "malformed": dict(self.malformed),
+            "decode_errors": sum(self.malformed.values()),
             "detector": self._detector_counts(),
         }
 

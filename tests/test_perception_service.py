@@ -147,6 +147,7 @@ def test_malformed_world_is_counted_not_fatal(edge):
         edge.world.put(junk)
         d = edge.diag_until(lambda d, n=n: sum(d["malformed"].values()) >= n)
     assert d["malformed"].get("bad_msgpack", 0) >= 1 and d["malformed"].get("bad_quaternion", 0) >= 1
+    assert d["decode_errors"] == sum(d["malformed"].values())
     _, payload = edge.frame_for(12)  # still serving
     assert len(decode_frame(payload)) == 4
     assert edge.proc.poll() is None
