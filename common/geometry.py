@@ -497,4 +497,12 @@ def check_supports_stacked(points, mask, delta1: float, delta2: float):
     return theta, w, value, ok
 
 
+def projected_supports_stacked(points, theta, delta1: float, delta2: float) -> np.ndarray:
+    """Supports (M,2,N) of the simplex projections at theta (M,2): one semismooth Newton step's guess."""
+    m, n = points.shape[0], points.shape[2]
+    q = points * _SIGN
+    y = (q @ theta[:, None, :, None])[..., 0] * np.array([1.0 / delta1, 1.0 / delta2])[None, :, None]
+    return (_simplex_project(y.reshape(2 * m, n)) > 0.0).astype(float).reshape(m, 2, n)
+
+
 _SIGN = np.array([-1.0, 1.0])[None, :, None, None]

@@ -15,9 +15,12 @@ Nonsmooth case (eq. 31): h_tilde is C1 (unique minimiser, eta-independent feasib
 encapsulating active sets give the same gradient and one constraint per occluder is exactly (37).
 
 Sampled-data margin Delta_j (Remark 6): ``margin`` if > 0, else derived per occluder as
-    Delta_j = T (gamma |grad h_j| s_j + 2 s_j^2),   s_j = max_i |Jbar_i V_mpc| + W |Sbar_i|    [px^2/s]
-a first-order bound of how much psi_0 + psi_1 V can drop during one hold of length T (s_j bounds the
-image speed of the pair's points, |grad h| s_j the rate of h, 2 s^2 the curvature of |theta|^2).
+    Delta_j = T (2 gamma |theta| s_j + 2 s_j^2)                                            [px^2/s]
+    s_j = max_{i,l} |Jbar_0i V_mpc - Jbar_jl V_mpc| + W (max_i |Sbar_0i|_F + max_l |Sbar_jl|_F)   [px/s]
+a first-order estimate of how much hdot + gamma h can drop during one hold of length T: s_j bounds the
+relative image speed of the pair (hence |theta_dot|), hdot = 2 theta . theta_dot is bounded by
+2 |theta| s_j and its change over the hold by T (2 s_j^2 + ...) -- a heuristic, not a proof; the
+closed-loop test checks it at 30 Hz.
 
 Solved with OSQP (one problem per constraint count, set up once, then update() + warm start, polish).
 Never raises on a bad state: non-finite or malformed input -> zero velocity flagged ``nonfinite``;
@@ -39,7 +42,7 @@ import scipy.sparse as sp
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.geometry import check_supports_stacked, solve_relaxed_batch
+from common.geometry import check_supports_stacked, projected_supports_stacked, solve_relaxed_batch
 from common.scenario import CbfSpec
 from common.validation import positive
 
@@ -107,14 +110,18 @@ class CbfResult:
     psi1: dict[int, np.ndarray] = field(default_factory=dict)  # (6,)
 
 
-def _clean_points(arr, name: str) -> np.ndarray:
-    a = np.asarray(arr, dtype=float)
+def _check_points(a: np.ndarray, name: str) -> None:
     if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
         raise InvalidArgumentError(name, f"expected shape Nx3 (u, v, z), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not math.isfinite(float(np.abs(a).sum())):
         raise InvalidArgumentError(name, "contains NaN or inf")
-    if np.any(a[:, 2] <= 0.0):
+    if float(a[:, 2].min()) <= 0.0:
         raise InvalidArgumentError(name, "depth z must be > 0")
+
+
+def _clean_points(arr, name: str) -> np.ndarray:
+    a = np.asarray(arr, dtype=float)
+    _check_points(a, name)
     return a
 
 
@@ -167,7 +174,7 @@ class _Qp:
             eps_rel=params.eps if not slack else 1e-8,
             polishing=True,
             warm_starting=True,
-            max_iter=20000,
+            max_iter=2000,
             polish_refine_iter=5,
         )
 
@@ -247,9 +254,10 @@ class CbfFilter:
             delta = p.margin
         else:
             jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
-            speed = np.linalg.norm(jv, axis=1) + p.W * np.linalg.norm(J[:, :, :3], axis=(1, 2))
-            s = speed.max()
-            delta = p.sample_period_s * (p.gamma * np.linalg.norm(G) * s + 2.0 * s * s)
+            s_w = p.W * np.linalg.norm(J[:, :, :3], axis=(1, 2))
+            rel = jv[:n0, None, :] - jv[None, n0:, :]
+            s = np.linalg.norm(rel, axis=2).max() + s_w[:n0].max() + s_w[n0:].max()
+            delta = p.sample_period_s * (2.0 * p.gamma * np.linalg.norm(th[0]) * s + 2.0 * s * s)
         return np.array([h]), np.array([psi0]), psi1[None, :], np.array([delta])
 
     def _zero(self, flags, t0, h=None) -> CbfResult:
@@ -268,10 +276,13 @@ class CbfFilter:
         t0 = time.perf_counter()
         try:
             v_nom = np.asarray(v_nominal, dtype=float).reshape(6)
-            if not np.all(np.isfinite(v_nom)) or np.any(np.abs(v_nom) > MAX_ABS_TWIST):
+            total = float(np.abs(v_nom).sum())  # one reduction: NaN, inf and absurd values all fail it
+            if not (math.isfinite(total) and total <= MAX_ABS_TWIST):
                 raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
             tgt = _clean_points(target, "target")
-            occ = {int(k): _clean_points(v, f"occluders[{k}]") for k, v in dict(occluders).items()}
+            occ = {int(k): np.asarray(v, dtype=float) for k, v in dict(occluders).items()}
+            for k, v in occ.items():
+                _check_points(v, f"occluders[{k}]")
         except (InvalidArgumentError, ValueError, TypeError) as exc:
             reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
             return self._zero(("nonfinite", f"bad_{reason}"), t0)
@@ -279,6 +290,35 @@ class CbfFilter:
             return self._filter(v_nom, tgt, occ, t0)
         except Exception as exc:  # never raise on a bad state: a stop is the safe answer
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
+
+    def _solve_qp(self, rows_n, rhs_n, v_nom, flags):
+        """(37) with normalised rows: OSQP; quadprog if OSQP does not certify it; slack if infeasible.
+        Returns (v, infeasible) or (None, True) when nothing could be solved."""
+        res = self._qp(rows_n.shape[0], False).solve(rows_n, rhs_n, v_nom, self._v_prev)
+        if res.info.status_val in (1, 2):  # solved / solved inaccurate
+            v = np.asarray(res.x[:6], dtype=float)
+            if float((rows_n @ v - rhs_n).min()) >= -1e-7:
+                return v, False
+        v = self._exact_qp(rows_n, rhs_n, v_nom)  # OSQP unsure (or infeasible): settle it exactly
+        if v is not None:
+            flags.append("qp_fallback")
+            return v, False
+        v = self._min_violation(rows_n, rhs_n, v_nom)
+        return v, True
+
+    def _exact_qp(self, rows, rhs, v_nom) -> np.ndarray | None:
+        """(37) by quadprog (dense dual active set, exact); None if the constraints are inconsistent."""
+        import quadprog
+
+        cons, b = [rows], [rhs]
+        if self._bounds is not None:
+            cons += [np.eye(6), -np.eye(6)]
+            b += [-self._bounds, -self._bounds]
+        try:
+            x = quadprog.solve_qp(2.0 * np.eye(6), 2.0 * v_nom, np.vstack(cons).T, np.concatenate(b))[0]
+        except ValueError:
+            return None
+        return x if np.all(np.isfinite(x)) else None
 
     def _jbar_flat(self, e: np.ndarray) -> np.ndarray:
         """Jbar of eq. (21) for points e (P,3) as (P,2,6); its first three columns are Sbar."""
@@ -313,16 +353,24 @@ class CbfFilter:
         stacked[:, 1] = pts[:, :, :2]
         warm = [self._support.get(j) for j in ids]
         if all(x is not None and x.shape == (2, n) for x in warm):
-            theta, w, value, ok = check_supports_stacked(stacked, np.stack(warm), p.delta1, p.delta2)
+            mask = np.stack(warm)
+            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
+            for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
+                if ok.all():
+                    break
+                bad = np.flatnonzero(~ok)
+                mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
+                th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
+                theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
+            for k in np.flatnonzero(ok):
+                self._support[ids[k]] = mask[k]
         else:
             theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
             ok = np.zeros(m, dtype=bool)
         if not ok.all():
-            bad = np.flatnonzero(~ok)
-            th0 = [self._theta.get(ids[k]) for k in bad]
-            theta0 = np.stack(th0) if all(t is not None for t in th0) else None
+            bad = np.flatnonzero(~ok)  # new occluders or a jump: cold solve (quadprog supports)
             val, al, be, th, s, t, *_ = solve_relaxed_batch(
-                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, theta0=theta0, refine=1
+                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
             )
             theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
             for k, b in enumerate(bad):
@@ -354,10 +402,13 @@ class CbfFilter:
         else:
             jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
             sn = J[:, :, :3]
-            speed = np.sqrt((jv * jv).sum(axis=1)) + p.W * np.sqrt((sn * sn).sum(axis=(1, 2)))
-            s = np.maximum(speed[:n0].max(), speed[n0:].reshape(m, n).max(axis=1))
-            grad_norm = np.sqrt((G * G).sum(axis=(1, 2)))
-            delta = p.sample_period_s * (p.gamma * grad_norm * s + 2.0 * s * s)
+            s_w = p.W * np.sqrt((sn * sn).sum(axis=(1, 2)))  # |Sbar| W bounds the own motion [px/s]
+            rel = jv[None, :n0, None, :] - jv[n0:].reshape(m, 1, n, 2)  # (M,N0,N,2) relative rates
+            s = np.sqrt((rel * rel).sum(axis=3)).reshape(m, -1).max(axis=1)
+            s = s + s_w[:n0].max() + s_w[n0:].reshape(m, n).max(axis=1)
+            delta = p.sample_period_s * (
+                2.0 * p.gamma * np.sqrt((theta * theta).sum(axis=1)) * s + 2.0 * s * s
+            )
         return h, psi0, psi1, delta
 
     def _filter(self, v_nom, tgt, occ, t0) -> CbfResult:
@@ -389,29 +440,19 @@ class CbfFilter:
         scale = np.where(norms > 1e-12, norms, 1.0)
         rows_n = rows / scale[:, None]
         rhs_n = rhs / scale
-        in_bounds = self._bounds is None or bool(np.all(np.abs(v_nom) <= self._bounds))
-        if in_bounds and np.all(rows_n @ v_nom >= rhs_n - FEAS_TOL):
-            v = v_nom
-            slack = {j: 0.0 for j in ids}
-            infeasible = False
+        in_bounds = self._bounds is None or bool((np.abs(v_nom) <= self._bounds).all())
+        infeasible = False
+        slack = dict.fromkeys(ids, 0.0)
+        if in_bounds and bool((rows_n @ v_nom >= rhs_n - FEAS_TOL).all()):
+            v = v_nom  # already safe: the exact solution of (37)
         else:
-            res = self._qp(len(ids), False).solve(rows_n, rhs_n, v_nom, self._v_prev)
-            infeasible = res.info.status_val not in (1, 2)  # solved, solved inaccurate
-            if not infeasible:
-                v = np.asarray(res.x[:6], dtype=float)
-                if res.info.status_val == 2:
-                    flags.append("qp_inaccurate")
-                if np.min(rows_n @ v - rhs_n) < -1e-6:
-                    infeasible = True  # treat an unreliable answer like an infeasible one
+            v, infeasible = self._solve_qp(rows_n, rhs_n, v_nom, flags)
+            if v is None:
+                return self._zero(("infeasible", "solver_failed"), t0, hval)
             if infeasible:
-                v = self._min_violation(rows_n, rhs_n, v_nom)
-                if v is None:
-                    return self._zero(("infeasible", "solver_failed"), t0, hval)
                 flags.append("infeasible")
-            viol = np.maximum(rhs_n - rows_n @ v, 0.0)
-            slack = {j: float(viol[k]) for k, j in enumerate(ids)}
-            if not infeasible:
-                slack = {j: 0.0 for j in ids}
+                viol = np.maximum(rhs_n - rows_n @ v, 0.0)
+                slack = {j: float(viol[k]) for k, j in enumerate(ids)}
         resid = rows_n @ v - rhs_n
         active = {j: bool(resid[k] <= 1e-7) and not np.array_equal(v, v_nom) for k, j in enumerate(ids)}
         if any(active.values()):
