@@ -49,6 +49,7 @@ class MpcParams:
     tol: float = 1e-6  # IPOPT tol
     solver: str = "sqp"  # fast formulation: "sqp" (Gauss-Newton SQP + quadprog, IPOPT rescue) | "ipopt"
     sqp_max_iter: int = 15
+    sqp_accept_inexact: bool = True  # a feasible iterate after sqp_max_iter is returned (flag sqp_inexact)
 
     @classmethod
     def from_spec(cls, spec: MpcSpec, d_min: float, **overrides) -> MpcParams:
@@ -258,14 +259,17 @@ class Mpc:
                 sqp = self._sqp[id(prob)] = GaussNewtonSqp(prob, p.d_min, max_iter=p.sqp_max_iter)
             out = sqp.solve(x0, par, ball_mult0)
             iters = out.iterations
-            if out.converged:
+            # not converged within sqp_max_iter but feasible (certificates are exact by construction):
+            # a feasible, nearly stationary plan is what a real-time iteration would return anyway
+            if out.converged or (out.status == "max_iter" and p.sqp_accept_inexact):
                 x = out.x
                 r, g = (np.asarray(v).ravel() for v in sqp.fr(x, par))
                 viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
                 if viol <= 1e-6:
                     self._ball = out.ball_mult
                     zx, zg = np.zeros_like(x), np.zeros_like(g)
-                    return x, g, float(r @ r), zx, zg, "sqp_converged", iters, ("sqp",)
+                    how = ("sqp",) if out.converged else ("sqp", "sqp_inexact")
+                    return x, g, float(r @ r), zx, zg, f"sqp_{out.status}", iters, how
             how = ("ipopt_rescue",)
             x0 = out.x  # IPOPT continues from the SQP iterate
         sol = prob.solver(x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg,

@@ -102,7 +102,8 @@ class Built:
     idx_occ: np.ndarray  # (M,N,5) indices into x of (nu0, nu1, xi, zeta, delta)
     idx_g_stage: list  # per g block: (N, k) index arrays (for shifting duals); fast only
     predicted: ca.Function  # (x, p) -> target points (2, 4*(N+1)) centred
-    gn: ca.Function | None = None  # fast: (x, p) -> (r, dr/dx, g, dg/dx) for Gauss-Newton SQP
+    gn: ca.Function | None = None  # fast: (x, p) -> (r, dr/dx, g_fov, dg_fov/dV) for Gauss-Newton SQP
+    gb: list | None = None  # fast: per occluder (x, p) -> (g_j, dg_j/d[V, occ_j]) (its block rows)
     fr: ca.Function | None = None  # fast: (x, p) -> (r, g)
     geo: ca.Function | None = None  # fast: (x, p) -> (2, (N0 + sum Nj) N) all points at stages 1..N
     idx_states: list | None = None  # reference: per object (N+1, npts, 2) indices of the states in x
@@ -138,12 +139,13 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     ubg += [np.tile(cfg.fov_hi, N0)] * N
     g_blocks.append(np.arange(k, k + 8 * N).reshape(N, 8))
     k += 8 * N
-    occ_states = []
+    occ_states, occ_g = [], []
     for j, nj in enumerate(occ_points):
         uv, w, z = _object_params(P, lay, f"occ{j}", nj, N)
         states = rollout(uv, w, z, nj)
         occ_states.append(states)
         width = N0 + nj + 2
+        g_first = len(g)
         for n in range(N):
             nu, xi, zeta, delta = occ[j][0:2, n], occ[j][2, n], occ[j][3, n], occ[j][4, n]
             lam = ca.mtimes(tgt[n + 1].T, nu) + xi  # lambda = Gamma^T nu + xi 1 >= 0
@@ -154,6 +156,7 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
             J += cfg.slack_penalty * delta**2
         g_blocks.append(np.arange(k, k + width * N).reshape(N, width))
         k += width * N
+        occ_g.append(ca.vertcat(*g[g_first:]))
 
     x = ca.vertcat(ca.vec(V), *[ca.vec(o) for o in occ])
     nx = x.shape[0]
@@ -171,11 +174,14 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     pred = ca.Function("pred", [x, P], [ca.horzcat(*tgt)])
     deltas = [occ[j][4, :].T for j in range(M)]
     r = ca.vertcat(_residuals(tgt, V, desired, cfg), *[np.sqrt(cfg.slack_penalty) * d for d in deltas])
-    gn = ca.Function("gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), gvec, ca.densify(ca.jacobian(gvec, x))])
+    g_fov = ca.vertcat(*fov)
+    gn = ca.Function("gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), g_fov, ca.densify(ca.jacobian(g_fov, ca.vec(V)))])
+    gb = [ca.Function(f"gb{j}", [x, P], [gj, ca.densify(ca.jacobian(gj, ca.vertcat(ca.vec(V), ca.vec(occ[j]))))])
+          for j, gj in enumerate(occ_g)]
     fr = ca.Function("fr", [x, P], [r, gvec])
     geo = ca.Function("geo", [x, P], [ca.horzcat(*tgt[1:], *[ca.horzcat(*s[1:]) for s in occ_states])])
     return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, g_blocks, pred, gn, fr, geo)
+                 idx_V, idx_occ, g_blocks, pred, gn, gb, fr, geo)
 
 
 def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -249,4 +255,4 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
         idx_mu.append((k + np.arange(nj * N)).reshape(N, nj))
         k += nj * N
     return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, [], pred, None, None, None, idx_states, idx_lam, idx_mu)
+                 idx_V, idx_occ, [], pred, None, None, None, None, idx_states, idx_lam, idx_mu)

@@ -133,6 +133,7 @@ class GaussNewtonSqp:
     def __init__(self, built: Built, d_min: float, max_iter: int = 15, tol_v: float = 1e-5):
         self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
         self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
+        self.gb = [FnBuffer(f, 2) for f in built.gb]
         self.N = built.idx_V.shape[0]
         self.M = len(built.occ_points)
         fov = built.idx_g_stage[0].ravel()
@@ -181,9 +182,27 @@ class GaussNewtonSqp:
             pair_rows = [self.blk_rows[j][n] for j, n in near]
             rows = np.concatenate([self.fov_rows] + pair_rows)
             ball_pos = self.fov_rows.shape[0] + np.cumsum([0] + [r_.shape[0] for r_ in pair_rows])[1:] - 2
-            r, Jr, g, Jg = self.gn(x, p)
-            r, g = r.ravel(), g.ravel()
-            Jr_s, Jg_s = Jr[:, var], Jg[np.ix_(rows, var)]
+            r, Jr, gf, Jgf = self.gn(x, p)
+            r = r.ravel()
+            nf, nv = self.fov_rows.shape[0], var.shape[0]
+            gs = np.empty(rows.shape[0])
+            gs[:nf] = gf.ravel()
+            Jg_s = np.zeros((rows.shape[0], nv))
+            Jg_s[:nf, : 6 * N] = Jgf
+            evaluated = {}
+            at = nf
+            for k, (j, n) in enumerate(near):  # only occluders with a near stage are evaluated
+                if j not in evaluated:
+                    gj, Jj = self.gb[j](x, p)
+                    evaluated[j] = (gj.ravel(), Jj)
+                gj, Jj = evaluated[j]
+                w = self.blk_rows[j].shape[1]
+                sl = slice(n * w, (n + 1) * w)
+                gs[at:at + w] = gj[sl]
+                Jg_s[at:at + w, : 6 * N] = Jj[sl, : 6 * N]
+                Jg_s[at:at + w, 6 * N + 5 * k: 6 * N + 5 * k + 5] = Jj[sl, 6 * N + 5 * n: 6 * N + 5 * n + 5]
+                at += w
+            Jr_s = Jr[:, var]
             H = 2.0 * Jr_s.T @ Jr_s
             hd = np.zeros(var.shape[0])
             for k, (j, n) in enumerate(near):
@@ -192,7 +211,7 @@ class GaussNewtonSqp:
                 hd[base + 2:base + 4] = PROX_XZ
             H[np.diag_indices_from(H)] += hd
             grad = 2.0 * Jr_s.T @ r
-            lbg, ubg, gs = b.lbg[rows], b.ubg[rows], g[rows]
+            lbg, ubg = b.lbg[rows], b.ubg[rows]
             lo, hi = np.isfinite(lbg), np.isfinite(ubg)
             xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
             blo, bhi = np.isfinite(lbx), np.isfinite(ubx)

@@ -171,3 +171,21 @@ def test_bad_state_never_raises_and_commands_zero_without_history(mpc_params, ba
     res = mpc.solve(tgt, tw, occ, DESIRED)
     assert res.fallback and not res.success and res.status.startswith("bad_input")
     assert np.all(res.V == 0.0) and np.all(res.v0 == 0.0)
+
+
+def test_sqp_and_ipopt_reach_the_same_optimum_with_active_and_screened_constraints(mpc_params):
+    base = {**mpc_params.__dict__, "time_budget_s": 5.0}
+    sqp, ipopt = Mpc(MpcParams(**base), INTR), Mpc(MpcParams(**{**base, "solver": "ipopt"}), INTR)
+    world = _occluder_world()
+    active_seen = screened_seen = 0
+    for k in range(36):
+        tgt, tw = world.observe(0)
+        occ = {1: world.observe(1)}
+        a, b = sqp.solve(tgt, tw, occ, DESIRED), ipopt.solve(tgt, tw, occ, DESIRED)
+        assert a.success and b.success and "sqp" in a.flags and "ipopt" in b.flags
+        assert abs(a.objective - b.objective) <= 1e-5 * abs(b.objective), k
+        np.testing.assert_allclose(a.V, b.V, atol=1e-4)
+        active_seen += int(np.any(a.slack[1] > 1e-3))
+        screened_seen += int(np.all(a.dual_bounds[1] > mpc_params.d_min + 15.0))
+        world.step(a.v0, mpc_params.dt)
+    assert active_seen >= 3 and screened_seen >= 3
