@@ -65,3 +65,59 @@ def test_apply_sets(reader):
         apply_sets(sc, ["control.cbf.gama=2"])
     with pytest.raises(InvalidArgumentError, match="out of range"):
         apply_sets(sc, ["occluders[7].size_m=0.1"])
+
+
+def test_replay_into_a_live_control_service_reproduces_the_commands(reader, tmp_path):
+    """`sightline replay` of the bag's feature frames into a live `sightline control` (separate process,
+    lockstep clock, real Zenoh): it answers every frame with the recorded command."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    import msgpack
+    import numpy as np
+    import zenoh
+
+    from common.keys import Keys
+    from common.recording.replay import Replayer
+    from common.transport import build_config, free_tcp_port
+
+    toml = tmp_path / "scenario.toml"
+    toml.write_text(reader.metadata["sightline.scenario"]["toml"])  # the scenario as recorded
+    keys = Keys("fr3")
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    session = zenoh.open(build_config("peer", listen=[ep]))
+    got: dict[int, np.ndarray] = {}
+    sub = session.declare_subscriber(
+        keys.control_cmd,
+        lambda s: got.setdefault(
+            (m := msgpack.unpackb(s.payload.to_bytes()))["frame_stamp_ns"], np.array(m["twist"])
+        ),
+    )
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "control", "--scenario", str(toml), "--clock", "lockstep",
+         "--controller", "hierarchical", "-m", "peer", "-e", ep],
+        cwd=root, env=dict(os.environ, PYTHONPATH=str(root)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any(
+            r.ok is not None for r in session.liveliness().get(keys.liveliness("control"), timeout=0.5)
+        ):
+            assert proc.poll() is None, proc.stderr.read().decode()
+        rp = Replayer(session, reader, rate=0, duration_s=WINDOW_S, keys=[keys.perception_features])
+        assert rp.wait_for_subscribers(10.0)
+        stats = rp.run()
+        n = stats.published[keys.perception_features]
+        while len(got) < n and time.monotonic() < deadline + 20:
+            time.sleep(0.05)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        sub.undeclare()
+        session.close()
+    recorded = {m["frame_stamp_ns"]: np.array(m["twist"]) for _, m in reader.decoded("/control/cmd")}
+    assert n >= 20 and len(got) == n  # the window is wall time of the recording: lockstep ran slower
+    assert max(float(np.max(np.abs(got[k] - recorded[k]))) for k in got) <= SOLVER_TOL

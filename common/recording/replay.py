@@ -32,7 +32,7 @@ class Replayer:
     """Publishes the samples of ``reader`` (optionally filtered) on ``session``.
 
     rate: time scale (1 = recorded speed, 2 = twice as fast, 0 = as fast as possible) [-].
-    start_s / duration_s: window relative to the first recorded sample [s].
+    start_s / duration_s: window relative to the first recorded sample of the selected keys [s].
     """
 
     def __init__(
@@ -51,7 +51,9 @@ class Replayer:
             raise InvalidArgumentError("start/duration", "start must be >= 0 and duration > 0")
         self.session, self.reader, self.rate, self.loop = session, reader, float(rate), loop
         self.keys = list(keys) if keys else None
-        self.start_ns = reader.start_ns + int(start_s * 1e9)
+        first = next(iter(reader.messages(self.keys)), None)
+        t_first = reader.start_ns if first is None else first.log_time_ns
+        self.start_ns = t_first + int(start_s * 1e9)
         self.end_ns = None if duration_s is None else self.start_ns + int(duration_s * 1e9)
         self._pubs: dict = {}
         self.stats = ReplayStats()
@@ -134,7 +136,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rate", type=float, default=1.0, help="time scale; 0 = as fast as possible, lossless"
     )
-    parser.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    parser.add_argument(
+        "--start",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="skip the first S seconds (of the selected keys)",
+    )
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="replay only S seconds")
     parser.add_argument("--keys", nargs="+", default=None, metavar="GLOB", help="only these key expressions")
     parser.add_argument("--loop", action="store_true", help="replay again and again until interrupted")
