@@ -29,7 +29,8 @@ The fixed flange-to-camera transform (the D435i sits off-axis on a bracket, look
                    which is mounted at -45 deg about the flange z).
 
 A MuJoCo ``<camera name="eye">`` with the same origin (MuJoCo camera axes: looking along -z, y up) is
-added for optional offscreen rendering; its ``fovy`` matches the scenario's vertical focal length.
+added for optional offscreen rendering (robot_sim/render.py); it carries the scenario's pinhole intrinsics
+(``resolution``, ``focalpixel``, ``principalpixel``), so that its images match common/camera.py.
 """
 
 from __future__ import annotations
@@ -118,13 +119,28 @@ def _link_geometry(i: int, child_pos: np.ndarray) -> tuple[str, np.ndarray, np.n
     return geom, com, inertia
 
 
-def robot_xml(fovy_deg: float = 43.2) -> str:
+def camera_attributes(intrinsics=None) -> str:
+    """MJCF attributes of the ``eye`` camera: the pinhole intrinsics when given, else a 43.2 deg fovy."""
+    if intrinsics is None:
+        return 'fovy="43.2"'
+    i = intrinsics
+    return (
+        # sensorsize in [m] with 1 um pixels (only the ratios matter); focal/principal in pixels
+        f'resolution="{i.width} {i.height}" sensorsize="{i.width * 1e-6:.9g} {i.height * 1e-6:.9g}" '
+        f'focalpixel="{i.fx:.9g} {i.fy:.9g}" '
+        f'principalpixel="{i.width / 2.0 - i.cx:.9g} {i.height / 2.0 - i.cy:.9g}"'
+    )
+
+
+def robot_xml(camera_attrs: str = 'fovy="43.2"') -> str:
     """MJCF fragment of the arm (bodies nested under the worldbody), with camera site and camera."""
     body_pos = [np.array([a, -math.sin(al) * d, math.cos(al) * d]) for a, d, al in DH]
     flange_pos = np.array([0.0, 0.0, FLANGE_D])
     parts = [
         '<body name="base" pos="0 0 0">',
+        '<inertial pos="0 0 0.08" mass="2.9" diaginertia="0.02 0.02 0.01"/>',  # link0: fixed, for display
         '<geom type="cylinder" size="0.09 0.05" pos="0 0 0.05" rgba="0.25 0.25 0.28 1"/>',
+        f'<geom type="capsule" fromto="0 0 0.1 0 0 {DH[0][1] - 0.06}" size="0.065" rgba="0.92 0.92 0.92 1"/>',
     ]
     for i, (_, _, alpha) in enumerate(DH):
         child = body_pos[i + 1] if i + 1 < N_JOINTS else flange_pos
@@ -146,9 +162,7 @@ def robot_xml(fovy_deg: float = 43.2) -> str:
     )
     parts.append('<site name="flange" pos="0 0 0" size="0.01" rgba="1 0 0 1"/>')
     parts.append(f'<site name="camera" pos="{_vec(T[:3, 3])}" quat="{_quat_wxyz(R_cv)}" size="0.008"/>')
-    parts.append(
-        f'<camera name="eye" pos="{_vec(T[:3, 3])}" quat="{_quat_wxyz(R_mj)}" fovy="{fovy_deg:.6g}"/>'
-    )
+    parts.append(f'<camera name="eye" pos="{_vec(T[:3, 3])}" quat="{_quat_wxyz(R_mj)}" {camera_attrs}/>')
     parts.append(
         f'<geom type="box" size="0.045 0.0125 0.0125" pos="{_vec(T[:3, 3])}" '
         f'quat="{_quat_wxyz(R_cv)}" rgba="0.15 0.15 0.15 1"/>'
@@ -165,19 +179,26 @@ def actuators_xml() -> str:
     )
 
 
-def model_xml(world_bodies: str = "", fovy_deg: float = 43.2) -> str:
-    """Complete MJCF: FR3 at the origin, a floor, and ``world_bodies`` (tags, stands) from world.py."""
+def model_xml(world_bodies: str = "", intrinsics=None, assets: str = "", offscreen=(1280, 720)) -> str:
+    """Complete MJCF: FR3 at the origin, a floor, and ``world_bodies`` (tags, stands) from world.py.
+
+    ``assets``: extra <asset> children (tag textures); ``offscreen``: largest render size (w, h) [px].
+    """
     return f"""<mujoco model="sightline_fr3">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="Euler" gravity="0 0 -9.81">
     <flag contact="disable"/>
   </option>
-  <visual><global offwidth="1280" offheight="720"/><quality shadowsize="0"/></visual>
+  <visual><global offwidth="{offscreen[0]}" offheight="{offscreen[1]}"/><quality shadowsize="0"/></visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.68 0.74" rgb2="0.18 0.18 0.2" width="64" height="64"/>
+    {assets}
+  </asset>
   <default><geom contype="0" conaffinity="0"/></default>
   <worldbody>
     <light pos="0.5 0 2.5" dir="0 0 -1" directional="true" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.01" rgba="0.55 0.55 0.52 1"/>
-    {robot_xml(fovy_deg)}
+    {robot_xml(camera_attributes(intrinsics))}
     {world_bodies}
   </worldbody>
   <actuator>
@@ -191,9 +212,14 @@ def fovy_from_intrinsics(fy: float, height: int) -> float:
     return math.degrees(2.0 * math.atan(0.5 * height / fy))
 
 
-def build_model(world_bodies: str = "", fovy_deg: float = 43.2) -> mujoco.MjModel:
-    """Compile the MJCF model (the arm alone when ``world_bodies`` is empty)."""
-    return mujoco.MjModel.from_xml_string(model_xml(world_bodies, fovy_deg))
+def build_model(
+    world_bodies: str = "", intrinsics=None, assets: str = "", offscreen=(1280, 720)
+) -> mujoco.MjModel:
+    """Compile the MJCF model (the arm alone when ``world_bodies`` is empty).
+
+    ``intrinsics`` (common.camera.CameraIntrinsics) sets the ``eye`` camera's pinhole model for rendering.
+    """
+    return mujoco.MjModel.from_xml_string(model_xml(world_bodies, intrinsics, assets, offscreen))
 
 
 def dh_forward(q) -> np.ndarray:

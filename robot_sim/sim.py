@@ -14,6 +14,8 @@ stamps (``stamp_ns``) are the sim time in the lockstep clock, wall-clock ``time.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -23,7 +25,7 @@ import numpy as np
 from common.scenario import Scenario
 from common.tags import matrix_to_quat
 from robot_sim.controller import ControllerGains, VelocityController
-from robot_sim.model import N_JOINTS, build_model, fovy_from_intrinsics
+from robot_sim.model import N_JOINTS, build_model
 from robot_sim.truth import distances, project_corners
 from robot_sim.watchdog import (
     STOPPED_SPEED,
@@ -40,7 +42,7 @@ STEP_NS = 1_000_000  # physics step [ns]
 
 
 class Simulation:
-    def __init__(self, scenario: Scenario, clock: str = "lockstep"):
+    def __init__(self, scenario: Scenario, clock: str = "lockstep", textures: bool = False):
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be lockstep or realtime, got {clock!r}")
         self.scenario = scenario
@@ -48,7 +50,14 @@ class Simulation:
         self.intr = scenario.intrinsics
         self.world = World(scenario.tags)
         cam = scenario.camera
-        self.model = build_model(self.world.mjcf(), fovy_from_intrinsics(cam.fy, cam.height))
+        # textures (real tag36h11 images on the tags) only matter for MuJoCo rendering (robot_sim/render.py)
+        tex_dir = os.path.join(tempfile.gettempdir(), "sightline-tag-textures") if textures else None
+        self.model = build_model(
+            self.world.mjcf(textured=textures),
+            self.intr,
+            assets=self.world.mjcf_assets(tex_dir),
+            offscreen=(max(cam.width, 1280), max(cam.height, 720)),
+        )
         self.data = mujoco.MjData(self.model)
         q0 = np.asarray(scenario.robot.q0, dtype=float)
         self.data.qpos[:N_JOINTS] = q0

@@ -25,6 +25,26 @@ from common.scenario import MotionSpec, TagSpec
 from common.tags import QUIET_CELLS, TAG_CELLS, matrix_to_quat, tag_corners_local
 
 DRAG_GRID_S = 0.001  # OU integration step [s]
+TEXTURE_CELL_PX = 16  # texture pixels per tag cell
+
+
+def tag_texture_file(tag_id: int, directory: str) -> str:
+    """Write (once) the tag36h11 image of ``tag_id`` with its 1-cell white quiet zone; return its path."""
+    import os
+
+    path = os.path.join(directory, f"tag36h11_{tag_id}_{TEXTURE_CELL_PX}.png")
+    if not os.path.exists(path):
+        import cv2  # only for rendering
+
+        os.makedirs(directory, exist_ok=True)
+        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+        img = dictionary.generateImageMarker(tag_id, TAG_CELLS * TEXTURE_CELL_PX)
+        b = QUIET_CELLS * TEXTURE_CELL_PX
+        img = cv2.copyMakeBorder(img, b, b, b, b, cv2.BORDER_CONSTANT, value=255)
+        tmp = f"{path}.{os.getpid()}.png"
+        cv2.imwrite(tmp, img)
+        os.replace(tmp, path)  # atomic: concurrent processes never see a partial file
+    return path
 
 
 def rpy_matrix(rpy_deg) -> np.ndarray:
@@ -114,8 +134,22 @@ class World:
             self._corners[i] += P[i]
         return self._corners
 
-    def mjcf(self) -> str:
-        """MJCF bodies (mocap) of every tag with its plate and rod/stand."""
+    def mjcf_assets(self, texture_dir: str | None) -> str:
+        """<texture>/<material> of every tag's tag36h11 image (files written to ``texture_dir``)."""
+        if texture_dir is None:
+            return ""
+        return "\n".join(
+            f'<texture name="tex{i}" type="2d" file="{tag_texture_file(i, texture_dir)}"/>'
+            f'<material name="mat{i}" texture="tex{i}" texrepeat="1 1" texuniform="false"/>'
+            for i in self.ids
+        )
+
+    def mjcf(self, textured: bool = False) -> str:
+        """MJCF bodies (mocap) of every tag with its plate and rod/stand.
+
+        ``textured``: the face is a plane carrying the real tag36h11 image (quiet zone included; materials
+        from :meth:`mjcf_assets`), else a black square on a white plate.
+        """
         out = []
         for spec, R in zip(self.specs, self.R, strict=True):
             s = spec.size_m
@@ -129,11 +163,15 @@ class World:
             start = down * (quiet / 2.0)
             end = down * (quiet / 2.0 + rod_len)
             rgba_rod = "0.35 0.35 0.38 1" if spec.id else "0.8 0.8 0.85 1"
+            if textured:  # a plane shows its texture once, image top = +y, image left = -x (tag frame)
+                face = f'<geom type="plane" size="{quiet / 2:.6g} {quiet / 2:.6g} 0.01" material="mat{spec.id}"/>'
+            else:
+                face = f'<geom type="box" size="{s / 2:.6g} {s / 2:.6g} 0.0005" rgba="0.05 0.05 0.05 1"/>'
             out.append(
                 f'<body name="tag{spec.id}" mocap="true" pos="{p[0]:.10g} {p[1]:.10g} {p[2]:.10g}" quat="{quat}">'
                 f'<geom type="box" size="{quiet / 2:.6g} {quiet / 2:.6g} 0.002" pos="0 0 -0.0025" rgba="1 1 1 1"/>'
-                f'<geom type="box" size="{s / 2:.6g} {s / 2:.6g} 0.0005" rgba="0.05 0.05 0.05 1"/>'
-                f'<geom type="capsule" fromto="{start[0]:.6g} {start[1]:.6g} {start[2] - 0.01:.6g} '
+                + face
+                + f'<geom type="capsule" fromto="{start[0]:.6g} {start[1]:.6g} {start[2] - 0.01:.6g} '
                 f'{end[0]:.6g} {end[1]:.6g} {end[2] - 0.01:.6g}" size="0.012" rgba="{rgba_rod}"/>'
                 "</body>"
             )

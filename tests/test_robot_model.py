@@ -98,8 +98,9 @@ def test_limits_and_masses_are_the_published_ones(mj):
     np.testing.assert_allclose(m.jnt_range[:7, 1], [2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
     np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], [87, 87, 87, 87, 12, 12, 12])
     assert m.nv == 7 and m.nu == 7
-    arm_mass = m.body_mass[1:].sum()
-    assert 15.0 < arm_mass < 22.0  # FR3: ~18 kg incl. the camera
+    moving = [m.body(f"link{i}").id for i in range(1, 8)] + [m.body("flange").id]
+    arm_mass = m.body_mass[moving].sum()
+    assert 14.0 < arm_mass < 20.0  # FR3 links 1-7 ~16 kg, plus the camera
     assert np.all(m.body_inertia[2:] > 0)
     assert m.opt.timestep == pytest.approx(0.001)
 
