@@ -473,28 +473,37 @@ def check_supports_stacked(points, mask, delta1: float, delta2: float):
     (e.g. last frame's). Solves the support system of every pair and checks its KKT conditions.
     Returns (theta (M,2) [px], weights (M,2,N) = (alpha, beta), value (M,) [px^2], ok (M,) bool); rows
     with ok False must be re-solved (:func:`solve_relaxed_batch`). No validation, no refinement
-    (relative KKT residual ~1e-10, ample for the CBF).
+    (relative KKT residual ~1e-10, ample for the CBF). The value uses the dual identity
+    h_tilde = (c_S - c_T).theta + delta1/|S| + delta2/|T|, exact at the support solution.
     """
     m = points.shape[0]
     q = points * _SIGN  # signed points: alpha-part negated so both parts share one formula
-    dinv = np.array([1.0 / delta1, 1.0 / delta2])[None, :, None]
+    dinv = _dinv(delta1, delta2)
     n = mask.sum(axis=2)[..., None]  # (M,2,1)
     c = (mask[:, :, None, :] @ q)[:, :, 0, :] / n  # (M,2,2) support centroids (signed)
     r = q - c[:, :, None, :]
-    wm = mask * dinv
     rf = r.reshape(m, -1, 2)
-    A = (rf * wm.reshape(m, -1, 1)).transpose(0, 2, 1) @ rf  # Sigma_S / d1 + Sigma_T / d2
-    A[:, 0, 0] += 1.0
-    A[:, 1, 1] += 1.0
-    rhs = -(c[:, 0] + c[:, 1])  # c_S - c_T in unsigned coordinates
-    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 0, 1]
-    tr = (A[:, 0, 0] + A[:, 1, 1])[:, None]
-    theta = (tr * rhs - (A @ rhs[:, :, None])[:, :, 0]) / det[:, None]  # adj(A) = tr(A) I - A
+    A = (rf * (mask * dinv).reshape(m, -1, 1)).transpose(0, 2, 1) @ rf + _EYE2  # I + S_S/d1 + S_T/d2
+    rhs = -c.sum(axis=1)  # c_S - c_T in unsigned coordinates
+    a, b, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+    theta = (np.stack((d, -b, -b, a), axis=1).reshape(m, 2, 2) @ rhs[:, :, None])[:, :, 0] / (a * d - b * b)[
+        :, None
+    ]
     f = (r @ theta[:, None, :, None])[..., 0] * dinv + 1.0 / n  # support formulas (M,2,N)
-    ok = np.where(mask > 0.0, -f, f).reshape(m, -1).max(axis=1) <= KKT_TOL
-    w = np.maximum(f, 0.0) * mask
-    value = (theta * theta).sum(axis=1) + ((w * w) * (1.0 / dinv)).reshape(m, -1).sum(axis=1)
-    return theta, w, value, ok
+    ok = (f * (1.0 - 2.0 * mask)).reshape(m, -1).max(axis=1) <= KKT_TOL
+    value = (rhs * theta).sum(axis=1) + ((1.0 / dinv) / n).reshape(m, 2).sum(axis=1)
+    return theta, np.maximum(f, 0.0) * mask, value, ok
+
+
+_EYE2 = np.eye(2)[None]
+_DINV: dict[tuple[float, float], np.ndarray] = {}
+
+
+def _dinv(delta1: float, delta2: float) -> np.ndarray:
+    key = (delta1, delta2)
+    if key not in _DINV:
+        _DINV[key] = np.array([1.0 / delta1, 1.0 / delta2])[None, :, None]
+    return _DINV[key]
 
 
 def projected_supports_stacked(points, theta, delta1: float, delta2: float) -> np.ndarray:

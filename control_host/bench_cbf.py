@@ -1,5 +1,8 @@
 """``sightline bench cbf --occluders M [--states N] [--json]``: the full CBF filter step, ours vs the paper.
 
+Wall time (perf_counter) and CPU time of the calling thread (thread_time, what one core spends; the
+machine is shared, so wall medians carry other processes' load) are both reported, per call.
+
 Realistic states: episodes of a 30 Hz stream in which a target tag and M occluder tags (4 corners each,
 z 0.3-0.9 m, 25-70 px half size) drift, rotate and circle the target with gaps of 5-250 px, with a smooth nominal
 twist (|v| ~ 5 cm/s, |omega| ~ 0.2 rad/s); consecutive states are consecutive frames, so warm starts
@@ -220,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         ours.filter(v, tgt, occ)
         ref.filter(v, tgt, occ)
     ours = CbfFilter(params, intr)
-    t_ours, t_ref, dv = [], [], []
+    t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
     # OSQP's C code prints "Polishing not needed ..." on stdout; keep the JSON clean (fd-level redirect)
     sys.stdout.flush()
     saved_fd = os.dup(1)
@@ -231,13 +234,18 @@ def run(args: argparse.Namespace) -> int:
         if k % args.episode == 0:  # a new episode: new occluders, cold start for both
             ours._theta.clear()
             ours._support.clear()
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         res = ours.filter(v, tgt, occ)
         t1 = time.perf_counter()
+        c1 = time.thread_time()
         v_ref = ref.filter(v, tgt, occ)
         t2 = time.perf_counter()
+        c2 = time.thread_time()
         t_ours.append(t1 - t0)
         t_ref.append(t2 - t1)
+        c_ours.append(c1 - c0)
+        c_ref.append(c2 - c1)
         qp_used += int(not np.array_equal(res.v_cbf, v))
         infeasible += int(res.infeasible)
         if not res.infeasible and v_ref is not None and np.all(np.isfinite(v_ref)):
@@ -248,6 +256,8 @@ def run(args: argparse.Namespace) -> int:
     os.close(saved_fd)
     mine = _stats(t_ours)
     reference = _stats(t_ref)
+    mine["cpu_median_us"] = round(float(np.median(c_ours)) * 1e6, 2)
+    reference["cpu_median_us"] = round(float(np.median(c_ref)) * 1e6, 2)
     out = {
         "target": "cbf",
         "occluders": args.occluders,
@@ -260,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
             "impl": "OSQP per distance QP (23) + KKT system (29) + OSQP for (37), same process",
         },
         "speedup": round(reference["median_us"] / mine["median_us"], 2),
+        "speedup_cpu": round(reference["cpu_median_us"] / max(mine["cpu_median_us"], 1e-9), 2),
         "max_abs_dv_vs_reference": float(np.max(dv)) if dv else None,
         "median_abs_dv_vs_reference": float(statistics.median(dv)) if dv else None,
         "machine": {

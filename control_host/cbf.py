@@ -183,7 +183,7 @@ class _Qp:
         self.l[: self.n_cons] = rhs
         q = np.zeros(self.nv)
         q[:6] = -2.0 * v_nom
-        self.solver.update(q=q, l=self.l, u=self.u, Ax=self.Ax)
+        self.solver.update(q=q, l=self.l, Ax=self.Ax)  # u is constant
         x0 = np.zeros(self.nv)
         x0[:6] = v_warm
         self.solver.warm_start(x=x0)

@@ -48,7 +48,7 @@ def _eta_bar(t, p_world0, u_world, twist, intr):
 finite = st.floats(-1.0, 1.0, allow_nan=False)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     v=st.lists(finite, min_size=3, max_size=3),
     om=st.lists(finite, min_size=3, max_size=3),

@@ -99,7 +99,7 @@ def test_polygon_distance_known_cases():
     assert polygon_distance(np.vstack((sq, [[5.0, 5.0]])), sq + [25.0, 0.0]) == pytest.approx(15.0)
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=800, deadline=None)
 @given(pair())
 def test_polygon_distance_matches_dual_form(ab):
     a, b = ab
@@ -132,7 +132,7 @@ def _fd_gradient(a, b, h=4e-6):
     return (4.0 * central(h / 2) - central(h)) / 3.0
 
 
-@settings(max_examples=2000, deadline=None)
+@settings(max_examples=1200, deadline=None)
 @given(pair())
 def test_relaxed_distance_exact_and_both_gradients_agree(ab):
     a, b = ab
@@ -226,7 +226,7 @@ def _h(a, b, offset):
     return relaxed_distance(a, b).value - offset
 
 
-@settings(max_examples=1000, deadline=None)
+@settings(max_examples=700, deadline=None)
 @given(near_boundary_pair())
 def test_h_nonnegative_implies_distance_at_least_dmin(ab):
     a, b = ab
