@@ -154,8 +154,11 @@ def _probe_main(argv: list[str]) -> int:
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(spec["key"], on_sample)
         token = session.liveliness().declare_token(spec["alive"])
+        udp_token = None
         while not stop.wait(0.1):
-            pass
+            if udp_token is None and any(lk.reliability == zenoh.Reliability.BEST_EFFORT for lk in session.info.links()):
+                # the edge's best-effort (UDP) link is up: from now on features take the impaired path
+                udp_token = session.liveliness().declare_token(spec["alive"] + "-udp")
         # write first: closing a session whose peer is cut off can take a lease time
         Path(spec["out"]).write_text(json.dumps(list(rows)))
         token.undeclare()
@@ -218,6 +221,7 @@ class _Watch:
 
         self._lock = threading.Lock()
         self.states: list[tuple[int, float, float]] = []
+        self.watchdog: list[tuple[int, str]] = []  # (stamp_ns, robot watchdog state)
         self.cmd_latency_ns: list[int] = []  # capture -> command sent (stamps of the command) [ns]
         self.cmd_sessions: dict[int, tuple[int, int]] = {}  # session -> (first seq, last seq)
         self.cmd_stamps: list[tuple[int, int, int]] = []  # (session, seq, stamp_ns)
@@ -231,6 +235,7 @@ class _Watch:
                 return
             with self._lock:
                 self.states.append(row)
+                self.watchdog.append((row[0], str(m.get("watchdog", ""))))
 
         def on_cmd(sample) -> None:
             try:
@@ -358,7 +363,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     watch = _Watch(session, keys)
     wall_limit = opts.timeout_s or (90.0 + 4.0 * duration)
     t0 = time.monotonic()
-    info: dict = {"ended_by": None, "cut_at_s": None, "control_killed_at_s": None, "control_restarted_at_s": None}
+    info: dict = {"ended_by": None, "udp_link": True, "cut_at_s": None, "control_killed_at_s": None, "control_restarted_at_s": None}
     cut_ns = killed_ns = None
     try:
         with ProcessGroup(work, env=env) as pg:
@@ -371,7 +376,11 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
             if not missing:
                 pg.spawn("perception", argv["perception"])
                 missing = _wait_alive(session, keys, ["perception"], 60.0, pg)
-                time.sleep(0.5)  # let both of the edge's links (TCP + UDP) to each peer come up
+                # both of the edge's links (TCP + UDP) must be up, or best-effort frames fall back to TCP
+                if not missing and _wait_alive(session, keys, ["netprobe-udp"], 20.0, pg):
+                    log.warning("the edge's UDP link did not come up: features may travel over TCP")
+                    info["udp_link"] = False
+                time.sleep(0.3)
             if missing:
                 raise RuntimeError(f"no liveliness from {missing} (logs in {work})")
             pg.spawn("robot", argv["robot"])
@@ -435,6 +444,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "commands_lost": max(0, sent - counts.get("commands_accepted", 0) - rejected) if sent else None,
         "commands_rejected": counts.get("commands_rejected", {}),
         "robot_stop_after_cut_ms": stop_time_ms(watch.states, cut_ns) if cut_ns else None,
+        **(_cut_details(watch, cut_ns) if cut_ns else {}),
         "control_sessions": len(watch.cmd_sessions),
         "control_resumed_after_kill_s": watch.resumed_after_s(killed_ns) if killed_ns else None,
         "commands_accepted": counts.get("commands_accepted"),
@@ -450,6 +460,20 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "log_dir": str(work),
     }
     return report
+
+
+def _cut_details(watch: _Watch, cut_ns: int) -> dict:
+    """Speed at the cut and when the robot's watchdog went stopping/stopped after it [ms]."""
+    before = [s for s in watch.states if s[0] < cut_ns]
+    first = {}
+    for stamp, state in watch.watchdog:
+        if stamp >= cut_ns and state in ("stopping", "stopped") and state not in first:
+            first[state] = round((stamp - cut_ns) / 1e6, 1)
+    return {
+        "speed_at_cut": {"linear_m_s": before[-1][1], "angular_rad_s": before[-1][2]} if before else None,
+        "watchdog_stopping_after_cut_ms": first.get("stopping"),
+        "watchdog_stopped_after_cut_ms": first.get("stopped"),
+    }
 
 
 def _accepted(monitor) -> int:

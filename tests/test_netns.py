@@ -35,7 +35,10 @@ SENDER = textwrap.dedent(
     with zenoh.open(conf) as s:
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
                                   reliability=zenoh.Reliability.BEST_EFFORT)
-        time.sleep(1.5)
+        deadline = time.monotonic() + 20.0  # wait for the UDP link, else best effort falls back to TCP
+        while len(s.info.links()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
         for i in range(int(sys.argv[2])):
             pub.put(bytes(288), attachment=struct.pack("<QQ", i, time.time_ns()))
             time.sleep(0.01)
@@ -176,6 +179,7 @@ def test_three_static_hierarchical_across_three_hosts(lab, tmp_path):
 @pytest.mark.slow
 def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
     r = _netcheck(lab, tmp_path, loss_pct=10.0, duration_s=8.0)
+    assert r["udp_link"]
     assert r["impairment"]["loss_method"] == "nftables netdev ingress"
     assert 4.0 <= r["frames_lost_pct"] <= 18.0, r["frames_lost_pct"]  # the loss really happened
     for oid, d in r["min_distance_px"].items():
@@ -186,6 +190,7 @@ def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
 @pytest.mark.slow
 def test_twenty_ms_delay_with_jitter_keeps_the_margin(lab, tmp_path):
     r = _netcheck(lab, tmp_path, delay_ms=20.0, jitter_ms=5.0, duration_s=8.0)
+    assert r["udp_link"]
     assert r["feature_latency_ms"]["p50"] >= 18.0  # the delay really happened (capture -> control host)
     assert r["capture_to_command_ms"]["p50"] >= 18.0
     for oid, d in r["min_distance_px"].items():
@@ -203,7 +208,7 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
 @needs_netns
 @pytest.mark.slow
 def test_killing_and_restarting_the_control_host_resumes_control(lab, tmp_path):
-    r = _netcheck(lab, tmp_path, kill_control_at_s=2.0, duration_s=11.0)
+    r = _netcheck(lab, tmp_path, kill_control_at_s=2.0, duration_s=12.0)
     assert r["control_sessions"] == 2  # the restarted controller (new session id) ...
     assert r["control_resumed_after_kill_s"] is not None
     assert r["commands_accepted"] - r["commands_accepted_at_restart"] >= 30  # ... is obeyed by the robot
