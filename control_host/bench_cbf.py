@@ -4,7 +4,7 @@ Wall time (perf_counter) and CPU time of the calling thread (thread_time, what o
 machine is shared, so wall medians carry other processes' load) are both reported, per call.
 
 Realistic states: episodes of a 30 Hz stream in which a target tag and M occluder tags (4 corners each,
-z 0.3-0.9 m, 25-70 px half size) drift, rotate and circle the target with gaps of 5-250 px, with a smooth nominal
+z 0.3-0.9 m, 25-70 px half size) drift, rotate and circle the target with gaps of 25-250 px, with a smooth nominal
 twist (|v| ~ 5 cm/s, |omega| ~ 0.2 rad/s); consecutive states are consecutive frames, so warm starts
 behave as in operation.
 
@@ -85,8 +85,9 @@ def make_states(m: int, n: int, episode: int, seed: int):
             for j, o in enumerate(occ, start=1):
                 r = o["r0"] - o["r1"] * (1.0 + math.sin(o["w"] * t))
                 phi = o["phi0"] + o["dphi"] * t
-                # centre distance: enough for rotated squares not to overlap, plus a gap of 5-250 px
-                c = tc + (math.sqrt(2.0) * (th + o["half"]) + max(r, 5.0)) * np.array(
+                # centre distance: enough for rotated squares not to overlap, plus a gap of 25-250 px (in
+                # closed loop the filter keeps d >= d_min = 20 px, so that is the range it sees)
+                c = tc + (math.sqrt(2.0) * (th + o["half"]) + max(r, 25.0)) * np.array(
                     [math.cos(phi), math.sin(phi)]
                 )
                 occs[j] = np.column_stack((_square(c, o["half"], o["spin"] * t), np.full(4, o["z"])))
@@ -219,16 +220,16 @@ def run(args: argparse.Namespace) -> int:
     states = make_states(args.occluders, args.states, args.episode, args.seed)
     ours = CbfFilter(params, intr)
     ref = ReferenceFilter(params, intr)
-    for v, tgt, occ in states[:50]:  # warm-up (imports, OSQP setup), not timed
-        ours.filter(v, tgt, occ)
-        ref.filter(v, tgt, occ)
-    ours = CbfFilter(params, intr)
-    t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
     # OSQP's C code prints "Polishing not needed ..." on stdout; keep the JSON clean (fd-level redirect)
     sys.stdout.flush()
     saved_fd = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
+    for v, tgt, occ in states[:50]:  # warm-up (imports, OSQP setup), not timed
+        ours.filter(v, tgt, occ)
+        ref.filter(v, tgt, occ)
+    ours = CbfFilter(params, intr)
+    t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
     qp_used = infeasible = 0
     for k, (v, tgt, occ) in enumerate(states):
         if k % args.episode == 0:  # a new episode: new occluders, cold start for both

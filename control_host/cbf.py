@@ -22,11 +22,17 @@ relative image speed of the pair (hence |theta_dot|), hdot = 2 theta . theta_dot
 2 |theta| s_j and its change over the hold by T (2 s_j^2 + ...) -- a heuristic, not a proof; the
 closed-loop test checks it at 30 Hz.
 
-Solved with OSQP (one problem per constraint count, set up once, then update() + warm start, polish).
-Never raises on a bad state: non-finite or malformed input -> zero velocity flagged ``nonfinite``;
-infeasible constraints -> minimum-violation velocity (slack with a large quadratic penalty) flagged
-``infeasible``. V_nom is returned unchanged (no QP) when it already satisfies every constraint, which
-is the exact solution of (37) in that case.
+Rows are normalised by |psi_1j| (so "holds to 1e-6" is in twist units). Solved with OSQP (one problem
+per constraint count, set up once, then update() + warm start, eps 1e-10, polish). If OSQP does not
+certify a solution whose constraints hold to 1e-7 (ill-conditioned rows; ~0.5 % of benchmark states),
+quadprog settles (37) exactly (flag ``qp_fallback``); if quadprog reports inconsistent constraints the
+QP is infeasible: minimum-violation velocity (slack s >= 0 on each row, penalty slack_penalty |s|^2,
+bounds kept hard) flagged ``infeasible`` -- V_mpc is never passed through. Never raises on a bad state:
+non-finite or malformed input -> zero velocity flagged ``nonfinite``. V_nom is returned unchanged (no QP)
+when it already satisfies every constraint, which is the exact solution of (37) in that case.
+
+Speed: the relaxed distances of all occluders are checked at once from last frame's supports
+(common.geometry.check_supports_stacked), psi_1 is one matmul over all points; see docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -126,52 +132,35 @@ def _clean_points(arr, name: str) -> np.ndarray:
 
 
 class _Qp:
-    """OSQP problem min ||V - V_nom||^2 (+ rho |s|^2) with a fixed row count, set up once."""
+    """OSQP problem min ||V - V_nom||^2 s.t. rows V >= rhs (and |V| <= v_max), one per row count."""
 
-    def __init__(self, n_cons: int, bounds: np.ndarray | None, slack: bool, params: CbfParams):
+    def __init__(self, n_cons: int, bounds: np.ndarray | None, params: CbfParams):
         self.n_cons = n_cons
-        self.slack = slack
-        nv = 6 + (n_cons if slack else 0)
-        self.nv = nv
-        pdiag = np.r_[np.full(6, 2.0), np.full(nv - 6, 2.0 * params.slack_penalty)]
-        P = sp.diags(pdiag, format="csc")
-        # rows: constraints (dense in V, + identity in s), then slack >= 0, then V bounds
-        dense = np.ones((n_cons, 6))
-        blocks = [np.hstack((dense, np.eye(n_cons) if slack else np.zeros((n_cons, 0))))]
-        if slack:
-            blocks.append(np.hstack((np.zeros((n_cons, 6)), np.eye(n_cons))))
-        if bounds is not None:
-            blocks.append(np.hstack((np.eye(6), np.zeros((6, nv - 6)))))
+        blocks = [np.ones((n_cons, 6))] + ([np.eye(6)] if bounds is not None else [])
         A = sp.csc_matrix(np.vstack(blocks))
         A.data[:] = 1.0  # keep the full pattern even where values later are 0
-        self.A_pattern = A
         # position of every entry of the constraint block in A.data (CSC: column-major)
         self._pos = np.zeros((n_cons, 6), dtype=int)
         for col in range(6):
-            start, stop = A.indptr[col], A.indptr[col + 1]
-            rows = A.indices[start:stop]
-            for k, r in zip(range(start, stop), rows, strict=True):
-                if r < n_cons:
-                    self._pos[r, col] = k
+            for k in range(A.indptr[col], A.indptr[col + 1]):
+                if A.indices[k] < n_cons:
+                    self._pos[A.indices[k], col] = k
         self.Ax = A.data.copy()
-        n_rows = A.shape[0]
-        self.l = np.full(n_rows, -np.inf)
-        self.u = np.full(n_rows, np.inf)
-        if slack:
-            self.l[n_cons : 2 * n_cons] = 0.0
+        self.l = np.full(A.shape[0], -np.inf)
+        self.u = np.full(A.shape[0], np.inf)
         if bounds is not None:
             self.l[-6:] = -bounds
             self.u[-6:] = bounds
         self.solver = osqp.OSQP()
         self.solver.setup(
-            P,
-            np.zeros(nv),
+            sp.diags(np.full(6, 2.0), format="csc"),
+            np.zeros(6),
             A,
             self.l,
             self.u,
             verbose=False,
-            eps_abs=params.eps if not slack else 1e-8,
-            eps_rel=params.eps if not slack else 1e-8,
+            eps_abs=params.eps,
+            eps_rel=params.eps,
             polishing=True,
             warm_starting=True,
             max_iter=2000,
@@ -181,12 +170,8 @@ class _Qp:
     def solve(self, rows: np.ndarray, rhs: np.ndarray, v_nom: np.ndarray, v_warm: np.ndarray):
         self.Ax[self._pos] = rows
         self.l[: self.n_cons] = rhs
-        q = np.zeros(self.nv)
-        q[:6] = -2.0 * v_nom
-        self.solver.update(q=q, l=self.l, Ax=self.Ax)  # u is constant
-        x0 = np.zeros(self.nv)
-        x0[:6] = v_warm
-        self.solver.warm_start(x=x0)
+        self.solver.update(q=-2.0 * v_nom, l=self.l, Ax=self.Ax)  # u is constant
+        self.solver.warm_start(x=v_warm)
         return self.solver.solve(raise_error=False)
 
 
@@ -197,17 +182,16 @@ class CbfFilter:
         self.params = params
         self.intrinsics = intrinsics
         self._bounds = None if params.v_max is None else np.asarray(params.v_max, dtype=float)
-        self._qps: dict[tuple[int, bool], _Qp] = {}
+        self._qps: dict[int, _Qp] = {}
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
         self._idx: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._v_prev = np.zeros(6)
 
-    def _qp(self, n_cons: int, slack: bool) -> _Qp:
-        key = (n_cons, slack)
-        if key not in self._qps:
-            self._qps[key] = _Qp(n_cons, self._bounds, slack, self.params)
-        return self._qps[key]
+    def _qp(self, n_cons: int) -> _Qp:
+        if n_cons not in self._qps:
+            self._qps[n_cons] = _Qp(n_cons, self._bounds, self.params)
+        return self._qps[n_cons]
 
     def _min_violation(self, rows: np.ndarray, rhs: np.ndarray, v_nom: np.ndarray) -> np.ndarray | None:
         """Minimum-violation twist: min |V - V_nom|^2 + rho |s|^2, rows V + s >= rhs, s >= 0, bounds hard.
@@ -294,7 +278,7 @@ class CbfFilter:
     def _solve_qp(self, rows_n, rhs_n, v_nom, flags):
         """(37) with normalised rows: OSQP; quadprog if OSQP does not certify it; slack if infeasible.
         Returns (v, infeasible) or (None, True) when nothing could be solved."""
-        res = self._qp(rows_n.shape[0], False).solve(rows_n, rhs_n, v_nom, self._v_prev)
+        res = self._qp(rows_n.shape[0]).solve(rows_n, rhs_n, v_nom, self._v_prev)
         if res.info.status_val in (1, 2):  # solved / solved inaccurate
             v = np.asarray(res.x[:6], dtype=float)
             if float((rows_n @ v - rhs_n).min()) >= -1e-7:

@@ -236,3 +236,23 @@ def test_closed_loop_keeps_the_margin_while_the_nominal_violates_it():
     assert d_safe.min() >= 20.0 - 0.5
     assert d_safe.min() < 35.0  # it let the occluder come close (not just stopping far away)
     assert "active" in flags and "infeasible" not in flags
+
+
+def test_bench_cbf_reports_json_and_agrees_with_the_literal_reference(capfd):
+    import argparse
+    import json
+
+    from control_host import bench_cbf
+
+    parser = argparse.ArgumentParser()
+    bench_cbf.add_arguments(parser)
+    assert (
+        bench_cbf.run(parser.parse_args(["--occluders", "2", "--states", "120", "--episode", "60", "--json"]))
+        == 0
+    )
+    out = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
+    assert out["states"] == 120 and out["occluders"] == 2
+    for key in ("median_us", "p99_us", "speedup"):
+        assert out[key] > 0.0
+    assert out["reference"]["median_us"] > 0.0
+    assert out["median_abs_dv_vs_reference"] < 1e-6  # same answer as OSQP + KKT (29) + OSQP (37)
