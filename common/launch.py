@@ -133,7 +133,9 @@ def run_loop(opts: RunOptions) -> dict:
             + (["--lockstep-timeout", str(opts.lockstep_timeout)] if opts.lockstep_timeout else [])),
     }
     if "record" in names:
-        argv["record"] = sightline_command("record", ["-o", opts.record])
+        argv["record"] = sightline_command("record", [
+            "-o", opts.record, "--scenario", scen_arg, "--meta", f"controller={opts.controller}",
+            "--meta", f"perception={opts.perception}", "--meta", f"clock={opts.clock}"])
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     wall_limit = opts.timeout_s or (120.0 + 20.0 * duration * (4.0 if opts.perception == "rendered" else 1.0))
     extra: dict = {"ended_by": None, "services": {}, "log_dir": str(log_dir), "recording": None}

@@ -38,7 +38,9 @@ def _run(tmp_path_factory, scenario: str, controller: str, perception: str = "sy
 def _margin_report(s: dict) -> str:
     return (f"{s['scenario']}/{s['controller']}: min distance {s['min_distance_px']} (d_min {s['d_min_px']}), "
             f"violation {s['violation_s']:.2f} s, final error {s['final_feature_error_px']}, "
-            f"ended by {s['ended_by']}, flags {s['counts']['flags']}")
+            f"ended by {s['ended_by']}, flags {s['counts']['flags']}"
+            + "".join(f"\n--- {n} (rc {v['returncode_before_stop']}):\n{v['log_tail']}"
+                      for n, v in s.get("services", {}).items() if v.get("log_tail")))
 
 
 def _assert_complete(s: dict) -> None:
