@@ -314,9 +314,16 @@ def solve_relaxed_batch(
     dual, exact once the supports are right (usually the first step). Cold, or if that does not settle:
     supports from one quadprog solve, checked by the exact support KKT test, and Newton (up to
     MAX_NEWTON steps) from there if that check fails. refine: iterative-refinement steps (relative KKT
-    residual ~1e-13 after 2). target (N0,2) [px]; occluders (M,Nj,2) [px]. No validation.
+    residual ~1e-13 after 2). target (N0,2) [px]; occluders (M,Nj,2) [px].
     Returns (value (M,), alpha, beta, theta (M,2), s, t, violation (M,), cold (M,) bool).
     """
+    target = as_array(target, "target", (None, 2))
+    occluders = as_array(occluders, "occluders", (None, None, 2))
+    if target.shape[0] == 0 or occluders.shape[1] == 0:
+        raise InvalidArgumentError(
+            "target" if target.shape[0] == 0 else "occluders", "needs at least one point"
+        )
+    delta1, delta2 = positive(delta1, "delta1"), positive(delta2, "delta2")
     centre = target.mean(axis=0)
     p0 = target - centre
     p1 = occluders - centre
@@ -472,7 +479,8 @@ def check_supports_stacked(points, mask, delta1: float, delta2: float):
     points (M,2,N,2): [:,0] the target points, [:,1] the occluder points [px]; mask (M,2,N) 0/1 supports
     (e.g. last frame's). Solves the support system of every pair and checks its KKT conditions.
     Returns (theta (M,2) [px], weights (M,2,N) = (alpha, beta), value (M,) [px^2], ok (M,) bool); rows
-    with ok False must be re-solved (:func:`solve_relaxed_batch`). No validation, no refinement
+    with ok False must be re-solved (:func:`solve_relaxed_batch`). Unchecked hot-path kernel (the
+    caller validates: CbfFilter.filter), no refinement
     (relative KKT residual ~1e-10, ample for the CBF). The value uses the dual identity
     h_tilde = (c_S - c_T).theta + delta1/|S| + delta2/|T|, exact at the support solution.
     """

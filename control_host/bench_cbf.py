@@ -203,6 +203,24 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _osqp_calibration_us(n: int = 400) -> float:
+    """Median wall time of a fixed 6-variable, 6-constraint OSQP update()+solve() [us]: the figure
+    environment-notes quotes (20-30 us on a quiet machine), so readers can scale for machine load."""
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(6, 6))
+    s = osqp.OSQP()
+    s.setup(sp.diags(np.full(6, 2.0), format="csc"), np.zeros(6), sp.csc_matrix(A), -np.ones(6), np.ones(6),
+            verbose=False, polishing=False)  # fmt: skip
+    times = []
+    for _ in range(n):
+        q = rng.normal(size=6)
+        t0 = time.perf_counter()
+        s.update(q=q)
+        s.solve(raise_error=False)
+        times.append(time.perf_counter() - t0)
+    return round(float(np.median(times)) * 1e6, 2)
+
+
 def _stats(samples_s):
     us = np.asarray(samples_s) * 1e6
     return {
@@ -225,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
     saved_fd = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
+    calibration = _osqp_calibration_us()
     for v, tgt, occ in states[:50]:  # warm-up (imports, OSQP setup), not timed
         ours.filter(v, tgt, occ)
         ref.filter(v, tgt, occ)
@@ -278,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
             "nproc": os.cpu_count(),
             "cpu": _cpu_model(),
             "loadavg_1min": round(os.getloadavg()[0], 2),
+            "osqp_6var_calibration_us": calibration,
             "python": platform.python_version(),
         },
     }
