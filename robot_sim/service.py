@@ -96,7 +96,13 @@ class RobotNode:
         if sim.steps % TRUTH_EVERY == 0:
             self.truth_pub.put(protocol.pack(sim.truth_message()))
         if sim.steps % STATE_EVERY == 0:
-            self.state_pub.put(protocol.pack(sim.state_message()))
+            self.state_pub.put(protocol.pack(self._state()))
+
+    def _state(self) -> dict:
+        msg = self.sim.state_message()
+        if self.overflow:
+            msg["counters"]["rejected_queue_full"] = self.overflow  # commands dropped before validation
+        return msg
 
     def _flush_events(self) -> None:
         while self.sim.events:
@@ -180,7 +186,7 @@ class RobotNode:
     def spin(self, clock: str) -> None:
         (self.spin_lockstep if clock == "lockstep" else self.spin_realtime)()
         if self.sim.finished:
-            self.state_pub.put(protocol.pack(self.sim.state_message()))
+            self.state_pub.put(protocol.pack(self._state()))
             self.event("finished", {"t": self.sim.time_s, "counters": self.sim.counters()})
         else:
             self.event("stopped", "signal")
