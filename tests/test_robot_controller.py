@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -30,9 +31,15 @@ def drive(sim: Simulation, V, steps: int) -> None:
         sim.step(10)
 
 
+# the shipped scenarios' start (camera at (0.45, 0.08, 0.50) m looking along world +x), fixed here so that
+# tuning the scenario files does not change what these tests exercise
+Q_START = (0.169, -0.056, 0.267, -2.6327, 0.5049, 4.2014, 2.1085)
+
+
 @pytest.fixture
 def sim():
-    return Simulation(load_scenario("one-static"))
+    sc = load_scenario("one-static")
+    return Simulation(sc.replace(robot=dataclasses.replace(sc.robot, q0=Q_START)))
 
 
 @pytest.mark.parametrize(
