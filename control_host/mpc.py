@@ -50,6 +50,7 @@ class MpcParams:
     solver: str = "sqp"  # fast formulation: "sqp" (Gauss-Newton SQP + quadprog, IPOPT rescue) | "ipopt"
     sqp_max_iter: int = 15
     sqp_accept_inexact: bool = True  # a feasible iterate after sqp_max_iter is returned (flag sqp_inexact)
+    sqp_time_cap_s: float = 0.02  # SQP stops iterating after this wall time (feasible iterate, sqp_inexact)
 
     @classmethod
     def from_spec(cls, spec: MpcSpec, d_min: float, **overrides) -> MpcParams:
@@ -253,15 +254,16 @@ class Mpc:
         p = self.params
         iters, how = 0, ()
         self._ball = None
+        t_start = time.perf_counter()
         if p.solver == "sqp" and prob.gn is not None:
             sqp = self._sqp.get(id(prob))
             if sqp is None:
                 sqp = self._sqp[id(prob)] = GaussNewtonSqp(prob, p.d_min, max_iter=p.sqp_max_iter)
-            out = sqp.solve(x0, par, ball_mult0)
+            out = sqp.solve(x0, par, ball_mult0, deadline=t_start + p.sqp_time_cap_s)
             iters = out.iterations
             # not converged within sqp_max_iter but feasible (certificates are exact by construction):
             # a feasible, nearly stationary plan is what a real-time iteration would return anyway
-            if out.converged or (out.status == "max_iter" and p.sqp_accept_inexact):
+            if out.converged or (out.status in ("max_iter", "time_cap") and p.sqp_accept_inexact):
                 x = out.x
                 r, g = (np.asarray(v).ravel() for v in sqp.fr(x, par))
                 viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))

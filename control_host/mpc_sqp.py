@@ -24,6 +24,7 @@ its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +34,7 @@ from control_host.mpc_problem import N0, Built
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
-SCREEN_MARGIN_PX = 15.0  # a block enters the QP when its exact bound is within this of d_min [px]
+SCREEN_MARGIN_PX = 3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
 
 
 def limit_blas_threads(n: int = 1) -> bool:
@@ -169,7 +170,9 @@ class GaussNewtonSqp:
         viol = np.sum(np.maximum(b.lbg - g, 0.0)) + np.sum(np.maximum(g - b.ubg, 0.0))
         return float(r @ r) + rho * viol, float(r @ r), viol
 
-    def solve(self, x0: np.ndarray, p: np.ndarray, ball_mult0: np.ndarray | None = None) -> SqpOutcome:
+    def solve(self, x0: np.ndarray, p: np.ndarray, ball_mult0: np.ndarray | None = None,
+              deadline: float = float("inf")) -> SqpOutcome:
+        """Iterate from x0 until the V step is below tol_v, max_iter, or time.perf_counter() > deadline."""
         b, N, M = self.b, self.N, self.M
         x = self._polish(np.clip(x0, b.lbx, b.ubx), p)
         ball = np.zeros((M, N)) if ball_mult0 is None else np.maximum(ball_mult0, 0.0)
@@ -246,4 +249,6 @@ class GaussNewtonSqp:
             x = x_try
             if step <= self.tol_v:
                 return SqpOutcome(x, it, True, "converged", ball)
+            if time.perf_counter() > deadline:
+                return SqpOutcome(x, it, False, "time_cap", ball)
         return SqpOutcome(x, self.max_iter, False, "max_iter", ball)

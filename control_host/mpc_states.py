@@ -31,11 +31,11 @@ def occluder_layout(m: int, seed: int = 0) -> list[tuple[np.ndarray, float]]:
     base = [((0.0, 0.02, 0.6), 0.06), ((-0.17, 0.09, 0.65), 0.07), ((0.13, -0.10, 0.7), 0.08)]
     rng = np.random.default_rng(seed)
     out = [(np.array(c), s) for c, s in base[:m]]
-    while len(out) < m:  # the rest spread over the field of view, not overlapping the start
-        c = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.17, 0.17), rng.uniform(0.5, 0.75)])
-        if abs(c[0] + 0.12) < 0.1 and abs(c[1] + 0.06) < 0.1:
-            continue
-        out.append((c, float(rng.uniform(0.04, 0.07))))
+    extra = m - len(out)
+    for k in range(extra):  # the rest on a ring around the target's region (clutter near the image border)
+        th = 2.0 * np.pi * (k + 0.5) / max(extra, 1)
+        c = np.array([0.34 * np.cos(th) - 0.03, 0.19 * np.sin(th) - 0.02, rng.uniform(0.55, 0.7)])
+        out.append((c, float(rng.uniform(0.04, 0.06))))
     return out
 
 
