@@ -214,6 +214,8 @@ def test_realtime_runs_on_wall_clock_and_stops_on_sigterm(peer):
             twist=[0.0, 0.02, 0.0, 0.0, 0.0, 0.0],
         )
         time.sleep(1 / 30)
+    replies = list(peer.session.liveliness().get(KEYS.liveliness("robot"), timeout=2.0))
+    assert any(getattr(r, "ok", None) is not None for r in replies), "no liveliness token"
     proc.send_signal(signal.SIGTERM)
     finish(proc, timeout=20)
     assert "stopped" in peer.events() and "finished" not in peer.events()
