@@ -103,6 +103,9 @@ def figure(scenario: str, runs: dict[str, dict], path: Path) -> None:
         ax.set_title(f"{scenario}: Obj{k}")
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
+    top = max((ax.get_ylim()[1] for ax in axes[0]), default=1.0)
+    for ax in axes[0]:  # the paper's scale: far-away excursions are cut off, the d_min region stays readable
+        ax.set_ylim(0.0, min(top, 15.0 * any_run["d_min_px"]))
     axes[0][0].set_ylabel("d(T, O_j) [px]")
     axes[0][-1].legend(fontsize=8)
     fig.tight_layout()
