@@ -494,9 +494,11 @@ def check_supports_stacked(points, mask, delta1: float, delta2: float):
     A = (rf * (mask * dinv).reshape(m, -1, 1)).transpose(0, 2, 1) @ rf + _EYE2  # I + S_S/d1 + S_T/d2
     rhs = -c.sum(axis=1)  # c_S - c_T in unsigned coordinates
     a, b, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
-    theta = (np.stack((d, -b, -b, a), axis=1).reshape(m, 2, 2) @ rhs[:, :, None])[:, :, 0] / (a * d - b * b)[
-        :, None
-    ]
+    adj = np.empty((m, 2, 2))  # adjugate of the 2x2 SPD matrix (np.stack is slow for tiny arrays)
+    adj[:, 0, 0] = d
+    adj[:, 1, 1] = a
+    adj[:, 0, 1] = adj[:, 1, 0] = -b
+    theta = (adj @ rhs[:, :, None])[:, :, 0] / (a * d - b * b)[:, None]
     f = (r @ theta[:, None, :, None])[..., 0] * dinv + 1.0 / n  # support formulas (M,2,N)
     ok = (f * (1.0 - 2.0 * mask)).reshape(m, -1).max(axis=1) <= KKT_TOL
     value = (rhs * theta).sum(axis=1) + ((1.0 / dinv) / n).reshape(m, 2).sum(axis=1)

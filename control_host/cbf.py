@@ -187,6 +187,11 @@ class CbfFilter:
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
         self._idx: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._v_prev = np.zeros(6)
+        fx, fy = intrinsics.fx, intrinsics.fy
+        C = np.zeros((9, 12))  # rows: features of _jbar_flat; columns: Jbar row u (0-5), row v (6-11)
+        C[0, 0], C[1, 2], C[3, 3], C[4, 4], C[8, 4], C[7, 5] = -fx, 1.0, 1.0 / fy, -1.0 / fx, -fx, fx / fy
+        C[0, 7], C[2, 8], C[5, 9], C[8, 9], C[3, 10], C[6, 11] = -fy, 1.0, 1.0 / fy, fy, -1.0 / fx, -fy / fx
+        self._jcoef = C
 
     def _qp(self, n_cons: int) -> _Qp:
         if n_cons not in self._qps:
@@ -265,13 +270,21 @@ class CbfFilter:
                 raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
             tgt = _clean_points(target, "target")
             occ = {int(k): np.asarray(v, dtype=float) for k, v in dict(occluders).items()}
-            for k, v in occ.items():
-                _check_points(v, f"occluders[{k}]")
+            stacked = None
+            if occ and len({a.shape for a in occ.values()}) == 1:  # the usual case: check all at once
+                stacked = np.array([occ[j] for j in sorted(occ)])
+                if stacked.ndim != 3 or stacked.shape[1] == 0 or stacked.shape[2] != 3:
+                    stacked = None
+                elif not math.isfinite(float(np.abs(stacked).sum())) or float(stacked[:, :, 2].min()) <= 0.0:
+                    stacked = None
+            if stacked is None:  # find and name the offending occluder (or accept mixed sizes)
+                for k, v in occ.items():
+                    _check_points(v, f"occluders[{k}]")
         except (InvalidArgumentError, ValueError, TypeError) as exc:
             reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
             return self._zero(("nonfinite", f"bad_{reason}"), t0)
         try:
-            return self._filter(v_nom, tgt, occ, t0)
+            return self._filter(v_nom, tgt, occ, stacked, t0)
         except Exception as exc:  # never raise on a bad state: a stop is the safe answer
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
 
@@ -305,19 +318,26 @@ class CbfFilter:
         return x if np.all(np.isfinite(x)) else None
 
     def _jbar_flat(self, e: np.ndarray) -> np.ndarray:
-        """Jbar of eq. (21) for points e (P,3) as (P,2,6); its first three columns are Sbar."""
+        """Jbar of eq. (21) for points e (P,3) as (P,2,6); its first three columns are Sbar.
+
+        Every entry is linear in the features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2, u_y^2, u_x, u_y, 1)
+        (u_x = u - cx, u_y = v - cy), so Jbar = features @ C with a constant (9,12) matrix C.
+        """
         intr = self.intrinsics
-        fx, fy = intr.fx, intr.fy
+        P = e.shape[0]
+        F = np.empty((P, 9))
         ux = e[:, 0] - intr.cx
         uy = e[:, 1] - intr.cy
-        iz = 1.0 / e[:, 2]
-        uxy = ux * uy
-        zero = np.zeros_like(ux)
-        cols = (
-            -fx * iz, zero, ux * iz, uxy * (1.0 / fy), -(fx + ux * ux * (1.0 / fx)), uy * (fx / fy),
-            zero, -fy * iz, uy * iz, fy + uy * uy * (1.0 / fy), uxy * (-1.0 / fx), ux * (-fy / fx),
-        )  # fmt: skip
-        return np.stack(cols, axis=1).reshape(-1, 2, 6)
+        F[:, 0] = iz = 1.0 / e[:, 2]
+        F[:, 1] = ux * iz
+        F[:, 2] = uy * iz
+        F[:, 3] = ux * uy
+        F[:, 4] = ux * ux
+        F[:, 5] = uy * uy
+        F[:, 6] = ux
+        F[:, 7] = uy
+        F[:, 8] = 1.0
+        return (F @ self._jcoef).reshape(P, 2, 6)
 
     def _index(self, m: int, n: int):
         key = (m, n)
@@ -337,7 +357,7 @@ class CbfFilter:
         stacked[:, 1] = pts[:, :, :2]
         warm = [self._support.get(j) for j in ids]
         if all(x is not None and x.shape == (2, n) for x in warm):
-            mask = np.stack(warm)
+            mask = np.array(warm)
             theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
             for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
                 if ok.all():
@@ -395,7 +415,7 @@ class CbfFilter:
             )
         return h, psi0, psi1, delta
 
-    def _filter(self, v_nom, tgt, occ, t0) -> CbfResult:
+    def _filter(self, v_nom, tgt, occ, stacked, t0) -> CbfResult:
         flags: list[str] = []
         if not occ:
             v = v_nom if self._bounds is None else np.clip(v_nom, -self._bounds, self._bounds)
@@ -408,16 +428,15 @@ class CbfFilter:
             if j not in occ:
                 self._theta.pop(j, None)
                 self._support.pop(j, None)
-        sizes = {occ[j].shape[0] for j in ids}
-        if len(sizes) == 1 and tgt.shape[0] in sizes:
-            h_a, psi0_a, psi1_a, delta_a = self._terms(v_nom, tgt, np.stack([occ[j] for j in ids]), ids)
+        if stacked is not None and stacked.shape[1] == tgt.shape[0]:
+            h_a, psi0_a, psi1_a, delta_a = self._terms(v_nom, tgt, stacked, ids)
         else:  # mixed point counts: one pass per occluder (the stacked form needs N0 = Nj)
             parts = [self._terms_single(v_nom, tgt, occ[j], j) for j in ids]
             h_a, psi0_a, psi1_a, delta_a = (np.concatenate([x[k] for x in parts]) for k in range(4))
-        hval = {j: float(h_a[k]) for k, j in enumerate(ids)}
-        psi0 = {j: float(psi0_a[k]) for k, j in enumerate(ids)}
-        psi1 = {j: psi1_a[k] for k, j in enumerate(ids)}
-        margin = {j: float(delta_a[k]) for k, j in enumerate(ids)}
+        hval = dict(zip(ids, h_a.tolist(), strict=True))
+        psi0 = dict(zip(ids, psi0_a.tolist(), strict=True))
+        psi1 = dict(zip(ids, psi1_a, strict=True))
+        margin = dict(zip(ids, delta_a.tolist(), strict=True))
         rows = psi1_a
         rhs = delta_a - psi0_a
         norms = np.linalg.norm(rows, axis=1)
