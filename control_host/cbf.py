@@ -439,29 +439,30 @@ class CbfFilter:
         margin = dict(zip(ids, delta_a.tolist(), strict=True))
         rows = psi1_a
         rhs = delta_a - psi0_a
-        norms = np.linalg.norm(rows, axis=1)
+        norms = np.sqrt((rows * rows).sum(axis=1))
         scale = np.where(norms > 1e-12, norms, 1.0)
         rows_n = rows / scale[:, None]
         rhs_n = rhs / scale
         in_bounds = self._bounds is None or bool((np.abs(v_nom) <= self._bounds).all())
         infeasible = False
         slack = dict.fromkeys(ids, 0.0)
-        if in_bounds and bool((rows_n @ v_nom >= rhs_n - FEAS_TOL).all()):
+        lhs = rows_n @ v_nom - rhs_n
+        if in_bounds and float(lhs.min()) >= -FEAS_TOL:
             v = v_nom  # already safe: the exact solution of (37)
+            active = dict.fromkeys(ids, False)
         else:
             v, infeasible = self._solve_qp(rows_n, rhs_n, v_nom, flags)
             if v is None:
                 return self._zero(("infeasible", "solver_failed"), t0, hval)
+            resid = rows_n @ v - rhs_n
             if infeasible:
                 flags.append("infeasible")
-                viol = np.maximum(rhs_n - rows_n @ v, 0.0)
-                slack = {j: float(viol[k]) for k, j in enumerate(ids)}
-        resid = rows_n @ v - rhs_n
-        active = {j: bool(resid[k] <= 1e-7) and not np.array_equal(v, v_nom) for k, j in enumerate(ids)}
-        if any(active.values()):
-            flags.append("active")
-        if self._bounds is not None and np.any(np.abs(v) >= self._bounds - 1e-9):
-            flags.append("bounded")
+                slack = dict(zip(ids, np.maximum(-resid, 0.0).tolist(), strict=True))
+            active = dict(zip(ids, (resid <= 1e-7).tolist(), strict=True))
+            if True in active.values():
+                flags.append("active")
+            if self._bounds is not None and bool((np.abs(v) >= self._bounds - 1e-9).any()):
+                flags.append("bounded")
         self._v_prev = v.copy()
         return CbfResult(
             v_cbf=v.copy(),
