@@ -49,8 +49,14 @@ def _cpu_model() -> str:
 
 
 def _stats(ms: np.ndarray) -> dict:
-    return {"mean_ms": float(ms.mean()), "min_ms": float(ms.min()), "max_ms": float(ms.max()),
-            "std_ms": float(ms.std()), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+    return {
+        "mean_ms": float(ms.mean()),
+        "min_ms": float(ms.min()),
+        "max_ms": float(ms.max()),
+        "std_ms": float(ms.std()),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+    }
 
 
 def _distance(a, b) -> float:
@@ -91,9 +97,17 @@ def _replay(mpc, data, n_states: int, d_min: float) -> dict:
             worst20, worstwd = max(worst20, a), max(worstwd, b)
     out = _stats(np.asarray(times))
     out.update({f"cpu_{k}": v for k, v in _stats(np.asarray(cpu)).items()})  # time.thread_time: one core
-    out.update({"solves": len(times), "fallbacks": fallbacks, "iterations_mean": float(np.mean(iters)),
-                "iterations_max": int(np.max(iters)), "flags": flags,
-                "max_violation_eq20_px": worst20, "max_weak_duality_violation_px": worstwd})
+    out.update(
+        {
+            "solves": len(times),
+            "fallbacks": fallbacks,
+            "iterations_mean": float(np.mean(iters)),
+            "iterations_max": int(np.max(iters)),
+            "flags": flags,
+            "max_violation_eq20_px": worst20,
+            "max_weak_duality_violation_px": worstwd,
+        }
+    )
     return out, np.asarray(v0), np.asarray(obj)
 
 
@@ -107,10 +121,17 @@ def run(args: argparse.Namespace) -> int:
     common = {"max_occluders": max(m, 3), "time_budget_s": 10.0}
     ours = Mpc(MpcParams(**common), intr)
     ours.prebuild(m)
-    result = {"target": "mpc", "occluders": m, "states": int(args.states or data["target"].shape[0]),
-              "machine": {"nproc": os.cpu_count(), "cpu": _cpu_model(), "python": platform.python_version()},
-              "paper_table_i_ms": {"1": [23.721, 16.450, 33.102, 3.145], "2": [35.311, 31.220, 40.895, 1.988],
-                                   "3": [41.338, 29.550, 58.112, 4.875]}.get(str(m))}
+    result = {
+        "target": "mpc",
+        "occluders": m,
+        "states": int(args.states or data["target"].shape[0]),
+        "machine": {"nproc": os.cpu_count(), "cpu": _cpu_model(), "python": platform.python_version()},
+        "paper_table_i_ms": {
+            "1": [23.721, 16.450, 33.102, 3.145],
+            "2": [35.311, 31.220, 40.895, 1.988],
+            "3": [41.338, 29.550, 58.112, 4.875],
+        }.get(str(m)),
+    }
     result["ours"], v0_ours, obj_ours = _replay(ours, data, args.states, ours.params.d_min)
     if not args.no_reference:
         ref = Mpc(MpcParams(**common, formulation="reference", warm_start=False, solver="ipopt"), intr)
@@ -119,10 +140,25 @@ def run(args: argparse.Namespace) -> int:
         result["speedup"] = result["reference"]["mean_ms"] / result["ours"]["mean_ms"]
         result["speedup_cpu"] = result["reference"]["cpu_mean_ms"] / result["ours"]["cpu_mean_ms"]
         ok = np.isfinite(obj_ours) & np.isfinite(obj_ref)
+        dv = np.max(np.abs(v0_ours - v0_ref), axis=1)
+        rel = (obj_ours - obj_ref) / np.abs(obj_ref)
+        far = np.flatnonzero(ok & (dv > 1e-3))
+        # (19) is non-convex: a cold solve may land in another local minimum (e.g. passing an occluder on
+        # the other side) than a warm-started one; these states are listed with both objectives
         result["agreement"] = {
-            "max_abs_v0_diff": float(np.max(np.abs(v0_ours - v0_ref))),
-            "max_rel_objective_diff": float(np.max(np.abs(obj_ours[ok] - obj_ref[ok]) / np.abs(obj_ref[ok])))
-            if ok.any() else None,
+            "median_abs_v0_diff": float(np.median(dv)),
+            "max_abs_v0_diff": float(np.max(dv)),
+            "max_rel_objective_diff": float(np.max(np.abs(rel[ok]))) if ok.any() else None,
+            "states_v0_diff_gt_1e-3": int(far.shape[0]),
+            "those_states": [
+                {
+                    "state": int(k),
+                    "v0_diff": float(dv[k]),
+                    "objective_ours": float(obj_ours[k]),
+                    "objective_reference": float(obj_ref[k]),
+                }
+                for k in far[:10]
+            ],
         }
     if args.json:
         print(json.dumps(result, indent=2))
@@ -130,8 +166,10 @@ def run(args: argparse.Namespace) -> int:
         for name in ("ours", "reference"):
             if name in result:
                 r = result[name]
-                print(f"{name:<10} mean {r['mean_ms']:7.2f}  min {r['min_ms']:7.2f}  max {r['max_ms']:7.2f}  "
-                      f"std {r['std_ms']:6.2f} ms (CPU mean {r['cpu_mean_ms']:.2f} max {r['cpu_max_ms']:.2f})  iters {r['iterations_mean']:.1f}  fallbacks {r['fallbacks']}")
+                print(
+                    f"{name:<10} mean {r['mean_ms']:7.2f}  min {r['min_ms']:7.2f}  max {r['max_ms']:7.2f}  "
+                    f"std {r['std_ms']:6.2f} ms (CPU mean {r['cpu_mean_ms']:.2f} max {r['cpu_max_ms']:.2f})  iters {r['iterations_mean']:.1f}  fallbacks {r['fallbacks']}"
+                )
         if "speedup" in result:
             print(f"speedup {result['speedup']:.1f}x  agreement {result['agreement']}")
     return 0

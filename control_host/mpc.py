@@ -50,14 +50,24 @@ class MpcParams:
     solver: str = "sqp"  # fast formulation: "sqp" (Gauss-Newton SQP + quadprog, IPOPT rescue) | "ipopt"
     sqp_max_iter: int = 15
     sqp_accept_inexact: bool = True  # a feasible iterate after sqp_max_iter is returned (flag sqp_inexact)
-    sqp_time_cap_s: float = 0.02  # SQP stops iterating after this wall time (feasible iterate, sqp_inexact)
+    sqp_time_cap_s: float = 0.05  # SQP stops iterating after this wall time (feasible iterate, sqp_inexact)
 
     @classmethod
     def from_spec(cls, spec: MpcSpec, d_min: float, **overrides) -> MpcParams:
-        return cls(horizon=spec.horizon, dt=spec.dt, q=spec.q, q_terminal=spec.q_terminal, r=tuple(spec.r),
-                   slack_penalty=spec.slack_penalty, d_min=float(d_min), v_max=tuple(spec.v_max),
-                   fov_margin_px=spec.fov_margin_px, max_occluders=spec.max_occluders, max_iter=spec.max_iter,
-                   **overrides)
+        return cls(
+            horizon=spec.horizon,
+            dt=spec.dt,
+            q=spec.q,
+            q_terminal=spec.q_terminal,
+            r=tuple(spec.r),
+            slack_penalty=spec.slack_penalty,
+            d_min=float(d_min),
+            v_max=tuple(spec.v_max),
+            fov_margin_px=spec.fov_margin_px,
+            max_occluders=spec.max_occluders,
+            max_iter=spec.max_iter,
+            **overrides,
+        )
 
 
 @dataclass(frozen=True)
@@ -80,13 +90,27 @@ class MpcResult:
 
 
 def _ipopt_opts(p: MpcParams, warm: bool) -> dict:
-    o = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": p.max_iter,
-         "ipopt.tol": p.tol, "ipopt.max_wall_time": p.time_budget_s * 4, "error_on_fail": False}
+    o = {
+        "ipopt.print_level": 0,
+        "print_time": False,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": p.max_iter,
+        "ipopt.tol": p.tol,
+        "ipopt.max_wall_time": p.time_budget_s * 4,
+        "error_on_fail": False,
+    }
     if warm:
-        o.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
-                  "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_bound_frac": 1e-6,
-                  "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_slack_bound_frac": 1e-6,
-                  "ipopt.warm_start_mult_bound_push": 1e-6})
+        o.update(
+            {
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_init": 1e-3,
+                "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_bound_frac": 1e-6,
+                "ipopt.warm_start_slack_bound_push": 1e-6,
+                "ipopt.warm_start_slack_bound_frac": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6,
+            }
+        )
     return o
 
 
@@ -103,11 +127,19 @@ class Mpc:
         self.intr = intrinsics
         m = params.fov_margin_px
         self.cfg = ProblemConfig(
-            horizon=params.horizon, dt=params.dt, fx=intrinsics.fx, fy=intrinsics.fy, q=params.q,
-            q_terminal=params.q_terminal, r=tuple(params.r), slack_penalty=params.slack_penalty,
-            d_min=params.d_min, v_max=tuple(params.v_max),
+            horizon=params.horizon,
+            dt=params.dt,
+            fx=intrinsics.fx,
+            fy=intrinsics.fy,
+            q=params.q,
+            q_terminal=params.q_terminal,
+            r=tuple(params.r),
+            slack_penalty=params.slack_penalty,
+            d_min=params.d_min,
+            v_max=tuple(params.v_max),
             fov_lo=(m - intrinsics.cx, m - intrinsics.cy),
-            fov_hi=(intrinsics.width - m - intrinsics.cx, intrinsics.height - m - intrinsics.cy))
+            fov_hi=(intrinsics.width - m - intrinsics.cx, intrinsics.height - m - intrinsics.cy),
+        )
         self._pool: dict[tuple, Built] = {}
         self._prev: dict | None = None  # last accepted solution (V, per-id blocks, duals)
         self._V_prev: np.ndarray | None = None  # last returned plan (N,6), also after fallbacks
@@ -131,7 +163,17 @@ class Mpc:
     def prebuild(self, max_count: int | None = None, points: int = 4) -> None:
         """Build the problems for 0..max_count occluders of ``points`` points now (not on first use)."""
         for m in range((self.params.max_occluders if max_count is None else max_count) + 1):
-            self.problem((points,) * m)
+            prob = self.problem((points,) * m)
+            if self.params.solver == "sqp" and prob.gn is not None:
+                self._sqp_for(prob)
+
+    def _sqp_for(self, prob: Built) -> GaussNewtonSqp:
+        sqp = self._sqp.get(id(prob))
+        if sqp is None:
+            sqp = self._sqp[id(prob)] = GaussNewtonSqp(
+                prob, self.params.d_min, max_iter=self.params.sqp_max_iter
+            )
+        return sqp
 
     def reset(self) -> None:
         """Forget the previous solution (next solve is cold, depths propagated with V = 0)."""
@@ -179,11 +221,13 @@ class Mpc:
         """Keep at most max_occluders occluders, nearest first (min vertex distance to the target)."""
         if len(occ) <= self.params.max_occluders:
             return dict(sorted(occ.items())), ()
+
         def proxy(e):
             return float(np.min(np.linalg.norm(tgt[:, None, :2] - e[None, :, :2], axis=2)))
+
         order = sorted(occ, key=lambda k: proxy(occ[k][0]))
         keep = sorted(order[: self.params.max_occluders])
-        return {k: occ[k] for k in keep}, tuple(sorted(order[self.params.max_occluders:]))
+        return {k: occ[k] for k in keep}, tuple(sorted(order[self.params.max_occluders :]))
 
     def _solve(self, tgt, tw, occ_all, des, warm_start, t0) -> MpcResult:
         p, N, intr = self.params, self.params.horizon, self.intr
@@ -207,10 +251,14 @@ class Mpc:
             par[lay[f"occ{j}_z"]] = preds[j + 1][:N, :, 2].ravel()
 
         warm = warm_start and p.warm_start and p.formulation == "fast" and self._prev is not None
-        prob = self.problem(occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False)
+        prob = self.problem(
+            occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False
+        )
         preds0 = preds if warm else self._propagate_all(objs, np.zeros((N, 6)))
         x0, lam_x0, lam_g0 = self._initial_guess(prob, ids, preds, preds0, V_seq, warm)
-        x, g, f, lam_x, lam_g, status, iters, how = self._run(prob, x0, lam_x0, lam_g0, par, self._ball_guess(ids))
+        x, g, f, lam_x, lam_g, status, iters, how = self._run(
+            prob, x0, lam_x0, lam_g0, par, self._ball_guess(ids)
+        )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)
         if x is None:
@@ -226,27 +274,52 @@ class Mpc:
         slack = {k: blocks[j, :, 4].copy() for j, k in enumerate(ids)}
         unavoidable = [k for k in ids if slack[k][0] >= p.d_min - 0.5]
         if unavoidable:  # the hulls are predicted to touch at the very next stage whatever V does
-            return self._fallback(f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})",
-                                  t0, state, iters)
-        pred = np.asarray(prob.predicted(x, par)).reshape(2, N + 1, N0)
+            return self._fallback(
+                f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})", t0, state, iters
+            )
+        sqp = self._sqp.get(id(prob))
+        pred_fn = sqp.pred if sqp is not None else prob.predicted  # zero-copy buffer when there is one
+        pred = np.asarray(pred_fn(x, par)[0] if sqp is not None else pred_fn(x, par)).reshape(2, N + 1, N0)
         pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
         c = np.array([intr.cx, intr.cy])
         pred_occ = self._predict_occluders(objs, preds, V) if ids else []
         pred_occ = {k: pred_occ[j] + c for j, k in enumerate(ids)}
-        depths = {"target": preds[0][:N, :, 2].copy(), **{k: preds[j + 1][:N, :, 2].copy() for j, k in enumerate(ids)}}
-        self._prev = {"ids": ids, "V": V.copy(), "blocks": {k: blocks[j].copy() for j, k in enumerate(ids)},
-                      "lam_x": lam_x, "lam_g": lam_g, "prob": prob,
-                      "ball": {k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {}}
+        depths = {
+            "target": preds[0][:N, :, 2].copy(),
+            **{k: preds[j + 1][:N, :, 2].copy() for j, k in enumerate(ids)},
+        }
+        self._prev = {
+            "ids": ids,
+            "V": V.copy(),
+            "blocks": {k: blocks[j].copy() for j, k in enumerate(ids)},
+            "lam_x": lam_x,
+            "lam_g": lam_g,
+            "prob": prob,
+            "ball": {k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {},
+        }
         self._V_prev = V.copy()
         flags = (("warm",) if warm else ("cold",)) + how
         if culled:
             flags += ("occluders_truncated",)
         if any(np.any(s > 1e-3) for s in slack.values()):
             flags += ("slack_active",)
-        return MpcResult(V=V, v0=V[0].copy(), predicted_target=pred_abs, dual_bounds=dual_bounds, slack=slack,
-                         status=status, success=True, fallback=False, iterations=iters,
-                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=flags, objective=f,
-                         culled=culled, predicted_occluders=pred_occ, depths=depths)
+        return MpcResult(
+            V=V,
+            v0=V[0].copy(),
+            predicted_target=pred_abs,
+            dual_bounds=dual_bounds,
+            slack=slack,
+            status=status,
+            success=True,
+            fallback=False,
+            iterations=iters,
+            solve_time_s=time.perf_counter() - t0 - self._build_s,
+            flags=flags,
+            objective=f,
+            culled=culled,
+            predicted_occluders=pred_occ,
+            depths=depths,
+        )
 
     def _run(self, prob: Built, x0, lam_x0, lam_g0, par, ball_mult0):
         """Solve: Gauss-Newton SQP (+ exact certificate polish), IPOPT if the SQP does not converge.
@@ -256,9 +329,7 @@ class Mpc:
         self._ball = None
         t_start = time.perf_counter()
         if p.solver == "sqp" and prob.gn is not None:
-            sqp = self._sqp.get(id(prob))
-            if sqp is None:
-                sqp = self._sqp[id(prob)] = GaussNewtonSqp(prob, p.d_min, max_iter=p.sqp_max_iter)
+            sqp = self._sqp_for(prob)
             out = sqp.solve(x0, par, ball_mult0, deadline=t_start + p.sqp_time_cap_s)
             iters = out.iterations
             # not converged within sqp_max_iter but feasible (certificates are exact by construction):
@@ -274,16 +345,25 @@ class Mpc:
                     return x, g, float(r @ r), zx, zg, f"sqp_{out.status}", iters, how
             how = ("ipopt_rescue",)
             x0 = out.x  # IPOPT continues from the SQP iterate
-        sol = prob.solver(x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg,
-                          lam_x0=lam_x0, lam_g0=lam_g0)
+        sol = prob.solver(
+            x0=x0, p=par, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg, lam_x0=lam_x0, lam_g0=lam_g0
+        )
         stats = prob.solver.stats()
         status = str(stats.get("return_status", "unknown"))
         iters += int(stats.get("iter_count", 0))
         if status not in ACCEPTED:
             return None, None, None, None, None, status, iters, how
         x = np.asarray(sol["x"]).ravel()
-        return (x, np.asarray(sol["g"]).ravel(), float(sol["f"]), np.asarray(sol["lam_x"]).ravel(),
-                np.asarray(sol["lam_g"]).ravel(), status, iters, how + ("ipopt",))
+        return (
+            x,
+            np.asarray(sol["g"]).ravel(),
+            float(sol["f"]),
+            np.asarray(sol["lam_x"]).ravel(),
+            np.asarray(sol["lam_g"]).ravel(),
+            status,
+            iters,
+            how + ("ipopt",),
+        )
 
     def _propagate_all(self, objs, V_seq) -> list:
         """Euler (11) of every object's points at once (one stacked array); list of (N+1,Nj,3)."""
@@ -291,7 +371,7 @@ class Mpc:
         w = np.concatenate([o[1] for o in objs])
         out = propagate_np(e, w, V_seq, self.params.dt, self.intr)
         cuts = np.cumsum([0] + [o[0].shape[0] for o in objs])
-        return [out[:, cuts[k]:cuts[k + 1]] for k in range(len(objs))]
+        return [out[:, cuts[k] : cuts[k + 1]] for k in range(len(objs))]
 
     def _predict_occluders(self, objs, preds, V) -> list:
         """Occluder points (N+1,Nj,2) centred, with the problem's own model (depths held fixed)."""
@@ -301,7 +381,7 @@ class Mpc:
         z = np.concatenate([pr[:N, :, 2] for pr in preds[1:]], axis=1)
         out = propagate_fixed_depth_np(uv, w, z, V, self.params.dt, self.intr)
         cuts = np.cumsum([0] + [o[0].shape[0] for o in objs[1:]])
-        return [out[:, cuts[k]:cuts[k + 1]] for k in range(len(objs) - 1)]
+        return [out[:, cuts[k] : cuts[k + 1]] for k in range(len(objs) - 1)]
 
     def _ball_guess(self, ids):
         """Shifted multipliers of ||nu||^2 <= 1 from the previous SQP solve (zero for new occluders)."""
@@ -335,7 +415,11 @@ class Mpc:
                 x0[idx] = geo[o][:, :, :2]
             for j in range(len(ids)):
                 for n in range(p.horizon):
-                    nu, xi, zeta = x0[prob.idx_occ[j, n, :2]], x0[prob.idx_occ[j, n, 2]], x0[prob.idx_occ[j, n, 3]]
+                    nu, xi, zeta = (
+                        x0[prob.idx_occ[j, n, :2]],
+                        x0[prob.idx_occ[j, n, 2]],
+                        x0[prob.idx_occ[j, n, 3]],
+                    )
                     x0[prob.idx_lam[j][n]] = geo[0][n + 1, :, :2] @ nu + xi
                     x0[prob.idx_mu[j][n]] = -geo[j + 1][n + 1, :, :2] @ nu + zeta
         if prev is not None and prev["prob"] is prob and prev["ids"] == ids:
@@ -364,7 +448,16 @@ class Mpc:
             pred = np.stack((pt[:, :, 0] + self.intr.cx, pt[:, :, 1] + self.intr.cy), axis=-1)
             ids = sorted(occ)
         # 0 is always a valid lower bound of a distance; the slack is at its maximum d_min
-        return MpcResult(V=V, v0=V[0].copy(), predicted_target=pred,
-                         dual_bounds={k: np.zeros(N) for k in ids}, slack={k: np.full(N, p.d_min) for k in ids},
-                         status=reason, success=False, fallback=True, iterations=iterations,
-                         solve_time_s=time.perf_counter() - t0 - self._build_s, flags=("fallback", reason.split(":")[0]))
+        return MpcResult(
+            V=V,
+            v0=V[0].copy(),
+            predicted_target=pred,
+            dual_bounds={k: np.zeros(N) for k in ids},
+            slack={k: np.full(N, p.d_min) for k in ids},
+            status=reason,
+            success=False,
+            fallback=True,
+            iterations=iterations,
+            solve_time_s=time.perf_counter() - t0 - self._build_s,
+            flags=("fallback", reason.split(":")[0]),
+        )

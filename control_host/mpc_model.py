@@ -44,7 +44,9 @@ def rates_np(eta_c: np.ndarray, V: np.ndarray, w: np.ndarray, fx: float, fy: flo
     return np.column_stack((du, dv, dz))
 
 
-def propagate_np(eta_c: np.ndarray, w: np.ndarray, V_seq: np.ndarray, dt: float, intr: CameraIntrinsics) -> np.ndarray:
+def propagate_np(
+    eta_c: np.ndarray, w: np.ndarray, V_seq: np.ndarray, dt: float, intr: CameraIntrinsics
+) -> np.ndarray:
     """Explicit Euler (11) of P points over the twist sequence V_seq (N,6): returns (N+1,P,3) centred
     (ux, uy, z). Used for the fixed depths z(n|k) (after Remark 2) and for fallback predictions."""
     out = np.empty((V_seq.shape[0] + 1, eta_c.shape[0], 3))
@@ -56,8 +58,9 @@ def propagate_np(eta_c: np.ndarray, w: np.ndarray, V_seq: np.ndarray, dt: float,
     return out
 
 
-def propagate_fixed_depth_np(uv_c: np.ndarray, w: np.ndarray, z_seq: np.ndarray, V_seq: np.ndarray, dt: float,
-                             intr: CameraIntrinsics) -> np.ndarray:
+def propagate_fixed_depth_np(
+    uv_c: np.ndarray, w: np.ndarray, z_seq: np.ndarray, V_seq: np.ndarray, dt: float, intr: CameraIntrinsics
+) -> np.ndarray:
     """The MPC's own prediction model: Euler (19c) of the image coordinates with the depths held at the
     parameters z_seq (N,P) [m]. uv_c (P,2) centred [px] -> (N+1,P,2) centred [px]."""
     out = np.empty((V_seq.shape[0] + 1, uv_c.shape[0], 2))

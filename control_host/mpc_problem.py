@@ -77,7 +77,9 @@ def _residuals(tgt_states, V, desired, cfg: ProblemConfig):
     """(19a) as a sum of squares r^T r: tgt_states[n] = (2, 4) matrix of target points at stage n."""
     N = cfg.horizon
     sqrt_r = ca.DM(np.sqrt(np.asarray(cfg.r)))
-    res = [np.sqrt(cfg.q if n < N else cfg.q_terminal) * ca.vec(tgt_states[n] - desired) for n in range(N + 1)]
+    res = [
+        np.sqrt(cfg.q if n < N else cfg.q_terminal) * ca.vec(tgt_states[n] - desired) for n in range(N + 1)
+    ]
     res += [sqrt_r * V[:, n] for n in range(N)]
     return ca.vertcat(*res)
 
@@ -175,13 +177,34 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     deltas = [occ[j][4, :].T for j in range(M)]
     r = ca.vertcat(_residuals(tgt, V, desired, cfg), *[np.sqrt(cfg.slack_penalty) * d for d in deltas])
     g_fov = ca.vertcat(*fov)
-    gn = ca.Function("gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), g_fov, ca.densify(ca.jacobian(g_fov, ca.vec(V)))])
-    gb = [ca.Function(f"gb{j}", [x, P], [gj, ca.densify(ca.jacobian(gj, ca.vertcat(ca.vec(V), ca.vec(occ[j]))))])
-          for j, gj in enumerate(occ_g)]
+    gn = ca.Function(
+        "gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), g_fov, ca.densify(ca.jacobian(g_fov, ca.vec(V)))]
+    )
+    gb = [
+        ca.Function(
+            f"gb{j}", [x, P], [gj, ca.densify(ca.jacobian(gj, ca.vertcat(ca.vec(V), ca.vec(occ[j]))))]
+        )
+        for j, gj in enumerate(occ_g)
+    ]
     fr = ca.Function("fr", [x, P], [r, gvec])
     geo = ca.Function("geo", [x, P], [ca.horzcat(*tgt[1:], *[ca.horzcat(*s[1:]) for s in occ_states])])
-    return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, g_blocks, pred, gn, gb, fr, geo)
+    return Built(
+        solver,
+        lbx,
+        ubx,
+        np.concatenate(lbg),
+        np.concatenate(ubg),
+        occ_points,
+        lay["size"].stop,
+        idx_V,
+        idx_occ,
+        g_blocks,
+        pred,
+        gn,
+        gb,
+        fr,
+        geo,
+    )
 
 
 def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -208,7 +231,9 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
         uv, w, z = _object_params(P, lay, name, npts[o], N)
         eq(S[o][0] - uv)  # (19b)
         for n in range(N):  # (19c)
-            nxt = [_step(S[o][n][0, i], S[o][n][1, i], z[i, n], V[:, n], w[:, i], cfg) for i in range(npts[o])]
+            nxt = [
+                _step(S[o][n][0, i], S[o][n][1, i], z[i, n], V[:, n], w[:, i], cfg) for i in range(npts[o])
+            ]
             eq(S[o][n + 1] - ca.vertcat(ca.horzcat(*[a for a, _ in nxt]), ca.horzcat(*[b for _, b in nxt])))
     J = _cost_terms(S[0], V, desired, cfg)
     for n in range(1, N + 1):  # (19i)
@@ -234,7 +259,7 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
     lbx[idx_V], ubx[idx_V] = -np.asarray(cfg.v_max), np.asarray(cfg.v_max)
     k = n_states + 6 * N
     n_lm = N * (N0 * M + sum(occ_points))
-    lbx[k:k + n_lm] = 0.0  # (19e): lambda >= 0, mu >= 0
+    lbx[k : k + n_lm] = 0.0  # (19e): lambda >= 0, mu >= 0
     k += n_lm
     idx_occ = (k + np.arange(5 * N * M)).reshape(M, N, 5) if M else np.zeros((0, N, 5), int)
     if M:
@@ -254,5 +279,23 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
     for nj in occ_points:
         idx_mu.append((k + np.arange(nj * N)).reshape(N, nj))
         k += nj * N
-    return Built(solver, lbx, ubx, np.concatenate(lbg), np.concatenate(ubg), occ_points, lay["size"].stop,
-                 idx_V, idx_occ, [], pred, None, None, None, None, idx_states, idx_lam, idx_mu)
+    return Built(
+        solver,
+        lbx,
+        ubx,
+        np.concatenate(lbg),
+        np.concatenate(ubg),
+        occ_points,
+        lay["size"].stop,
+        idx_V,
+        idx_occ,
+        [],
+        pred,
+        None,
+        None,
+        None,
+        None,
+        idx_states,
+        idx_lam,
+        idx_mu,
+    )

@@ -60,8 +60,15 @@ class KinematicWorld:
         return np.column_stack((uv, P[:, 2])), w
 
 
-def closed_loop(mpc, world: KinematicWorld, desired: np.ndarray, steps: int, occluder_ids=(),
-                substeps: int = 10, record: bool = False):
+def closed_loop(
+    mpc,
+    world: KinematicWorld,
+    desired: np.ndarray,
+    steps: int,
+    occluder_ids=(),
+    substeps: int = 10,
+    record: bool = False,
+):
     """Run MPC (every dt) + the kinematic world for ``steps`` MPC periods. Returns (results, states)
     where states (if ``record``) is a list of (target, target_w, {id: (eta, w)}) the MPC saw."""
     dt = mpc.params.dt

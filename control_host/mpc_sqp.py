@@ -34,7 +34,9 @@ from control_host.mpc_problem import N0, Built
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
-SCREEN_MARGIN_PX = 3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
+SCREEN_MARGIN_PX = (
+    3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
+)
 
 
 def limit_blas_threads(n: int = 1) -> bool:
@@ -46,7 +48,9 @@ def limit_blas_threads(n: int = 1) -> bool:
     import glob
     import os
 
-    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so"))
+    libs = glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so")
+    )
     for path in libs:
         try:
             lib = ctypes.CDLL(path)
@@ -135,6 +139,7 @@ class GaussNewtonSqp:
         self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
         self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
         self.gb = [FnBuffer(f, 2) for f in built.gb]
+        self.pred = FnBuffer(built.predicted, 2)
         self.N = built.idx_V.shape[0]
         self.M = len(built.occ_points)
         fov = built.idx_g_stage[0].ravel()
@@ -153,7 +158,7 @@ class GaussNewtonSqp:
         gam = G[:, self.geo_cols[0]].T.reshape(N, N0, 2)
         if self.uniform:  # all occluders with the same point count: one batched call
             nj = self.b.occ_points[0]
-            lam = G[:, self.geo_cols[1].start:self.geo_cols[-1].stop].T.reshape(M * N, nj, 2)
+            lam = G[:, self.geo_cols[1].start : self.geo_cols[-1].stop].T.reshape(M * N, nj, 2)
             nu, xi, zeta, delta = exact_certificates(np.tile(gam, (M, 1, 1)), lam, self.d_min)
             x[self.b.idx_occ.reshape(M * N, 5)] = np.column_stack((nu, xi, zeta, delta))
             return x
@@ -170,8 +175,13 @@ class GaussNewtonSqp:
         viol = np.sum(np.maximum(b.lbg - g, 0.0)) + np.sum(np.maximum(g - b.ubg, 0.0))
         return float(r @ r) + rho * viol, float(r @ r), viol
 
-    def solve(self, x0: np.ndarray, p: np.ndarray, ball_mult0: np.ndarray | None = None,
-              deadline: float = float("inf")) -> SqpOutcome:
+    def solve(
+        self,
+        x0: np.ndarray,
+        p: np.ndarray,
+        ball_mult0: np.ndarray | None = None,
+        deadline: float = float("inf"),
+    ) -> SqpOutcome:
         """Iterate from x0 until the V step is below tol_v, max_iter, or time.perf_counter() > deadline."""
         b, N, M = self.b, self.N, self.M
         x = self._polish(np.clip(x0, b.lbx, b.ubx), p)
@@ -201,17 +211,19 @@ class GaussNewtonSqp:
                 gj, Jj = evaluated[j]
                 w = self.blk_rows[j].shape[1]
                 sl = slice(n * w, (n + 1) * w)
-                gs[at:at + w] = gj[sl]
-                Jg_s[at:at + w, : 6 * N] = Jj[sl, : 6 * N]
-                Jg_s[at:at + w, 6 * N + 5 * k: 6 * N + 5 * k + 5] = Jj[sl, 6 * N + 5 * n: 6 * N + 5 * n + 5]
+                gs[at : at + w] = gj[sl]
+                Jg_s[at : at + w, : 6 * N] = Jj[sl, : 6 * N]
+                Jg_s[at : at + w, 6 * N + 5 * k : 6 * N + 5 * k + 5] = Jj[
+                    sl, 6 * N + 5 * n : 6 * N + 5 * n + 5
+                ]
                 at += w
             Jr_s = Jr[:, var]
             H = 2.0 * Jr_s.T @ Jr_s
             hd = np.zeros(var.shape[0])
             for k, (j, n) in enumerate(near):
                 base = 6 * N + 5 * k
-                hd[base:base + 2] = PROX_NU + 2.0 * ball[j, n]
-                hd[base + 2:base + 4] = PROX_XZ
+                hd[base : base + 2] = PROX_NU + 2.0 * ball[j, n]
+                hd[base + 2 : base + 4] = PROX_XZ
             H[np.diag_indices_from(H)] += hd
             grad = 2.0 * Jr_s.T @ r
             lbg, ubg = b.lbg[rows], b.ubg[rows]
@@ -232,7 +244,7 @@ class GaussNewtonSqp:
             # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
             hi_idx = np.flatnonzero(hi)
             y_hi = np.zeros(rows.shape[0])
-            y_hi[hi_idx] = mult[np.count_nonzero(lo): np.count_nonzero(lo) + hi_idx.shape[0]]
+            y_hi[hi_idx] = mult[np.count_nonzero(lo) : np.count_nonzero(lo) + hi_idx.shape[0]]
             for k, (j, n) in enumerate(near):
                 ball[j, n] = y_hi[ball_pos[k]]
             phi0, _, _ = self._merit(x, p, rho)

@@ -69,10 +69,17 @@ def record(mpc, m: int, steps: int = 220, substeps: int = 10) -> dict:
         for _ in range(substeps):
             world.velocities[0] = target_velocity(world.t)
             world.step(res.v0, dt / substeps)
-    return {"target": np.array(T, np.float32), "target_w": np.array(TW, np.float32), "occ": np.array(O, np.float32),
-            "occ_w": np.array(OW, np.float32), "occ_ids": np.array(ids, np.int32), "desired": DESIRED,
-            "v0": np.array(V0), "success": np.array(ok), "intrinsics": np.array(
-                [intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height])}
+    return {
+        "target": np.array(T, np.float32),
+        "target_w": np.array(TW, np.float32),
+        "occ": np.array(O, np.float32),
+        "occ_w": np.array(OW, np.float32),
+        "occ_ids": np.array(ids, np.int32),
+        "desired": DESIRED,
+        "v0": np.array(V0),
+        "success": np.array(ok),
+        "intrinsics": np.array([intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height]),
+    }
 
 
 def load(m: int) -> dict:
@@ -84,7 +91,9 @@ def states(data: dict):
     """Yield (target (4,3), target_w (4,3), {id: (eta (4,3), w (4,3))}) per recorded step (float64)."""
     ids = [int(k) for k in data["occ_ids"]]
     for s in range(data["target"].shape[0]):
-        occ = {k: (data["occ"][s, j].astype(float), data["occ_w"][s, j].astype(float)) for j, k in enumerate(ids)}
+        occ = {
+            k: (data["occ"][s, j].astype(float), data["occ_w"][s, j].astype(float)) for j, k in enumerate(ids)
+        }
         yield data["target"][s].astype(float), data["target_w"][s].astype(float), occ
 
 
@@ -96,7 +105,9 @@ def main() -> None:
         mpc = Mpc(MpcParams(max_occluders=max(m, 3), time_budget_s=5.0), CameraIntrinsics())
         data = record(mpc, m)
         np.savez_compressed(path_for(m), **data)
-        print(f"M={m}: {data['target'].shape[0]} states, {int(data['success'].sum())} solved -> {path_for(m)}")
+        print(
+            f"M={m}: {data['target'].shape[0]} states, {int(data['success'].sum())} solved -> {path_for(m)}"
+        )
 
 
 if __name__ == "__main__":

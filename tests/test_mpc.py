@@ -22,6 +22,7 @@ DESIRED = np.array([[580.0, 295.0], [716.0, 295.0], [716.0, 431.0], [580.0, 431.
 
 def _segment_distance(a, b) -> float:
     """Exact distance of two convex polygons given by vertices in order (0 if they intersect)."""
+
     def seg_pt(p, q, x):
         d = q - p
         t = np.clip(np.dot(x - p, d) / max(np.dot(d, d), 1e-300), 0.0, 1.0)
@@ -77,11 +78,13 @@ def test_no_occluder_closed_loop_converges_below_one_pixel():
     assert err[-1] < 1.0, f"corner error still {err[-1]:.2f} px after {len(err)} MPC steps"
 
 
-
 def _occluder_world() -> KinematicWorld:
     """Target up-left of the desired square, a smaller occluder in front of it sitting in the way."""
-    return KinematicWorld(tags={0: square_tag([-0.16, -0.08, 0.75]), 1: square_tag([0.0, 0.0, 0.6], 0.06)},
-                          velocities={0: [0.02, 0.0, 0.0]}, intr=INTR)
+    return KinematicWorld(
+        tags={0: square_tag([-0.16, -0.08, 0.75]), 1: square_tag([0.0, 0.0, 0.6], 0.06)},
+        velocities={0: [0.02, 0.0, 0.0]},
+        intr=INTR,
+    )
 
 
 def test_occluder_plan_satisfies_dual_constraints_and_weak_duality(mpc_params):
@@ -114,7 +117,9 @@ def test_predictions_follow_the_fixed_depth_euler_model(mpc_params):
         res = mpc.solve(tgt, tw, {1: world.observe(1)}, DESIRED)
         world.step(res.v0, mpc_params.dt)
     assert res.success
-    uv = propagate_fixed_depth_np(centred(tgt, INTR)[:, :2], tw, res.depths["target"], res.V, mpc_params.dt, INTR)
+    uv = propagate_fixed_depth_np(
+        centred(tgt, INTR)[:, :2], tw, res.depths["target"], res.V, mpc_params.dt, INTR
+    )
     np.testing.assert_allclose(uv + [INTR.cx, INTR.cy], res.predicted_target, atol=1e-6)
     assert np.all(np.abs(res.V) <= np.asarray(mpc_params.v_max) + 1e-7)  # (19h)
     lo, hi = mpc_params.fov_margin_px, np.array([INTR.width, INTR.height]) - mpc_params.fov_margin_px
