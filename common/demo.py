@@ -26,9 +26,15 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stem = f"{args.scenario}_{args.controller}"
     bag = out / f"{stem}.mcap"
-    opts = RunOptions(scenario=args.scenario, controller=args.controller, perception=args.perception,
-                      clock="lockstep", record=str(bag), summary=str(out / f"{stem}.json"),
-                      log_dir=str(out / "logs"))
+    opts = RunOptions(
+        scenario=args.scenario,
+        controller=args.controller,
+        perception=args.perception,
+        clock="lockstep",
+        record=str(bag),
+        summary=str(out / f"{stem}.json"),
+        log_dir=str(out / "logs"),
+    )
     s = run_loop(opts)
     fig = out / f"fig6_{args.scenario}.png"
     figure(args.scenario, {args.controller: s}, fig)
@@ -40,10 +46,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"sightline report exited with {rc}; the run's own summary and figure are still there")
             report_dir = None
     mins = ", ".join(f"O{k}: {v:.1f}" for k, v in s["min_distance_px"].items() if v is not None)
-    print(f"\n{args.scenario} / {args.controller} ({args.perception} perception, lockstep): ended by {s['ended_by']}")
-    print(f"  min distance [px] {mins} (d_min {s['d_min_px']:.0f}); violation {s['violation_s']:.2f} s; "
-          f"final error {s['final_feature_error_px'] or float('nan'):.2f} px; "
-          f"target detected {100 * s['target_detected_fraction']:.1f} %")
+    print(
+        f"\n{args.scenario} / {args.controller} ({args.perception} perception, lockstep): ended by {s['ended_by']}"
+    )
+    print(
+        f"  min distance [px] {mins} (d_min {s['d_min_px']:.0f}); violation {s['violation_s']:.2f} s; "
+        f"final error {s['final_feature_error_px'] or float('nan'):.2f} px; "
+        f"target detected {100 * s['target_detected_fraction']:.1f} %"
+    )
     print(f"  summary:   {opts.summary}")
     print(f"  figure:    {fig}")
     print(f"  recording: {s['recording'] or '(not recorded: sightline record unavailable)'}")

@@ -32,7 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", default="experiments", metavar="DIR", help="output directory")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), metavar="NAME")
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
-    parser.add_argument("--reuse", action="store_true", help="keep summaries already in DIR instead of re-running")
+    parser.add_argument(
+        "--reuse", action="store_true", help="keep summaries already in DIR instead of re-running"
+    )
 
 
 def run_matrix(scenarios, controllers, out: Path, perception: str, clock: str, reuse: bool = False) -> dict:
@@ -45,12 +47,21 @@ def run_matrix(scenarios, controllers, out: Path, perception: str, clock: str, r
             if reuse and path.exists():
                 results[(sc, ctl)] = json.loads(path.read_text())
                 continue
-            opts = RunOptions(scenario=sc, controller=ctl, perception=perception, clock=clock,
-                              summary=str(path), log_dir=str(out / "logs" / f"{sc}_{ctl}"))
+            opts = RunOptions(
+                scenario=sc,
+                controller=ctl,
+                perception=perception,
+                clock=clock,
+                summary=str(path),
+                log_dir=str(out / "logs" / f"{sc}_{ctl}"),
+            )
             results[(sc, ctl)] = run_loop(opts)
             s = results[(sc, ctl)]
-            print(f"{sc:>13} {ctl:>12}: ended by {s['ended_by']}, min d {_mins(s)}, "
-                  f"violation {s['violation_s']:.2f} s, final error {_f(s['final_feature_error_px'])} px", flush=True)
+            print(
+                f"{sc:>13} {ctl:>12}: ended by {s['ended_by']}, min d {_mins(s)}, "
+                f"violation {s['violation_s']:.2f} s, final error {_f(s['final_feature_error_px'])} px",
+                flush=True,
+            )
     return results
 
 
@@ -63,24 +74,32 @@ def _mins(s: dict) -> str:
 
 
 def outcomes_table(results: dict) -> str:
-    lines = ["| scenario | controller | min distance [px] (d_min) | violation [s] | final error [px] | target detected |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| scenario | controller | min distance [px] (d_min) | violation [s] | final error [px] | target detected |",
+        "|---|---|---|---|---|---|",
+    ]
     for (sc, ctl), s in results.items():
-        lines.append(f"| {sc} | {ctl} | {_mins(s)} ({s['d_min_px']:.0f}) | {s['violation_s']:.2f} | "
-                     f"{_f(s['final_feature_error_px'])} | {100 * s['target_detected_fraction']:.1f} % |")
+        lines.append(
+            f"| {sc} | {ctl} | {_mins(s)} ({s['d_min_px']:.0f}) | {s['violation_s']:.2f} | "
+            f"{_f(s['final_feature_error_px'])} | {100 * s['target_detected_fraction']:.1f} % |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def timing_table(results: dict) -> str:
-    lines = ["| scenario | controller | solver | mean [ms] | min [ms] | max [ms] | std [ms] | n |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scenario | controller | solver | mean [ms] | min [ms] | max [ms] | std [ms] | n |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for (sc, ctl), s in results.items():
         for solver, label in (("mpc", "MPC"), ("cbf", "CBF-QP")):
             t = s["timing_ms"][solver]
             if not t["n"]:
                 continue
-            lines.append(f"| {sc} | {ctl} | {label} | {_f(t['mean'], 3)} | {_f(t['min'], 3)} | {_f(t['max'], 3)} | "
-                         f"{_f(t['std'], 3)} | {t['n']} |")
+            lines.append(
+                f"| {sc} | {ctl} | {label} | {_f(t['mean'], 3)} | {_f(t['min'], 3)} | {_f(t['max'], 3)} | "
+                f"{_f(t['std'], 3)} | {t['n']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -93,7 +112,9 @@ def figure(scenario: str, runs: dict[str, dict], path: Path) -> None:
 
     any_run = next(iter(runs.values()))
     occ = list(any_run["min_distance_px"])
-    fig, axes = plt.subplots(1, max(1, len(occ)), figsize=(4.2 * max(1, len(occ)), 3.2), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        1, max(1, len(occ)), figsize=(4.2 * max(1, len(occ)), 3.2), squeeze=False, sharey=True
+    )
     for ax, k in zip(axes[0], occ, strict=False):
         for ctl, s in runs.items():
             t = s["series"]["t"]
@@ -123,7 +144,8 @@ def write_reports(results: dict, out: Path) -> dict[str, Path]:
     (out / "outcomes.md").write_text(outcomes)
     (out / "timing.md").write_text(timing)
     (out / "results.md").write_text(
-        f"# Sightline experiments\n\n## Outcomes\n\n{outcomes}\n## Solve times (Table I style)\n\n{timing}\n{PAPER_NOTE}\n")
+        f"# Sightline experiments\n\n## Outcomes\n\n{outcomes}\n## Solve times (Table I style)\n\n{timing}\n{PAPER_NOTE}\n"
+    )
     paths.update(outcomes=out / "outcomes.md", timing=out / "timing.md", results=out / "results.md")
     return paths
 

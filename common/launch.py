@@ -61,9 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
     parser.add_argument("--summary", metavar="FILE.json", help="write the run summary here")
     parser.add_argument("--robot-id", default="fr3", help="robot namespace sightline/<robot-id>/...")
-    parser.add_argument("--kill-control-at", type=float, metavar="S", help="SIGKILL the control at sim time S")
-    parser.add_argument("--lockstep-timeout", type=float, metavar="S",
-                        help="robot: wall-clock wait for the control's answer before a dropout [s] (default 1)")
+    parser.add_argument(
+        "--kill-control-at", type=float, metavar="S", help="SIGKILL the control at sim time S"
+    )
+    parser.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        metavar="S",
+        help="robot: wall-clock wait for the control's answer before a dropout [s] (default 1)",
+    )
     parser.add_argument("--duration", type=float, metavar="S", help="override the scenario duration [s]")
     parser.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit of the run [s]")
     parser.add_argument("--log-dir", metavar="DIR", help="service logs (default: a temporary directory)")
@@ -72,10 +78,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _options_from_args(args: argparse.Namespace) -> RunOptions:
     return RunOptions(
-        scenario=args.scenario, controller=args.controller, perception=args.perception, clock=args.clock,
-        record=args.record, summary=args.summary, robot_id=args.robot_id, kill_control_at=args.kill_control_at,
+        scenario=args.scenario,
+        controller=args.controller,
+        perception=args.perception,
+        clock=args.clock,
+        record=args.record,
+        summary=args.summary,
+        robot_id=args.robot_id,
+        kill_control_at=args.kill_control_at,
         lockstep_timeout=args.lockstep_timeout,
-        duration=args.duration, timeout_s=args.timeout, log_dir=args.log_dir,
+        duration=args.duration,
+        timeout_s=args.timeout,
+        log_dir=args.log_dir,
         progress=False if args.no_progress else None,
     )
 
@@ -125,22 +139,41 @@ def run_loop(opts: RunOptions) -> dict:
     log_dir = Path(opts.log_dir or tempfile.mkdtemp(prefix="sightline-run-"))
     common_args = ["--scenario", scen_arg, "--clock", opts.clock]
     argv = {
-        "perception": sightline_command("perception", ["--scenario", scen_arg, "--pipeline", opts.perception]),
+        "perception": sightline_command(
+            "perception", ["--scenario", scen_arg, "--pipeline", opts.perception]
+        ),
         "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
         "robot": sightline_command(
-            "robot", [*common_args, "--start-wait", "30"]
+            "robot",
+            [*common_args, "--start-wait", "30"]
             + (["--duration", str(duration)] if opts.duration else [])
-            + (["--lockstep-timeout", str(opts.lockstep_timeout)] if opts.lockstep_timeout else [])),
+            + (["--lockstep-timeout", str(opts.lockstep_timeout)] if opts.lockstep_timeout else []),
+        ),
     }
     if "record" in names:
-        argv["record"] = sightline_command("record", [
-            "-o", opts.record, "--scenario", scen_arg, "--meta", f"controller={opts.controller}",
-            "--meta", f"perception={opts.perception}", "--meta", f"clock={opts.clock}"])
+        argv["record"] = sightline_command(
+            "record",
+            [
+                "-o",
+                opts.record,
+                "--scenario",
+                scen_arg,
+                "--meta",
+                f"controller={opts.controller}",
+                "--meta",
+                f"perception={opts.perception}",
+                "--meta",
+                f"clock={opts.clock}",
+            ],
+        )
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     wall_limit = opts.timeout_s or (120.0 + 20.0 * duration * (4.0 if opts.perception == "rendered" else 1.0))
     extra: dict = {"ended_by": None, "services": {}, "log_dir": str(log_dir), "recording": None}
-    conf = build_config("peer", [LOOPBACK.format(p) for n, p in ports.items() if n != "monitor"],
-                        [LOOPBACK.format(ports["monitor"])])
+    conf = build_config(
+        "peer",
+        [LOOPBACK.format(p) for n, p in ports.items() if n != "monitor"],
+        [LOOPBACK.format(ports["monitor"])],
+    )
     session = zenoh.open(conf)
     monitor = RunMonitor(session, keys, scenario, opts.controller, opts.perception, opts.clock)
     t_wall0 = time.monotonic()
@@ -148,17 +181,31 @@ def run_loop(opts: RunOptions) -> dict:
         with ProcessGroup(log_dir, env=env) as pg:
             for name in ("record", "perception", "control"):
                 if name in names:
-                    pg.spawn(name, argv[name] + _zenoh_flags(name, ports, opts.robot_id) + opts.extra_args.get(name, []))
+                    pg.spawn(
+                        name,
+                        argv[name] + _zenoh_flags(name, ports, opts.robot_id) + opts.extra_args.get(name, []),
+                    )
             wait_for = ["perception", "control"] + (["recorder"] if "record" in names else [])
             missing = _wait_alive(session, keys, wait_for, 60.0, pg)
             if missing:
                 log.warning("no liveliness from %s after 60 s; starting the robot anyway", ", ".join(missing))
-            pg.spawn("robot", argv["robot"] + _zenoh_flags("robot", ports, opts.robot_id) + opts.extra_args.get("robot", []))
+            pg.spawn(
+                "robot",
+                argv["robot"]
+                + _zenoh_flags("robot", ports, opts.robot_id)
+                + opts.extra_args.get("robot", []),
+            )
             extra["ended_by"] = _supervise(opts, pg, monitor, duration, t_wall0 + wall_limit, extra)
             time.sleep(0.3)  # let the last truth/state samples arrive before the summary
-            extra["services"] = {n: {"argv": s.argv, "pid": s.pid, "returncode_before_stop": s.returncode(),
-                                     "log_tail": s.log_tail(8) if s.returncode() not in (None, 0) else ""}
-                                 for n, s in pg.services.items()}
+            extra["services"] = {
+                n: {
+                    "argv": s.argv,
+                    "pid": s.pid,
+                    "returncode_before_stop": s.returncode(),
+                    "log_tail": s.log_tail(8) if s.returncode() not in (None, 0) else "",
+                }
+                for n, s in pg.services.items()
+            }
         if "record" in names:
             extra["recording"] = opts.record
     finally:
@@ -178,14 +225,19 @@ def _json_default(o):
         return str(o)
 
 
-def _supervise(opts: RunOptions, pg: ProcessGroup, monitor: RunMonitor, duration: float, deadline: float,
-               info: dict) -> str:
+def _supervise(
+    opts: RunOptions, pg: ProcessGroup, monitor: RunMonitor, duration: float, deadline: float, info: dict
+) -> str:
     """Wait for the end of the run; returns why it ended (``info`` gets ``control_killed_at_s``)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=round(duration, 2), unit="s", desc=f"{opts.scenario}/{opts.controller}",
-               disable=(opts.progress is False) or (opts.progress is None and not sys.stderr.isatty()),
-               bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s sim [{elapsed}<{remaining}]")
+    bar = tqdm(
+        total=round(duration, 2),
+        unit="s",
+        desc=f"{opts.scenario}/{opts.controller}",
+        disable=(opts.progress is False) or (opts.progress is None and not sys.stderr.isatty()),
+        bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s sim [{elapsed}<{remaining}]",
+    )
     killed_at = None
     try:
         while True:
@@ -216,12 +268,19 @@ def run(args: argparse.Namespace) -> int:
     opts = _options_from_args(args)
     summary = run_loop(opts)
     mins = summary["min_distance_px"]
-    print(f"{summary['scenario']} / {summary['controller']}: ended by {summary['ended_by']} after "
-          f"{summary['sim_time_s']:.2f} s sim ({summary['wall_time_s']:.1f} s wall)")
-    print("  min distance [px]: " + ", ".join(f"{k}: {_fmt(v)}" for k, v in mins.items())
-          + f"  (d_min {summary['d_min_px']:.0f}); violation {summary['violation_s']:.3f} s")
-    print(f"  final feature error {_fmt(summary['final_feature_error_px'])} px; target detected "
-          f"{100 * summary['target_detected_fraction']:.1f} % of frames; dropouts {summary['counts']['dropouts']}")
+    print(
+        f"{summary['scenario']} / {summary['controller']}: ended by {summary['ended_by']} after "
+        f"{summary['sim_time_s']:.2f} s sim ({summary['wall_time_s']:.1f} s wall)"
+    )
+    print(
+        "  min distance [px]: "
+        + ", ".join(f"{k}: {_fmt(v)}" for k, v in mins.items())
+        + f"  (d_min {summary['d_min_px']:.0f}); violation {summary['violation_s']:.3f} s"
+    )
+    print(
+        f"  final feature error {_fmt(summary['final_feature_error_px'])} px; target detected "
+        f"{100 * summary['target_detected_fraction']:.1f} % of frames; dropouts {summary['counts']['dropouts']}"
+    )
     if opts.summary:
         print(f"  summary: {opts.summary}")
     if summary["recording"]:
@@ -232,4 +291,3 @@ def run(args: argparse.Namespace) -> int:
 
 def _fmt(v) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
-

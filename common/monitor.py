@@ -48,7 +48,9 @@ def timing_stats(values_ms: list[float]) -> dict:
 class RunMonitor:
     """Collects what a run did. ``finished`` is set when the robot reports ``finished``."""
 
-    def __init__(self, session, keys: Keys, scenario: Scenario, controller: str, perception: str = "", clock: str = ""):
+    def __init__(
+        self, session, keys: Keys, scenario: Scenario, controller: str, perception: str = "", clock: str = ""
+    ):
         self.scenario, self.controller, self.perception, self.clock = scenario, controller, perception, clock
         self.d_min = float(scenario.control.d_min_px)
         self.desired = np.asarray(scenario.control.desired_px, dtype=float)
@@ -198,7 +200,9 @@ class RunMonitor:
                 "min_distance_t_s": min_t,
                 "violation_s": violation_s,
                 "final_feature_error_px": final_err,
-                "target_detected_fraction": (self.target_frames / self.answered_frames) if self.answered_frames else 0.0,
+                "target_detected_fraction": (self.target_frames / self.answered_frames)
+                if self.answered_frames
+                else 0.0,
                 "timing_ms": {"mpc": timing_stats(self.mpc_ms), "cbf": timing_stats(self.cbf_ms)},
                 "counts": {
                     "truth_samples": int(t.size),
@@ -228,7 +232,10 @@ class RunMonitor:
                 "perception_diag": self.perception_diag,
                 "series": {
                     "t": [round(x, 4) for x in self._series_t],
-                    "distance_px": {k: [None if math.isnan(x) else round(x, 3) for x in v] for k, v in self._series_d.items()},
+                    "distance_px": {
+                        k: [None if math.isnan(x) else round(x, 3) for x in v]
+                        for k, v in self._series_d.items()
+                    },
                 },
             }
         if extra:

@@ -123,9 +123,18 @@ class MpcRunner:
         try:
             r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
         except Exception as exc:  # a solver crash must never take the control loop down
-            return MpcOutcome(req.t, ZERO6.copy(), False, True, "error", 0, time.perf_counter() - t0, repr(exc))
-        return MpcOutcome(req.t, np.asarray(r.v0, dtype=float).copy(), bool(r.success), bool(r.fallback),
-                          str(r.status), int(r.iterations), time.perf_counter() - t0)
+            return MpcOutcome(
+                req.t, ZERO6.copy(), False, True, "error", 0, time.perf_counter() - t0, repr(exc)
+            )
+        return MpcOutcome(
+            req.t,
+            np.asarray(r.v0, dtype=float).copy(),
+            bool(r.success),
+            bool(r.fallback),
+            str(r.status),
+            int(r.iterations),
+            time.perf_counter() - t0,
+        )
 
     def submit(self, req: MpcRequest) -> None:
         if not self.threaded:
@@ -182,9 +191,15 @@ class ControlCore:
         self.occluder_ids = tuple(t.id for t in scenario.occluders)
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.tracker = build_tracker(scenario)
-        self.cbf = build_cbf(scenario)  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
+        self.cbf = build_cbf(
+            scenario
+        )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
         self.ibvs = Ibvs(self.intrinsics, self.desired, ctl.ibvs.gain, ctl.mpc.v_max)
-        self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=not mpc_threaded), threaded=mpc_threaded) if controller in _USES_MPC else None
+        self.mpc_runner = (
+            MpcRunner(build_mpc(scenario, deterministic=not mpc_threaded), threaded=mpc_threaded)
+            if controller in _USES_MPC
+            else None
+        )
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
         self._robot_limits = (0.98 * lin, 0.98 * ang)  # stay strictly inside what the robot accepts
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
@@ -215,9 +230,15 @@ class ControlCore:
         try:
             return self._on_frame(records, int(capture_ns), int(now_ns))
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
-            diag = {"t": capture_ns * 1e-9, "stamp_ns": int(now_ns), "frame_stamp_ns": int(capture_ns),
-                    "controller": self.controller}
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, [f"internal_error:{type(exc).__name__}"], diag)
+            diag = {
+                "t": capture_ns * 1e-9,
+                "stamp_ns": int(now_ns),
+                "frame_stamp_ns": int(capture_ns),
+                "controller": self.controller,
+            }
+            return self._finish(
+                ZERO6, ZERO6, ZERO6, None, None, [f"internal_error:{type(exc).__name__}"], diag
+            )
 
     def _estimate(self, t: float, meas: dict[int, np.ndarray]) -> None:
         self.tracker.predict_all(t, self._last_twist)
@@ -227,7 +248,12 @@ class ControlCore:
     def _on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
-        diag = {"t": t, "stamp_ns": int(now_ns), "frame_stamp_ns": int(capture_ns), "controller": self.controller}
+        diag = {
+            "t": t,
+            "stamp_ns": int(now_ns),
+            "frame_stamp_ns": int(capture_ns),
+            "controller": self.controller,
+        }
         if self._last_capture_ns is not None and capture_ns <= self._last_capture_ns:
             return self._dropped("out_of_order", diag)
         if (now_ns - capture_ns) * 1e-9 > self.est.stale_frame_s:
@@ -297,7 +323,9 @@ class ControlCore:
         return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
 
     # -- internals ------------------------------------------------------------------------------------
-    def _measurements(self, records: Sequence[TagRecord], flags: list[str]) -> tuple[dict[int, np.ndarray], bool]:
+    def _measurements(
+        self, records: Sequence[TagRecord], flags: list[str]
+    ) -> tuple[dict[int, np.ndarray], bool]:
         meas: dict[int, np.ndarray] = {}
         bad = False
         for rec in records:
@@ -321,7 +349,9 @@ class ControlCore:
         """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""
         if self._mpc_due_s is None or t >= self._mpc_due_s - 0.5 * self.frame_period_s:
             self._mpc_due_s = t + self.scenario.control.mpc.dt
-            self.mpc_runner.submit(MpcRequest(t, target_eta.copy(), target_w.copy(), dict(occluders), self.desired))
+            self.mpc_runner.submit(
+                MpcRequest(t, target_eta.copy(), target_w.copy(), dict(occluders), self.desired)
+            )
         result = self.mpc_runner.poll()
         if result is None:
             return None
@@ -371,4 +401,3 @@ class ControlCore:
         if ratio > 1.0:
             flags.append("robot_limit_scaled")
         return twist / ratio
-

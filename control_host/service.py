@@ -36,7 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="three-static", help="shipped scenario name or TOML file")
     parser.add_argument("--controller", choices=CONTROLLERS, default="hierarchical")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
-    parser.add_argument("--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time")
+    parser.add_argument(
+        "--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time"
+    )
     add_zenoh_args(parser)
 
 
@@ -62,7 +64,9 @@ class ControlNode:
         self._q: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.cmd_pub = session.declare_publisher(
-            keys.control_cmd, express=True, priority=zenoh.Priority.REAL_TIME,
+            keys.control_cmd,
+            express=True,
+            priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         self.diag_pub = session.declare_publisher(keys.control_diag)
@@ -194,6 +198,10 @@ def run(args: argparse.Namespace) -> int:
         session.close()
         log.warning(
             "control done: frames %d, commands %d, missed %d, superseded %d, rejected %s",
-            node.frames_in, node.commands, node.frames_missed, node.superseded, dict(node.decoder.rejected),
+            node.frames_in,
+            node.commands,
+            node.frames_missed,
+            node.superseded,
+            dict(node.decoder.rejected),
         )
     return 0

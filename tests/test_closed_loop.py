@@ -25,8 +25,16 @@ def _run(tmp_path_factory, scenario: str, controller: str, perception: str = "sy
     key = (scenario, controller, perception, tuple(sorted(kw.items())))
     if key not in _RUNS:
         d = tmp_path_factory.mktemp(f"{scenario}-{controller}-{perception}")
-        opts = RunOptions(scenario=scenario, controller=controller, perception=perception, clock="lockstep",
-                          summary=str(d / "summary.json"), log_dir=str(d / "logs"), progress=False, **kw)
+        opts = RunOptions(
+            scenario=scenario,
+            controller=controller,
+            perception=perception,
+            clock="lockstep",
+            summary=str(d / "summary.json"),
+            log_dir=str(d / "logs"),
+            progress=False,
+            **kw,
+        )
         summary = run_loop(opts)
         # no process left behind, whatever happened in the run
         leftovers = {n: s["pid"] for n, s in summary["services"].items() if pid_alive(s["pid"])}
@@ -36,11 +44,16 @@ def _run(tmp_path_factory, scenario: str, controller: str, perception: str = "sy
 
 
 def _margin_report(s: dict) -> str:
-    return (f"{s['scenario']}/{s['controller']}: min distance {s['min_distance_px']} (d_min {s['d_min_px']}), "
-            f"violation {s['violation_s']:.2f} s, final error {s['final_feature_error_px']}, "
-            f"ended by {s['ended_by']}, flags {s['counts']['flags']}"
-            + "".join(f"\n--- {n} (rc {v['returncode_before_stop']}):\n{v['log_tail']}"
-                      for n, v in s.get("services", {}).items() if v.get("log_tail")))
+    return (
+        f"{s['scenario']}/{s['controller']}: min distance {s['min_distance_px']} (d_min {s['d_min_px']}), "
+        f"violation {s['violation_s']:.2f} s, final error {s['final_feature_error_px']}, "
+        f"ended by {s['ended_by']}, flags {s['counts']['flags']}"
+        + "".join(
+            f"\n--- {n} (rc {v['returncode_before_stop']}):\n{v['log_tail']}"
+            for n, v in s.get("services", {}).items()
+            if v.get("log_tail")
+        )
+    )
 
 
 def _assert_complete(s: dict) -> None:

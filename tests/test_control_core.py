@@ -129,7 +129,9 @@ def test_stale_and_out_of_order_frames_are_dropped(hierarchical_run):
 def test_unknown_tags_are_ignored_and_flagged(hierarchical_run):
     inputs, _ = hierarchical_run
     recs, cap = inputs[0]
-    stranger = TagRecord.from_arrays(42, cap, np.asarray(recs[0].corners) + 5.0, recs[0].position, recs[0].quaternion)
+    stranger = TagRecord.from_arrays(
+        42, cap, np.asarray(recs[0].corners) + 5.0, recs[0].position, recs[0].quaternion
+    )
     core = ControlCore(SCENARIO, "ibvs")
     ref = ControlCore(SCENARIO, "ibvs")
     out = core.on_frame([*recs, stranger], cap, cap)

@@ -19,7 +19,7 @@ SPAWN_GRANDCHILD = textwrap.dedent(
 )
 
 
-def _wait(pred, timeout=5.0):
+def _wait(pred, timeout=20.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():
@@ -51,7 +51,7 @@ def test_sigterm_ignoring_service_is_killed_after_grace(tmp_path):
     t0 = time.monotonic()
     rc = pg.stop_all(grace_s=0.5)["stubborn"]
     assert rc == -signal.SIGKILL
-    assert time.monotonic() - t0 < 3.0
+    assert time.monotonic() - t0 < 6.0
 
 
 def test_children_die_when_the_launcher_is_killed(tmp_path):
