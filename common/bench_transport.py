@@ -261,6 +261,31 @@ def measure(
     }
 
 
+def repeated(repeat: int, **settings) -> dict:
+    """``measure`` ``repeat`` times; medians/p99s are the median over runs (this machine is noisy)."""
+    runs = [measure(**settings) for _ in range(max(1, repeat))]
+    if len(runs) == 1:
+        return runs[0]
+    out = dict(runs[-1])
+    for kind in ("zenoh", "udp"):
+        vals = {
+            k: [r[kind][k] for r in runs if r[kind][k] is not None] for k in ("median_us", "p99_us", "max_us")
+        }
+        out[kind] = {k: (round(float(np.median(v)), 1) if v else None) for k, v in vals.items()}
+        out[kind]["received"] = sum(r[kind]["received"] for r in runs)
+        out[kind]["sent"] = sum(r[kind]["sent"] for r in runs)
+    z, u = out["zenoh"], out["udp"]
+    out["median_ratio"] = (
+        round(z["median_us"] / u["median_us"], 2) if z["median_us"] and u["median_us"] else None
+    )
+    out["goal_met"] = bool(
+        out["median_ratio"] is not None and out["median_ratio"] <= 2.0 and z["p99_us"] <= 1000.0
+    )
+    out["runs"] = [{"zenoh": r["zenoh"], "udp": r["udp"], "median_ratio": r["median_ratio"]} for r in runs]
+    out["settings"] = {**out["settings"], "repeat": len(runs)}
+    return out
+
+
 def _runtime_env(runtime: str) -> str | None:
     """ZENOH_RUNTIME for a runtime choice: 'low-latency', 'default' or a literal RON string."""
     if runtime == "low-latency":
@@ -308,6 +333,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--congestion", choices=("drop", "block"), default="drop")
     parser.add_argument("--no-batching", dest="batching", action="store_false")
     parser.add_argument("--sweep", action="store_true", help="run each setting of the sweep table")
+    parser.add_argument("--repeat", type=int, default=3, help="independent runs; report the median over runs")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -324,10 +350,10 @@ def run(args: argparse.Namespace) -> int:
         "batching": args.batching,
     }
     if args.sweep:
-        results = [{"label": label, **measure(**{**base, **over})} for label, over in SWEEP]
+        results = [{"label": label, **repeated(args.repeat, **{**base, **over})} for label, over in SWEEP]
         out: dict | list = results
     else:
-        out = measure(**base)
+        out = repeated(args.repeat, **base)
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -7,8 +7,13 @@ with the deploy/ profile of its role (``-c deploy/<role>.json5``; explicit ``-l/
     robot   listens tcp/ROBOT:7447                        (commands, state, world, truth: TCP)
     control listens tcp/CONTROL:7447?rel=1, udp/CONTROL:7448?rel=0, connects to the robot
     probe   (in the control host) listens tcp/CONTROL:7457?rel=1, udp/CONTROL:7458?rel=0
-    edge    connects tcp to control, robot and probe, and udp (best effort, the feature link)
-            to control and probe THROUGH the relays in the root namespace (common.relay)
+    edge    connects tcp to the robot, and udp (best effort, the feature link) to control and probe
+            THROUGH the relays in the root namespace (common.relay)
+
+With an impairment the edge reaches the control host over the UDP link only (deploy/ adds a TCP
+link next to it, as here in unimpaired runs): with both links Zenoh now and then picked the TCP
+link for the features in this harness, and the impairment must provably apply to every frame. Loss is switched on once the links are
+up, so that no link handshake or declaration is lost (a RELIABLE message over UDP is not resent).
 
 Impairments of the feature link: ``--loss`` by nftables on the control host's netdev ingress (UDP
 feature ports; without nft: the relay drops instead, reported as ``loss_method``), ``--delay-ms`` /
@@ -329,6 +334,11 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     loss_method = "none" if not opts.loss_pct else ("nftables netdev ingress" if use_nft else "relay (no nftables)")
     relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
     zf = ["--robot-id", opts.robot_id]
+    impaired = bool(opts.loss_pct or opts.delay_ms or opts.jitter_ms or opts.reorder_pct or opts.duplicate_pct
+                    or opts.cut_after_s is not None)
+    tcp_too = not impaired  # the deploy/ topology (TCP + UDP edge -> control) when nothing is impaired
+    # impaired: everything from the edge to the control host goes through the relays (src = bridge)
+    rules: list[tuple[str, float]] = [(f"ip saddr {E}", 100.0)] if (impaired and use_nft) else []
     probe_out = work / "probe.json"
     scen = ["--scenario", str(scen_file)]
     argv = {
@@ -345,8 +355,8 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
             "alive": keys.liveliness("netprobe"), "out": str(probe_out)})]),
         "perception": lab.exec_argv("edge", sightline_command("perception", [
             *scen, "--pipeline", opts.perception, "-c", DEPLOY_DIR / "edge.json5",
-            "-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"udp/{B}:{RELAY_PORTS[0]}?rel=0",
-            "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1", "-e", f"udp/{B}:{RELAY_PORTS[1]}?rel=0",
+            "-e", f"udp/{B}:{RELAY_PORTS[0]}?rel=0", "-e", f"udp/{B}:{RELAY_PORTS[1]}?rel=0",
+            *(["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"] if tcp_too else []),
             "-e", f"tcp/{R}:{ROBOT_PORT}", "-e", f"tcp/{B}:{MONITOR_PORT}", *zf])),
     }
     for i, (port, up) in enumerate(zip(RELAY_PORTS, (FEATURE_PORT, PROBE_UDP_PORT), strict=True)):
@@ -369,8 +379,8 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         with ProcessGroup(work, env=env) as pg:
             for name in ("relay0", "relay1", "probe", "control"):
                 pg.spawn(name, argv[name])
-            if opts.loss_pct and use_nft:
-                lab.set_ingress_drop("control", opts.loss_pct, f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}")
+            if rules:  # the edge must not reach the control host directly (Zenoh gossip would find it)
+                lab.set_ingress_rules("control", rules)
             # the edge connects once the control host listens: its UDP link must be up from the start
             missing = _wait_alive(session, keys, ["control", "netprobe"], 90.0, pg)
             if not missing:
@@ -383,6 +393,9 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                 time.sleep(0.3)
             if missing:
                 raise RuntimeError(f"no liveliness from {missing} (logs in {work})")
+            if opts.loss_pct and use_nft:  # after the links are up: the run is impaired, the set-up is not
+                rules.append((f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", opts.loss_pct))
+                lab.set_ingress_rules("control", rules)
             pg.spawn("robot", argv["robot"])
             killed_at = None
             while True:
@@ -421,6 +434,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         monitor.close()
         session.close()
     rows = json.loads(probe_out.read_text()) if probe_out.exists() else []
+    relayed = {name: _relay_forwarded(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
     if opts.clock == "lockstep":  # capture stamps are sim time: keep the counts, not the latencies
         rows = [(seq, 0, 0) for seq, _, _ in rows]
         watch.cmd_latency_ns.clear()
@@ -456,6 +470,9 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "watchdog_trips": counts.get("watchdog_trips"),
         "sim_time_s": summary["sim_time_s"],
         **info,
+        "edge_to_control_links": "tcp+udp" if tcp_too else "udp",
+        "direct_path_blocked": bool(rules),
+        "relay_forwarded": relayed,  # datagrams through each relay: the feature frames took the UDP path
         "hosts": {r: h.ip for r, h in lab.hosts.items()},
         "log_dir": str(work),
     }
@@ -476,6 +493,16 @@ def _cut_details(watch: _Watch, cut_ns: int) -> dict:
     }
 
 
+def _relay_forwarded(log_path: Path) -> int | None:
+    try:
+        for line in reversed(log_path.read_text().splitlines()):
+            if line.startswith("relay stats "):
+                return int(json.loads(line[12:].replace("'", '"'))["forwarded"])
+    except (OSError, ValueError, KeyError):
+        pass
+    return None
+
+
 def _accepted(monitor) -> int:
     return int((monitor.last_state.get("counters") or {}).get("accepted", 0))
 
@@ -484,8 +511,8 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
     """Cut the feature link now: everything from the edge and every feature datagram, at the control host."""
     cut_ns = time.time_ns()
     if use_nft:
-        lab.set_ingress_drop("control", 100.0, [f"ip saddr {edge_ip}",
-                                                f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"])
+        lab.set_ingress_rules("control", [(f"ip saddr {edge_ip}", 100.0),
+                                          (f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", 100.0)])
     else:
         for name in ("relay0", "relay1"):
             pg[name].signal_group(signal.SIGUSR1)

@@ -157,16 +157,23 @@ class NetnsLab:
         any previous rule). ``match`` is an nft expression, e.g. ``udp dport 7448`` or ``ip saddr 10.0.0.2``;
         percent 100 cuts the link.
         """
-        if not 0.0 <= percent <= 100.0:
-            raise ValueError(f"percent must be in [0, 100], got {percent}")
+        self.set_ingress_rules(role, [(m, percent) for m in ([match] if isinstance(match, str) else match)])
+
+    def set_ingress_rules(self, role: str, rules: Sequence[tuple[str, float]]) -> None:
+        """Replace ``role``'s ingress table by drop rules ``(nft match, percent)``, evaluated in order."""
         reason = nft_unavailable_reason()
         if reason:
             raise NetnsError(["nft"], reason)
+        lines = []
+        for match, percent in rules:
+            if not 0.0 <= percent <= 100.0:
+                raise ValueError(f"percent must be in [0, 100], got {percent}")
+            # numgen random mod 10000 < N: loss in steps of 0.01 %
+            threshold = int(round(percent * 100))
+            drop = "drop" if threshold >= 10000 else f"numgen random mod 10000 < {threshold} drop"
+            lines.append(f"    {match} counter {drop}\n")
         self.clear_ingress_drop(role)
-        # numgen random mod 10000 < N: loss in steps of 0.01 %
-        threshold = int(round(percent * 100))
-        drop = "drop" if threshold >= 10000 else f"numgen random mod 10000 < {threshold} drop"
-        rules = "".join(f"    {m} counter {drop}\n" for m in ([match] if isinstance(match, str) else match))
+        rules = "".join(lines)
         script = (
             f"table netdev {self._table()} {{\n"
             f"  chain ingress {{ type filter hook ingress device eth0 priority 0; policy accept;\n"

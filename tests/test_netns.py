@@ -179,7 +179,7 @@ def test_three_static_hierarchical_across_three_hosts(lab, tmp_path):
 @pytest.mark.slow
 def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
     r = _netcheck(lab, tmp_path, loss_pct=10.0, duration_s=8.0)
-    assert r["udp_link"]
+    assert r["udp_link"] and r["direct_path_blocked"]
     assert r["impairment"]["loss_method"] == "nftables netdev ingress"
     assert 4.0 <= r["frames_lost_pct"] <= 18.0, r["frames_lost_pct"]  # the loss really happened
     for oid, d in r["min_distance_px"].items():
@@ -187,10 +187,12 @@ def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
 
 
 @needs_netns
+@needs_nft  # nftables keeps the edge from reaching the control host around the relay
 @pytest.mark.slow
 def test_twenty_ms_delay_with_jitter_keeps_the_margin(lab, tmp_path):
     r = _netcheck(lab, tmp_path, delay_ms=20.0, jitter_ms=5.0, duration_s=8.0)
-    assert r["udp_link"]
+    assert r["udp_link"] and r["direct_path_blocked"]
+    assert r["relay_forwarded"]["control"] >= 0.9 * r["frames_received"]  # every frame took the relay
     assert r["feature_latency_ms"]["p50"] >= 18.0  # the delay really happened (capture -> control host)
     assert r["capture_to_command_ms"]["p50"] >= 18.0
     for oid, d in r["min_distance_px"].items():
