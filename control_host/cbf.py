@@ -359,6 +359,7 @@ class CbfFilter:
         if all(x is not None and x.shape == (2, n) for x in warm):
             mask = np.array(warm)
             theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
+            moved = ~ok
             for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
                 if ok.all():
                     break
@@ -366,7 +367,7 @@ class CbfFilter:
                 mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
                 th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
                 theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-            for k in np.flatnonzero(ok):
+            for k in np.flatnonzero(moved & ok):
                 self._support[ids[k]] = mask[k]
         else:
             theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
@@ -379,8 +380,6 @@ class CbfFilter:
             theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
             for k, b in enumerate(bad):
                 self._support[ids[b]] = np.stack((s[k], t[k]))
-        for k, j in enumerate(ids):
-            self._theta[j] = theta[k]
         return theta, w, value
 
     def _terms(self, v_nom, tgt, pts, ids):
@@ -424,10 +423,9 @@ class CbfFilter:
             self._v_prev = v
             return CbfResult(v, {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
         ids = sorted(occ)
-        for j in list(self._theta):
-            if j not in occ:
-                self._theta.pop(j, None)
-                self._support.pop(j, None)
+        for store in (self._theta, self._support):  # forget occluders that are gone
+            for j in [j for j in store if j not in occ]:
+                del store[j]
         if stacked is not None and stacked.shape[1] == tgt.shape[0]:
             h_a, psi0_a, psi1_a, delta_a = self._terms(v_nom, tgt, stacked, ids)
         else:  # mixed point counts: one pass per occluder (the stacked form needs N0 = Nj)
