@@ -135,7 +135,7 @@ class SqpOutcome:
 class GaussNewtonSqp:
     """One solver per built problem (index sets and constant pieces precomputed)."""
 
-    def __init__(self, built: Built, d_min: float, max_iter: int = 15, tol_v: float = 1e-5):
+    def __init__(self, built: Built, d_min: float, max_iter: int = 15, tol_v: float = 3e-5):
         self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
         self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
         self.gb = [FnBuffer(f, 2) for f in built.gb]
