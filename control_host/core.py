@@ -21,6 +21,7 @@ Same inputs in the same order give the same outputs (``sightline rerun`` relies 
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Sequence
@@ -74,7 +75,9 @@ def build_mpc(scenario: Scenario, deterministic: bool = True):
     from control_host.mpc import Mpc, MpcParams
 
     ctl = scenario.control
-    overrides = {"time_budget_s": 10.0} if deterministic else {}
+    # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
+    caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
+    overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
     return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
 
 
