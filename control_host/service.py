@@ -24,7 +24,8 @@ import time
 import numpy as np
 
 from common import protocol
-from common.features_wire import FrameDecoder
+from common.errors import DecodeError
+from common.features_wire import FrameDecoder, decode_attachment
 from common.scenario import load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.core import CONTROLLERS, ControlCore
@@ -114,17 +115,25 @@ class ControlNode:
 
     def handle(self, payload: bytes, attachment: bytes | None) -> None:
         self.frames_in += 1
+        try:  # the frame sequence counts misses even when the payload itself is rejected
+            self._count_gap(decode_attachment(attachment)[0])
+        except DecodeError:
+            pass
         decoded = self.decoder.decode(payload, attachment)
         if decoded is None:
             err = self.decoder.last_error
             n = self.decoder.rejected[err.reason]
             if n <= 5 or n % 100 == 0:
                 log.warning("rejected feature frame (%s, %d so far): %s", err.reason, n, err.detail)
+            self._publish_diag(
+                {
+                    "stamp_ns": time.time_ns(),
+                    "controller": self.core.controller,
+                    "flags": [f"rejected_{err.reason}"],
+                }
+            )
             return
-        frame_seq, capture_ns, records = decoded
-        if self._last_frame_seq is not None and frame_seq > self._last_frame_seq + 1:
-            self.frames_missed += frame_seq - self._last_frame_seq - 1
-        self._last_frame_seq = frame_seq
+        _frame_seq, capture_ns, records = decoded
         now_ns = capture_ns if self.clock == "lockstep" else time.time_ns()
         out = self.core.on_frame(records, capture_ns, now_ns)
         if out.publish:
@@ -132,6 +141,12 @@ class ControlNode:
             self._last_frame_wall = time.monotonic()
             self._send(out.twist, now_ns, capture_ns, list(out.flags))
         self._publish_diag(out.diag)
+
+    def _count_gap(self, frame_seq: int) -> None:
+        if self._last_frame_seq is not None and frame_seq > self._last_frame_seq + 1:
+            self.frames_missed += frame_seq - self._last_frame_seq - 1
+        if self._last_frame_seq is None or frame_seq > self._last_frame_seq:
+            self._last_frame_seq = frame_seq
 
     def _idle(self) -> None:
         """Realtime only: frames stopped -> command zero (once per frame period while it lasts)."""
