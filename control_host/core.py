@@ -7,11 +7,13 @@ Per frame (30 Hz), in this order:
   3. EKF (Remark 1): propagate every tracked tag with the *last command sent* V(k-1), then correct the
      tags seen in this frame. Occluders are matched by tag ID; an unseen one is kept on its prediction for
      ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
-  4. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
+  4. a late frame (realtime: processed after its capture) is predicted to "now" with the twist being
+     applied (eq. 5, first order); in lockstep "now" is the capture time and nothing changes;
+  5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
-  5. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
+  6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
-  6. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
+  7. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
@@ -29,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.camera import feature_rates
 from common.features_wire import TagRecord, corner_depths
 from common.scenario import Scenario
 from control_host.ibvs import Ibvs
@@ -295,6 +298,13 @@ class ControlCore:
                 flags.append(f"occluder_predicted:{j}")
             occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
 
+        # Late frame (realtime): predict what is used to "now" with the twist being applied (eq. 5).
+        lag_s = (now_ns - capture_ns) * 1e-9
+        diag["latency_ms"] = 1e3 * lag_s
+        if lag_s > 1e-3:
+            target_eta = self._predict(target_eta, target_w, lag_s)
+            occluders = {j: (self._predict(eta, w, lag_s), w) for j, (eta, w) in occluders.items()}
+
         # Nominal input.
         mpc_ms = None
         if self.mpc_runner is not None:
@@ -370,6 +380,11 @@ class ControlCore:
         diag["mpc_status"] = result.status
         diag["mpc_iterations"] = result.iterations
         return 1e3 * result.solve_time_s
+
+    def _predict(self, eta: np.ndarray, w: np.ndarray, dt_s: float) -> np.ndarray:
+        """eta_bar after dt_s [s] under the last command (first order in dt, eq. 5); unchanged if implausible."""
+        ahead = eta + dt_s * feature_rates(eta, self._last_twist, w, self.intrinsics)
+        return ahead if np.all(np.isfinite(ahead)) and np.all(ahead[:, 2] > 0.0) else eta
 
     def _dropped(self, reason: str, diag: dict) -> ControlOutput:
         diag.update(flags=[reason], v_mpc=_vec(ZERO6), v_cbf=_vec(ZERO6), mpc_ms=None, cbf_ms=None)

@@ -142,3 +142,17 @@ def test_unknown_tags_are_ignored_and_flagged(hierarchical_run):
 def test_rejects_unknown_controller():
     with pytest.raises(ValueError, match="controller"):
         ControlCore(SCENARIO, "pid")
+
+
+def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
+    inputs, _ = hierarchical_run
+    (r0, c0), (r1, c1) = inputs[0], inputs[1]
+    on_time, late = ControlCore(SCENARIO, "ibvs"), ControlCore(SCENARIO, "ibvs")
+    for core in (on_time, late):
+        assert np.linalg.norm(core.on_frame(r0, c0, c0).twist) > 0  # a non-zero command is being applied
+    a = on_time.on_frame(r1, c1, c1)
+    b = late.on_frame(r1, c1, c1 + 50_000_000)  # processed 50 ms after capture
+    assert a.diag["latency_ms"] == 0.0 and b.diag["latency_ms"] == pytest.approx(50.0)
+    assert b.publish and not np.allclose(a.twist, b.twist)
+    # first order: the prediction moves the features by the image velocity of the last command
+    assert np.linalg.norm(a.twist - b.twist) < 0.2 * np.linalg.norm(a.twist)
