@@ -249,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
         ref.filter(v, tgt, occ)
     ours = CbfFilter(params, intr)
     t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
-    qp_used = infeasible = 0
+    qp_used = osqp_used = infeasible = 0
     for k, (v, tgt, occ) in enumerate(states):
         if k % args.episode == 0:  # a new episode: new occluders, cold start for both
             ours._theta.clear()
@@ -267,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
         c_ours.append(c1 - c0)
         c_ref.append(c2 - c1)
         qp_used += int(not np.array_equal(res.v_cbf, v))
+        osqp_used += int(not np.array_equal(res.v_cbf, v) and "closed_form" not in res.flags)
         infeasible += int(res.infeasible)
         if not res.infeasible and v_ref is not None and np.all(np.isfinite(v_ref)):
             dv.append(float(np.max(np.abs(res.v_cbf - v_ref))))
@@ -284,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
         "states": len(states),
         **mine,
         "qp_fraction": round(qp_used / len(states), 3),
+        "osqp_fraction": round(osqp_used / len(states), 3),
         "infeasible_fraction": round(infeasible / len(states), 4),
         "reference": {
             **reference,

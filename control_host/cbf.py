@@ -29,7 +29,9 @@ quadprog settles (37) exactly (flag ``qp_fallback``); if quadprog reports incons
 QP is infeasible: minimum-violation velocity (slack s >= 0 on each row, penalty slack_penalty |s|^2,
 bounds kept hard) flagged ``infeasible`` -- V_mpc is never passed through. Never raises on a bad state:
 non-finite or malformed input -> zero velocity flagged ``nonfinite``. V_nom is returned unchanged (no QP)
-when it already satisfies every constraint, which is the exact solution of (37) in that case.
+when it already satisfies every constraint, which is the exact solution of (37) in that case; when it
+violates exactly one row and that row's projection keeps all other rows and the bounds, the projection
+is returned (again (37)'s exact solution: one active constraint, positive multiplier; ``closed_form``).
 
 Speed: the relaxed distances of all occluders are checked at once from last frame's supports
 (common.geometry.check_supports_stacked), psi_1 is one matmul over all points; see docs/benchmarks.md.
@@ -68,6 +70,7 @@ class CbfParams:
     sample_period_s: float = 1.0 / 30.0  # hold time of V between filter calls [s]
     slack_penalty: float = 1.0e4  # weight of the squared (normalised) violation when infeasible
     eps: float = 1.0e-10  # OSQP eps_abs = eps_rel
+    closed_form: bool = True  # exact shortcut when V_nom violates one row only (else OSQP)
 
     def __post_init__(self):
         for name in ("d_min", "gamma", "delta1", "delta2", "sample_period_s", "slack_penalty", "eps"):
@@ -445,10 +448,25 @@ class CbfFilter:
         infeasible = False
         slack = dict.fromkeys(ids, 0.0)
         lhs = rows_n @ v_nom - rhs_n
+        v = None
         if in_bounds and float(lhs.min()) >= -FEAS_TOL:
             v = v_nom  # already safe: the exact solution of (37)
             active = dict.fromkeys(ids, False)
-        else:
+        elif in_bounds and self.params.closed_form and int((lhs < -FEAS_TOL).sum()) == 1:
+            # one violated row: its projection is (37)'s exact solution if it keeps the others and the
+            # bounds (KKT with a single active constraint, multiplier -lhs_j > 0); else OSQP decides
+            k = int(lhs.argmin())
+            cand = v_nom - lhs[k] * rows_n[k]
+            if (
+                norms[k] > 1e-12
+                and float((rows_n @ cand - rhs_n).min()) >= -FEAS_TOL
+                and (self._bounds is None or bool((np.abs(cand) <= self._bounds).all()))
+            ):
+                v = cand
+                active = dict.fromkeys(ids, False)
+                active[ids[k]] = True
+                flags += ["active", "closed_form"]
+        if v is None:
             v, infeasible = self._solve_qp(rows_n, rhs_n, v_nom, flags)
             if v is None:
                 return self._zero(("infeasible", "solver_failed"), t0, hval)

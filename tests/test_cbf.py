@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import quadprog
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -72,6 +73,15 @@ def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy
         lhs = psi0 + psi1 @ res.v_cbf - params.margin
         assert lhs >= -1e-6 * max(1.0, np.linalg.norm(psi1))  # (37) holds to 1e-6 (normalised row)
         assert np.all(np.abs(res.v_cbf) <= np.asarray(params.v_max) + 1e-9)
+        # the answer is (37)'s exact optimum (closed-form shortcuts and OSQP alike): compare with quadprog
+        rows = np.stack((psi1 / np.linalg.norm(psi1), psi1b / np.linalg.norm(psi1b)))
+        rhs = np.array(
+            [(params.margin - psi0) / np.linalg.norm(psi1), (params.margin - psi0b) / np.linalg.norm(psi1b)]
+        )
+        vmax = np.asarray(params.v_max)
+        C = np.vstack((rows, np.eye(6), -np.eye(6))).T
+        exact = quadprog.solve_qp(2.0 * np.eye(6), 2.0 * v_nom, C, np.r_[rhs, -vmax, -vmax])[0]
+        np.testing.assert_allclose(res.v_cbf, exact, atol=1e-6)
         if min(psi0 + psi1 @ v_nom, psi0b + psi1b @ v_nom) >= params.margin and np.all(
             np.abs(v_nom) <= np.asarray(params.v_max)
         ):
