@@ -16,6 +16,7 @@ import importlib.util
 import json
 import logging
 import math
+import signal
 import sys
 import tempfile
 import time
@@ -264,8 +265,13 @@ def _supervise(
         bar.close()
 
 
+def _interrupt(signum, _frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def run(args: argparse.Namespace) -> int:
     opts = _options_from_args(args)
+    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM (systemd, timeout) cleans up exactly like Ctrl-C
     summary = run_loop(opts)
     mins = summary["min_distance_px"]
     print(

@@ -105,3 +105,40 @@ def test_killing_the_control_stops_the_robot(tmp_path_factory):
     assert max(abs(x) for x in wd["final_camera_twist"]) < 0.01
     assert s["counts"]["watchdog_trips"] >= 1 and s["counts"]["dropouts"] >= 1
     assert s["services"]["control"]["returncode_before_stop"] == -9
+
+
+def test_terminating_sightline_run_stops_every_service(tmp_path):
+    """SIGTERM (as Ctrl-C) to `sightline run` mid-run: summary written, every service gone."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    summary, logs = tmp_path / "summary.json", tmp_path / "logs"
+    argv = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "run",
+        "--scenario",
+        "one-static",
+        "--controller",
+        "ibvs",
+        "--summary",
+        str(summary),
+        "--log-dir",
+        str(logs),
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    end = time.monotonic() + 60
+    while not (logs / "robot.log").exists() and time.monotonic() < end:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 1
+    s = json.loads(summary.read_text())
+    assert s["ended_by"] == "interrupted" and 0 < s["sim_time_s"] < s["duration_s"]
+    assert set(s["services"]) == {"perception", "control", "robot"}
+    assert not [n for n, v in s["services"].items() if pid_alive(v["pid"])]
