@@ -392,7 +392,8 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                     info["udp_link"] = False
                 time.sleep(0.3)
             if missing:
-                raise RuntimeError(f"no liveliness from {missing} (logs in {work})")
+                dead = "; ".join(f"{d.name} exited {d.returncode()}: {d.log_tail(3)}" for d in pg.dead())
+                raise RuntimeError(f"no liveliness from {missing} (logs in {work}) {dead}")
             if opts.loss_pct and use_nft:  # after the links are up: the run is impaired, the set-up is not
                 rules.append((f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", opts.loss_pct))
                 lab.set_ingress_rules("control", rules)
