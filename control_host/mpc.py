@@ -23,9 +23,10 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.scenario import MpcSpec
-from control_host.mpc_model import centred, dual_init, propagate_fixed_depth_np, propagate_np
+from control_host.mpc_model import centred, propagate_np
 from control_host.mpc_problem import N0, Built, ProblemConfig, build_fast, build_reference, param_layout
 from control_host.mpc_sqp import GaussNewtonSqp, limit_blas_threads
+from control_host.mpc_warm import ball_guess, initial_guess, predict_occluders, propagate_objects, shift
 
 ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -112,11 +113,6 @@ def _ipopt_opts(p: MpcParams, warm: bool) -> dict:
             }
         )
     return o
-
-
-def _shift(a: np.ndarray) -> np.ndarray:
-    """Shift a stage-major array by one stage, repeating the last stage."""
-    return np.concatenate((a[1:], a[-1:]), axis=0)
 
 
 class Mpc:
@@ -234,11 +230,11 @@ class Mpc:
         occ, culled = self._select(tgt, occ_all)
         ids = list(occ)
         occ_points = tuple(occ[k][0].shape[0] for k in ids)
-        V_seq = _shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
+        V_seq = shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
         V_seq[-1] = 0.0
         # fixed depths z(n|k): Euler (11) with the previous plan (Remark 2); also the warm-start geometry
         objs = [(centred(tgt, intr), tw)] + [(centred(e, intr), w) for e, w in occ.values()]
-        preds = self._propagate_all(objs, V_seq)
+        preds = propagate_objects(objs, V_seq, p.dt, intr)
         lay = param_layout(N, occ_points)
         par = np.empty(lay["size"].stop)
         par[lay["tgt_uv"]] = objs[0][0][:, :2].ravel()
@@ -254,10 +250,17 @@ class Mpc:
         prob = self.problem(
             occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False
         )
-        preds0 = preds if warm else self._propagate_all(objs, np.zeros((N, 6)))
-        x0, lam_x0, lam_g0 = self._initial_guess(prob, ids, preds, preds0, V_seq, warm)
+        preds0 = preds if warm else propagate_objects(objs, np.zeros((N, 6)), p.dt, intr)
+        x0, lam_x0, lam_g0 = initial_guess(
+            prob,
+            ids,
+            self._prev if warm else None,
+            preds if warm else preds0,
+            V_seq if warm else None,
+            p.d_min,
+        )
         x, g, f, lam_x, lam_g, status, iters, how = self._run(
-            prob, x0, lam_x0, lam_g0, par, self._ball_guess(ids)
+            prob, x0, lam_x0, lam_g0, par, ball_guess(self._prev, ids, N)
         )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)
@@ -282,7 +285,7 @@ class Mpc:
         pred = np.asarray(pred_fn(x, par)[0] if sqp is not None else pred_fn(x, par)).reshape(2, N + 1, N0)
         pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
         c = np.array([intr.cx, intr.cy])
-        pred_occ = self._predict_occluders(objs, preds, V) if ids else []
+        pred_occ = predict_occluders(objs, preds, V, p.dt, intr) if ids else []
         pred_occ = {k: pred_occ[j] + c for j, k in enumerate(ids)}
         depths = {
             "target": preds[0][:N, :, 2].copy(),
@@ -365,76 +368,10 @@ class Mpc:
             how + ("ipopt",),
         )
 
-    def _propagate_all(self, objs, V_seq) -> list:
-        """Euler (11) of every object's points at once (one stacked array); list of (N+1,Nj,3)."""
-        e = np.concatenate([o[0] for o in objs])
-        w = np.concatenate([o[1] for o in objs])
-        out = propagate_np(e, w, V_seq, self.params.dt, self.intr)
-        cuts = np.cumsum([0] + [o[0].shape[0] for o in objs])
-        return [out[:, cuts[k] : cuts[k + 1]] for k in range(len(objs))]
-
-    def _predict_occluders(self, objs, preds, V) -> list:
-        """Occluder points (N+1,Nj,2) centred, with the problem's own model (depths held fixed)."""
-        N = self.params.horizon
-        uv = np.concatenate([o[0][:, :2] for o in objs[1:]])
-        w = np.concatenate([o[1] for o in objs[1:]])
-        z = np.concatenate([pr[:N, :, 2] for pr in preds[1:]], axis=1)
-        out = propagate_fixed_depth_np(uv, w, z, V, self.params.dt, self.intr)
-        cuts = np.cumsum([0] + [o[0].shape[0] for o in objs[1:]])
-        return [out[:, cuts[k] : cuts[k + 1]] for k in range(len(objs) - 1)]
-
-    def _ball_guess(self, ids):
-        """Shifted multipliers of ||nu||^2 <= 1 from the previous SQP solve (zero for new occluders)."""
-        N = self.params.horizon
-        out = np.zeros((len(ids), N))
-        prev = self._prev["ball"] if self._prev is not None else {}
-        for j, k in enumerate(ids):
-            if k in prev:
-                out[j] = _shift(prev[k])
-        return out
-
-    def _initial_guess(self, prob: Built, ids, preds, preds0, V_seq, warm: bool):
-        """x0 (and duals): the shifted previous solution where known, else a consistent cold guess
-        (V = 0, geometry predicted with V = 0, a feasible dual point per occluder and stage)."""
-        p = self.params
-        nx = prob.lbx.shape[0]
-        x0, lam_x0, lam_g0 = np.zeros(nx), np.zeros(nx), np.zeros(prob.lbg.shape[0])
-        prev = self._prev if warm else None
-        geo = preds if warm else preds0
-        x0[prob.idx_V] = V_seq if warm else 0.0
-        for j, oid in enumerate(ids):
-            if prev is not None and oid in prev["blocks"]:
-                x0[prob.idx_occ[j]] = _shift(prev["blocks"][oid])
-                continue
-            for n in range(p.horizon):
-                nu, xi, zeta = dual_init(geo[0][n + 1, :, :2], geo[j + 1][n + 1, :, :2])
-                delta = float(np.clip(p.d_min - (-xi - zeta) + 1e-2, 1e-2, p.d_min - 1e-2))
-                x0[prob.idx_occ[j, n]] = (nu[0], nu[1], xi + 1e-3, zeta + 1e-3, delta)
-        if prob.idx_states is not None:  # reference: consistent states, lambda and mu
-            for o, idx in enumerate(prob.idx_states):
-                x0[idx] = geo[o][:, :, :2]
-            for j in range(len(ids)):
-                for n in range(p.horizon):
-                    nu, xi, zeta = (
-                        x0[prob.idx_occ[j, n, :2]],
-                        x0[prob.idx_occ[j, n, 2]],
-                        x0[prob.idx_occ[j, n, 3]],
-                    )
-                    x0[prob.idx_lam[j][n]] = geo[0][n + 1, :, :2] @ nu + xi
-                    x0[prob.idx_mu[j][n]] = -geo[j + 1][n + 1, :, :2] @ nu + zeta
-        if prev is not None and prev["prob"] is prob and prev["ids"] == ids:
-            lx, lg = prev["lam_x"], prev["lam_g"]
-            lam_x0[prob.idx_V] = _shift(lx[prob.idx_V])
-            for j in range(len(ids)):
-                lam_x0[prob.idx_occ[j]] = _shift(lx[prob.idx_occ[j]])
-            for blk in prob.idx_g_stage:
-                lam_g0[blk] = _shift(lg[blk])
-        return x0, lam_x0, lam_g0
-
     # ----------------------------------------------------------------------------------------------
     def _fallback(self, reason: str, t0: float, state, iterations: int = 0) -> MpcResult:
         p, N = self.params, self.params.horizon
-        V = _shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
+        V = shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
         V[-1] = 0.0
         if self._V_prev is None:
             V[:] = 0.0

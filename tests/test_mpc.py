@@ -54,6 +54,11 @@ def mpc_params() -> MpcParams:
     return MpcParams.from_spec(MpcSpec(), d_min=20.0)
 
 
+def _no_wall_caps(params: MpcParams) -> MpcParams:
+    """The same problem without the wall-clock caps, so results do not depend on the machine's load."""
+    return MpcParams(**{**params.__dict__, "time_budget_s": 5.0, "sqp_time_cap_s": 5.0})
+
+
 def test_params_from_spec_defaults_of_section_v(mpc_params):
     p = mpc_params
     assert (p.horizon, p.dt, p.q, p.q_terminal, p.d_min) == (7, 0.1, 1.0, 5.0, 20.0)
@@ -88,7 +93,7 @@ def _occluder_world() -> KinematicWorld:
 
 
 def test_occluder_plan_satisfies_dual_constraints_and_weak_duality(mpc_params):
-    params = MpcParams(**{**mpc_params.__dict__, "time_budget_s": 2.0})  # no "late" on a loaded machine
+    params = _no_wall_caps(mpc_params)
     mpc = Mpc(params, INTR)
     world = _occluder_world()
     d_min, N = params.d_min, params.horizon
@@ -127,7 +132,7 @@ def test_predictions_follow_the_fixed_depth_euler_model(mpc_params):
 
 
 def test_warm_and_cold_solves_reach_the_same_optimum(mpc_params):
-    params = MpcParams(**{**mpc_params.__dict__, "time_budget_s": 2.0})
+    params = _no_wall_caps(mpc_params)
     a, b = Mpc(params, INTR), Mpc(params, INTR)  # same history, so the same fixed depths z(n|k)
     world = _occluder_world()
     for k in range(6):
@@ -144,7 +149,7 @@ def test_warm_and_cold_solves_reach_the_same_optimum(mpc_params):
 
 
 def test_occluder_covering_the_target_returns_a_flagged_fallback(mpc_params):
-    mpc = Mpc(MpcParams(**{**mpc_params.__dict__, "time_budget_s": 2.0}), INTR)
+    mpc = Mpc(_no_wall_caps(mpc_params), INTR)
     world = KinematicWorld(tags={0: square_tag([-0.05, 0.0, 0.8])}, velocities={}, intr=INTR)
     tgt, tw = world.observe(0)
     first = mpc.solve(tgt, tw, {}, DESIRED)
@@ -179,7 +184,7 @@ def test_bad_state_never_raises_and_commands_zero_without_history(mpc_params, ba
 
 
 def test_sqp_and_ipopt_reach_the_same_optimum_with_active_and_screened_constraints(mpc_params):
-    base = {**mpc_params.__dict__, "time_budget_s": 5.0}
+    base = _no_wall_caps(mpc_params).__dict__
     sqp, ipopt = Mpc(MpcParams(**base), INTR), Mpc(MpcParams(**{**base, "solver": "ipopt"}), INTR)
     world = _occluder_world()
     active_seen = screened_seen = 0
