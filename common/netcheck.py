@@ -83,7 +83,11 @@ def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) and math.isfinite(v) else ("inf" if v == math.inf else repr(v))
+        return (
+            repr(float(v))
+            if isinstance(v, float) and math.isfinite(v)
+            else ("inf" if v == math.inf else repr(v))
+        )
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, (list, tuple)):
@@ -161,7 +165,9 @@ def _probe_main(argv: list[str]) -> int:
         token = session.liveliness().declare_token(spec["alive"])
         udp_token = None
         while not stop.wait(0.1):
-            if udp_token is None and any(lk.reliability == zenoh.Reliability.BEST_EFFORT for lk in session.info.links()):
+            if udp_token is None and any(
+                lk.reliability == zenoh.Reliability.BEST_EFFORT for lk in session.info.links()
+            ):
                 # the edge's best-effort (UDP) link is up: from now on features take the impaired path
                 udp_token = session.liveliness().declare_token(spec["alive"] + "-udp")
         # write first: closing a session whose peer is cut off can take a lease time
@@ -187,7 +193,12 @@ def _ms_stats(values_ns) -> dict:
 def probe_report(rows: list, sent_frames: int | None = None) -> dict:
     """Latency capture -> control-host receive [ms] and frames lost, from probe rows."""
     if not rows:
-        return {"feature_latency_ms": _ms_stats([]), "frames_received": 0, "frames_lost": None, "duplicates": 0}
+        return {
+            "feature_latency_ms": _ms_stats([]),
+            "frames_received": 0,
+            "frames_lost": None,
+            "duplicates": 0,
+        }
     seqs = [r[0] for r in rows]
     unique = set(seqs)
     first_arrival: dict[int, int] = {}
@@ -212,7 +223,11 @@ def stop_time_ms(states: list[tuple[int, float, float]], cut_ns: int) -> float |
     """
     after = [s for s in states if s[0] >= cut_ns]
     for i, (stamp, v, w) in enumerate(after):
-        if v < STOP_LINEAR and w < STOP_ANGULAR and all(x[1] < STOP_LINEAR and x[2] < STOP_ANGULAR for x in after[i:]):
+        if (
+            v < STOP_LINEAR
+            and w < STOP_ANGULAR
+            and all(x[1] < STOP_LINEAR and x[2] < STOP_ANGULAR for x in after[i:])
+        ):
             return round((stamp - cut_ns) / 1e6, 1)
     return None
 
@@ -256,8 +271,10 @@ class _Watch:
                 self.cmd_sessions[sess] = (min(first, seq), seq)
                 self.cmd_stamps.append((sess, seq, int(m["stamp_ns"])))
 
-        self.subs = [session.declare_subscriber(keys.robot_state, on_state),
-                     session.declare_subscriber(keys.control_cmd, on_cmd)]
+        self.subs = [
+            session.declare_subscriber(keys.robot_state, on_state),
+            session.declare_subscriber(keys.control_cmd, on_cmd),
+        ]
 
     def commands_sent(self, until_ns: int | None = None) -> int:
         """Commands the control sent (seq ranges per session), up to ``until_ns`` (send stamp)."""
@@ -331,40 +348,134 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     keys = Keys(opts.robot_id)
     E, C, R, B = lab.ip("edge"), lab.ip("control"), lab.ip("robot"), lab.bridge_ip
     use_nft = nft_unavailable_reason() is None
-    loss_method = "none" if not opts.loss_pct else ("nftables netdev ingress" if use_nft else "relay (no nftables)")
+    loss_method = (
+        "none" if not opts.loss_pct else ("nftables netdev ingress" if use_nft else "relay (no nftables)")
+    )
     relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
     zf = ["--robot-id", opts.robot_id]
-    impaired = bool(opts.loss_pct or opts.delay_ms or opts.jitter_ms or opts.reorder_pct or opts.duplicate_pct
-                    or opts.cut_after_s is not None)
+    impaired = bool(
+        opts.loss_pct
+        or opts.delay_ms
+        or opts.jitter_ms
+        or opts.reorder_pct
+        or opts.duplicate_pct
+        or opts.cut_after_s is not None
+    )
     tcp_too = not impaired  # the deploy/ topology (TCP + UDP edge -> control) when nothing is impaired
     # impaired: everything from the edge to the control host goes through the relays (src = bridge)
     rules: list[tuple[str, float]] = [(f"ip saddr {E}", 100.0)] if (impaired and use_nft) else []
     probe_out = work / "probe.json"
     scen = ["--scenario", str(scen_file)]
     argv = {
-        "robot": lab.exec_argv("robot", sightline_command("robot", [
-            *scen, "--clock", opts.clock, "--start-wait", "30", "-c", DEPLOY_DIR / "robot.json5",
-            "-l", f"tcp/{R}:{ROBOT_PORT}", *zf])),
-        "control": lab.exec_argv("control", sightline_command("control", [
-            *scen, "--clock", opts.clock, "--controller", opts.controller, "-c", DEPLOY_DIR / "control.json5",
-            "-l", f"tcp/{C}:{CMD_PORT}?rel=1", "-l", f"udp/{C}:{FEATURE_PORT}?rel=0",
-            "-e", f"tcp/{R}:{ROBOT_PORT}", *zf])),
-        "probe": lab.exec_argv("control", [sys.executable, "-m", "common.netcheck", "--probe", json.dumps({
-            "listen": [f"tcp/{C}:{PROBE_TCP_PORT}?rel=1", f"udp/{C}:{PROBE_UDP_PORT}?rel=0"],
-            "key": keys.perception_features,
-            "alive": keys.liveliness("netprobe"), "out": str(probe_out)})]),
-        "perception": lab.exec_argv("edge", sightline_command("perception", [
-            *scen, "--pipeline", opts.perception, "-c", DEPLOY_DIR / "edge.json5",
-            "-e", f"udp/{B}:{RELAY_PORTS[0]}?rel=0", "-e", f"udp/{B}:{RELAY_PORTS[1]}?rel=0",
-            *(["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"] if tcp_too else []),
-            "-e", f"tcp/{R}:{ROBOT_PORT}", "-e", f"tcp/{B}:{MONITOR_PORT}", *zf])),
+        "robot": lab.exec_argv(
+            "robot",
+            sightline_command(
+                "robot",
+                [
+                    *scen,
+                    "--clock",
+                    opts.clock,
+                    "--start-wait",
+                    "30",
+                    "-c",
+                    DEPLOY_DIR / "robot.json5",
+                    "-l",
+                    f"tcp/{R}:{ROBOT_PORT}",
+                    *zf,
+                ],
+            ),
+        ),
+        "control": lab.exec_argv(
+            "control",
+            sightline_command(
+                "control",
+                [
+                    *scen,
+                    "--clock",
+                    opts.clock,
+                    "--controller",
+                    opts.controller,
+                    "-c",
+                    DEPLOY_DIR / "control.json5",
+                    "-l",
+                    f"tcp/{C}:{CMD_PORT}?rel=1",
+                    "-l",
+                    f"udp/{C}:{FEATURE_PORT}?rel=0",
+                    "-e",
+                    f"tcp/{R}:{ROBOT_PORT}",
+                    *zf,
+                ],
+            ),
+        ),
+        "probe": lab.exec_argv(
+            "control",
+            [
+                sys.executable,
+                "-m",
+                "common.netcheck",
+                "--probe",
+                json.dumps(
+                    {
+                        "listen": [f"tcp/{C}:{PROBE_TCP_PORT}?rel=1", f"udp/{C}:{PROBE_UDP_PORT}?rel=0"],
+                        "key": keys.perception_features,
+                        "alive": keys.liveliness("netprobe"),
+                        "out": str(probe_out),
+                    }
+                ),
+            ],
+        ),
+        "perception": lab.exec_argv(
+            "edge",
+            sightline_command(
+                "perception",
+                [
+                    *scen,
+                    "--pipeline",
+                    opts.perception,
+                    "-c",
+                    DEPLOY_DIR / "edge.json5",
+                    "-e",
+                    f"udp/{B}:{RELAY_PORTS[0]}?rel=0",
+                    "-e",
+                    f"udp/{B}:{RELAY_PORTS[1]}?rel=0",
+                    *(
+                        ["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
+                        if tcp_too
+                        else []
+                    ),
+                    "-e",
+                    f"tcp/{R}:{ROBOT_PORT}",
+                    "-e",
+                    f"tcp/{B}:{MONITOR_PORT}",
+                    *zf,
+                ],
+            ),
+        ),
     }
     for i, (port, up) in enumerate(zip(RELAY_PORTS, (FEATURE_PORT, PROBE_UDP_PORT), strict=True)):
-        argv[f"relay{i}"] = [sys.executable, "-m", "common.relay", "--proto", "udp", "--listen", f"{B}:{port}",
-                             "--upstream", f"{C}:{up}", "--delay-ms", str(opts.delay_ms),
-                             "--jitter-ms", str(opts.jitter_ms), "--reorder-pct", str(opts.reorder_pct),
-                             "--duplicate-pct", str(opts.duplicate_pct), "--loss-pct", str(relay_loss),
-                             "--seed", str(11 + i)]
+        argv[f"relay{i}"] = [
+            sys.executable,
+            "-m",
+            "common.relay",
+            "--proto",
+            "udp",
+            "--listen",
+            f"{B}:{port}",
+            "--upstream",
+            f"{C}:{up}",
+            "--delay-ms",
+            str(opts.delay_ms),
+            "--jitter-ms",
+            str(opts.jitter_ms),
+            "--reorder-pct",
+            str(opts.reorder_pct),
+            "--duplicate-pct",
+            str(opts.duplicate_pct),
+            "--loss-pct",
+            str(relay_loss),
+            "--seed",
+            str(11 + i),
+        ]
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     monitor_peers = [f"tcp/{R}:{ROBOT_PORT}", f"tcp/{C}:{CMD_PORT}?rel=1", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
     conf = build_config("peer", monitor_peers, [f"tcp/{B}:{MONITOR_PORT}"])
@@ -373,7 +484,13 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     watch = _Watch(session, keys)
     wall_limit = opts.timeout_s or (90.0 + 4.0 * duration)
     t0 = time.monotonic()
-    info: dict = {"ended_by": None, "udp_link": True, "cut_at_s": None, "control_killed_at_s": None, "control_restarted_at_s": None}
+    info: dict = {
+        "ended_by": None,
+        "udp_link": True,
+        "cut_at_s": None,
+        "control_killed_at_s": None,
+        "control_restarted_at_s": None,
+    }
     cut_ns = killed_ns = None
     try:
         with ProcessGroup(work, env=env) as pg:
@@ -413,8 +530,11 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                     killed_at = time.monotonic()
                     killed_ns = time.time_ns()
                     info["control_killed_at_s"] = t
-                if killed_at is not None and info["control_restarted_at_s"] is None and \
-                        time.monotonic() - killed_at >= opts.restart_control_after_s:
+                if (
+                    killed_at is not None
+                    and info["control_restarted_at_s"] is None
+                    and time.monotonic() - killed_at >= opts.restart_control_after_s
+                ):
                     pg.spawn("control", argv["control"])
                     info["control_restarted_at_s"] = monitor.progress_s()
                     info["commands_accepted_at_restart"] = _accepted(monitor)
@@ -426,7 +546,9 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                     info["ended_by"] = "timeout"
                     break
             time.sleep(0.3)
-            info["logs"] = {n: s.log_tail(5) for n, s in pg.services.items() if s.returncode() not in (None, 0)}
+            info["logs"] = {
+                n: s.log_tail(5) for n, s in pg.services.items() if s.returncode() not in (None, 0)
+            }
             pg["probe"].stop()
     finally:
         lab.clear_ingress_drop("control")
@@ -448,13 +570,22 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "scenario": summary["scenario"],
         "controller": summary["controller"],
         "clock": opts.clock,
-        "impairment": {"loss_pct": opts.loss_pct, "loss_method": loss_method, "delay_ms": opts.delay_ms,
-                       "jitter_ms": opts.jitter_ms, "reorder_pct": opts.reorder_pct,
-                       "duplicate_pct": opts.duplicate_pct, "cut_after_s": opts.cut_after_s},
+        "impairment": {
+            "loss_pct": opts.loss_pct,
+            "loss_method": loss_method,
+            "delay_ms": opts.delay_ms,
+            "jitter_ms": opts.jitter_ms,
+            "reorder_pct": opts.reorder_pct,
+            "duplicate_pct": opts.duplicate_pct,
+            "cut_after_s": opts.cut_after_s,
+        },
         **probe_report(rows),
         "capture_to_command_ms": _ms_stats(watch.cmd_latency_ns),
-        **({"latency_note": "lockstep: stamps are sim time, latencies are not wall-clock"}
-           if opts.clock == "lockstep" else {}),
+        **(
+            {"latency_note": "lockstep: stamps are sim time, latencies are not wall-clock"}
+            if opts.clock == "lockstep"
+            else {}
+        ),
         "commands_sent": sent,
         "commands_lost": max(0, sent - counts.get("commands_accepted", 0) - rejected) if sent else None,
         "commands_rejected": counts.get("commands_rejected", {}),
@@ -512,8 +643,10 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
     """Cut the feature link now: everything from the edge and every feature datagram, at the control host."""
     cut_ns = time.time_ns()
     if use_nft:
-        lab.set_ingress_rules("control", [(f"ip saddr {edge_ip}", 100.0),
-                                          (f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", 100.0)])
+        lab.set_ingress_rules(
+            "control",
+            [(f"ip saddr {edge_ip}", 100.0), (f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", 100.0)],
+        )
     else:
         for name in ("relay0", "relay1"):
             pg[name].signal_group(signal.SIGUSR1)
@@ -523,7 +656,9 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
 # ---------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="three-static")
-    parser.add_argument("--controller", choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf"), default="hierarchical")
+    parser.add_argument(
+        "--controller", choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf"), default="hierarchical"
+    )
     parser.add_argument("--perception", choices=("synthetic", "rendered"), default="synthetic")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--loss", type=float, default=0.0, metavar="PCT", help="feature-link loss [%%]")
@@ -531,20 +666,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jitter-ms", type=float, default=0.0, metavar="J", help="+- uniform jitter [ms]")
     parser.add_argument("--reorder-pct", type=float, default=0.0)
     parser.add_argument("--duplicate-pct", type=float, default=0.0)
-    parser.add_argument("--cut-after", type=float, default=None, metavar="S", help="cut the feature link at sim time S")
-    parser.add_argument("--kill-control-at", type=float, default=None, metavar="S",
-                        help="kill the control host at sim time S and start it again 1 s later")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="override the scenario duration")
+    parser.add_argument(
+        "--cut-after", type=float, default=None, metavar="S", help="cut the feature link at sim time S"
+    )
+    parser.add_argument(
+        "--kill-control-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="kill the control host at sim time S and start it again 1 s later",
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="override the scenario duration"
+    )
     parser.add_argument("--log-dir", default=None)
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     opts = NetcheckOptions(
-        scenario=args.scenario, controller=args.controller, perception=args.perception, clock=args.clock,
-        loss_pct=args.loss, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms, reorder_pct=args.reorder_pct,
-        duplicate_pct=args.duplicate_pct, cut_after_s=args.cut_after, kill_control_at_s=args.kill_control_at,
-        duration_s=args.duration, log_dir=args.log_dir,
+        scenario=args.scenario,
+        controller=args.controller,
+        perception=args.perception,
+        clock=args.clock,
+        loss_pct=args.loss,
+        delay_ms=args.delay_ms,
+        jitter_ms=args.jitter_ms,
+        reorder_pct=args.reorder_pct,
+        duplicate_pct=args.duplicate_pct,
+        cut_after_s=args.cut_after,
+        kill_control_at_s=args.kill_control_at,
+        duration_s=args.duration,
+        log_dir=args.log_dir,
     )
     report = run_netcheck(opts)
     if args.json:
@@ -552,9 +705,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         lat = report["feature_latency_ms"]
         print(f"{report['scenario']} / {report['controller']} over namespaces: ended by {report['ended_by']}")
-        print(f"  feature latency capture->control [ms]: p50 {lat['p50']} p99 {lat['p99']} max {lat['max']}; "
-              f"frames lost {report['frames_lost']} ({report.get('frames_lost_pct')} %)")
-        print(f"  capture->command [ms]: {report['capture_to_command_ms']}; commands lost {report['commands_lost']}")
+        print(
+            f"  feature latency capture->control [ms]: p50 {lat['p50']} p99 {lat['p99']} max {lat['max']}; "
+            f"frames lost {report['frames_lost']} ({report.get('frames_lost_pct')} %)"
+        )
+        print(
+            f"  capture->command [ms]: {report['capture_to_command_ms']}; commands lost {report['commands_lost']}"
+        )
         if report["robot_stop_after_cut_ms"] is not None or opts.cut_after_s is not None:
             print(f"  robot stopped {report['robot_stop_after_cut_ms']} ms after the cut")
         print(f"  min distance [px]: {report['min_distance_px']} (d_min {report['d_min_px']})")

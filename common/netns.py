@@ -40,7 +40,9 @@ class NetnsError(SightlineError, RuntimeError):
         super().__init__(f"{' '.join(command)}: {detail.strip()}")
 
 
-def _run(cmd: Sequence[str], check: bool = True, input_text: str | None = None) -> subprocess.CompletedProcess:
+def _run(
+    cmd: Sequence[str], check: bool = True, input_text: str | None = None
+) -> subprocess.CompletedProcess:
     p = subprocess.run(list(cmd), capture_output=True, text=True, input=input_text)
     if check and p.returncode != 0:
         raise NetnsError(cmd, p.stderr or p.stdout)
@@ -58,7 +60,11 @@ def netns_unavailable_reason() -> str | None:
     if p.returncode != 0:
         return f"ip netns add is not permitted here: {p.stderr.strip()}"
     subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    p = subprocess.run(["ip", "link", "add", f"slprobe{os.getpid() % 1000}", "type", "bridge"], capture_output=True, text=True)
+    p = subprocess.run(
+        ["ip", "link", "add", f"slprobe{os.getpid() % 1000}", "type", "bridge"],
+        capture_output=True,
+        text=True,
+    )
     if p.returncode != 0:
         return f"cannot create a bridge: {p.stderr.strip()}"
     subprocess.run(["ip", "link", "del", f"slprobe{os.getpid() % 1000}"], capture_output=True)

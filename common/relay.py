@@ -166,9 +166,11 @@ class TcpRelay:
                 if impaired:
                     if self.cut:
                         continue
-                    due = time.monotonic() + (
-                        self.imp.delay_ms + self.rng.uniform(-self.imp.jitter_ms, self.imp.jitter_ms)
-                    ) * 1e-3
+                    due = (
+                        time.monotonic()
+                        + (self.imp.delay_ms + self.rng.uniform(-self.imp.jitter_ms, self.imp.jitter_ms))
+                        * 1e-3
+                    )
                     last_due = max(last_due, due)
                     time.sleep(max(0.0, last_due - time.monotonic()))
                 dst.sendall(data)

@@ -46,6 +46,7 @@ def robot(pki):
 def _attacker_conf(base, cert_dir, cert_role: str, port: int, acl: bool):
     profile = tls_profile("control", cert_dir, base / f"as-{cert_role}-{cert_dir.name}.json5", cert_role)
     conf = build_config(None, [f"tls/localhost:{port}"], (), str(profile))
+    conf.insert_json5("listen/endpoints", "[]")  # only connect: never bind the profile's fixed port in tests
     if not acl:
         conf.insert_json5("access_control/enabled", "false")
     return conf
@@ -154,3 +155,87 @@ def test_robot_data_still_flows_to_the_control_host(pki, robot):
             time.sleep(0.02)
         time.sleep(0.3)
     assert len(states) == 5
+
+
+def _command(session_id: int, seq: int) -> bytes:
+    from common import protocol
+
+    now = time.time_ns()
+    return protocol.pack(
+        {
+            "session": session_id,
+            "seq": seq,
+            "stamp_ns": now,
+            "frame_stamp_ns": now,
+            "twist": [0.01, 0.0, 0.0, 0.0, 0.0, 0.0],
+            "controller": "test",
+            "flags": [],
+        }
+    )
+
+
+@pytest.mark.slow
+def test_the_robot_service_obeys_only_the_control_certificate(pki, tmp_path):
+    """The real `sightline robot` with the TLS profile: its own counters show whose commands it took."""
+    import subprocess
+    import sys
+
+    from common import protocol
+
+    base, certs, _ = pki
+    port = free_tcp_port()
+    profile = tls_profile("robot", certs.directory, tmp_path / "robot.json5")
+    log = open(tmp_path / "robot.log", "wb")  # noqa: SIM115
+    robot = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "robot",
+            "--scenario",
+            "three-static",
+            "--clock",
+            "realtime",
+            "--start-wait",
+            "0.2",
+            "--duration",
+            "60",
+            "-c",
+            str(profile),
+            "-l",
+            f"tls/127.0.0.1:{port}",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    counters: list[dict] = []
+    try:
+        with (
+            zenoh.open(_attacker_conf(base, certs.directory, "control", port, acl=True)) as control,
+            zenoh.open(_attacker_conf(base, certs.directory, "edge", port, acl=False)) as edge,
+        ):
+            control.declare_subscriber(
+                KEYS.robot_state,
+                lambda s: counters.append(dict(protocol.unpack(s.payload.to_bytes()).get("counters") or {})),
+            )
+            deadline = time.monotonic() + 60
+            while not counters and time.monotonic() < deadline and robot.poll() is None:
+                time.sleep(0.1)
+            assert counters, (tmp_path / "robot.log").read_text()[-2000:]
+            for seq in range(1, 21):  # the edge's certificate, valid commands, no ACL of its own
+                edge.put(KEYS.control_cmd, _command(777, seq))
+                time.sleep(0.02)
+            time.sleep(0.5)
+            after_edge = dict(counters[-1])
+            for seq in range(1, 21):  # the control host's certificate
+                control.put(KEYS.control_cmd, _command(888, seq))
+                time.sleep(0.02)
+            time.sleep(0.5)
+            after_control = dict(counters[-1])
+    finally:
+        robot.terminate()
+        robot.wait(timeout=20)
+        log.close()
+    assert after_edge.get("accepted", 0) == 0
+    assert not any(k.startswith("rejected_") and v for k, v in after_edge.items())  # never even reached it
+    assert after_control.get("accepted", 0) >= 18
