@@ -97,7 +97,7 @@ def _ipopt_opts(p: MpcParams, warm: bool) -> dict:
         "ipopt.sb": "yes",
         "ipopt.max_iter": p.max_iter,
         "ipopt.tol": p.tol,
-        "ipopt.max_wall_time": p.time_budget_s * 4,
+        "ipopt.max_wall_time": p.time_budget_s,  # a longer solve is a "late" fallback anyway
         "error_on_fail": False,
     }
     if warm:
