@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from common.keys import Keys
-from common.netns import NetnsLab, netns_unavailable_reason, nft_unavailable_reason
+from common.netns import NetnsError, NetnsLab, netns_unavailable_reason, nft_unavailable_reason
 from common.procs import ProcessGroup, sightline_command
 from common.scenario import load_scenario
 
@@ -322,7 +322,7 @@ def run_netcheck(opts: NetcheckOptions, lab: NetnsLab | None = None) -> dict:
     """Run one impaired scenario across namespaced hosts; returns the report (see module docstring)."""
     reason = netns_unavailable_reason() if lab is None else None
     if reason:
-        raise RuntimeError(f"netcheck needs network namespaces: {reason}")
+        raise NetnsError(["ip", "netns", "add"], f"netcheck needs network namespaces: {reason}")
     own_lab = lab is None
     lab = lab or NetnsLab(("edge", "control", "robot"))
     if own_lab:
