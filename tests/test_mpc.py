@@ -199,3 +199,25 @@ def test_sqp_and_ipopt_reach_the_same_optimum_with_active_and_screened_constrain
         screened_seen += int(np.all(a.dual_bounds[1] > mpc_params.d_min + 15.0))
         world.step(a.v0, mpc_params.dt)
     assert active_seen >= 3 and screened_seen >= 3
+
+
+def test_occluders_entering_and_leaving_use_the_pool_and_keep_warm_starts(mpc_params):
+    mpc = Mpc(_no_wall_caps(mpc_params), INTR)
+    world = KinematicWorld(
+        tags={
+            0: square_tag([-0.16, -0.08, 0.75]),
+            1: square_tag([0.0, 0.0, 0.6], 0.06),
+            2: square_tag([0.2, 0.1, 0.6]),
+        },
+        velocities={0: [0.02, 0.0, 0.0]},
+        intr=INTR,
+    )
+    visible = [(), (1,), (1,), (1, 2), (2,), (), (1, 2)]
+    for ids in visible:
+        tgt, tw = world.observe(0)
+        res = mpc.solve(tgt, tw, {k: world.observe(k) for k in ids}, DESIRED)
+        assert res.success and not res.fallback, res.status
+        assert sorted(res.dual_bounds) == sorted(ids) == sorted(res.predicted_occluders)
+        assert "warm" in res.flags or ids == ()
+        world.step(res.v0, mpc_params.dt)
+    assert {k[0] for k in mpc._pool} == {(), (4,), (4, 4)}  # one problem per occluder count, built once
