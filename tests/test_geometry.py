@@ -55,9 +55,15 @@ point = st.tuples(coord, coord)
 @st.composite
 def point_set(draw, max_size=6):
     """Random (usually non-convex: interior points) sets, with repeated and collinear degenerate cases."""
-    kind = draw(st.sampled_from(["random", "random", "repeated", "collinear", "single"]))
+    kind = draw(st.sampled_from(["convex", "random", "random", "repeated", "collinear", "single"]))
     if kind == "single":
         pts = [draw(point)]
+    elif kind == "convex":  # vertices of a convex polygon: sorted angles on an ellipse
+        n = draw(st.integers(3, max_size))
+        angles = np.sort(np.array(draw(st.lists(st.floats(0.0, 2 * np.pi), min_size=n, max_size=n))))
+        rx, ry = draw(st.floats(5.0, 120.0)), draw(st.floats(5.0, 120.0))
+        c = np.array(draw(point))
+        pts = [tuple(c + [rx * np.cos(t), ry * np.sin(t)]) for t in angles]
     elif kind == "collinear":
         p, q = np.array(draw(point)), np.array(draw(point))
         ts = draw(st.lists(st.floats(-1.0, 2.0), min_size=2, max_size=max_size))
@@ -155,10 +161,13 @@ def test_relaxed_distance_exact_and_both_gradients_agree(ab):
 def test_gradients_match_central_finite_differences(ab):
     a, b = ab
     r = relaxed_distance(a, b)
+    k = relaxed_distance_kkt(a, b)
     g = np.vstack((r.grad_target, r.grad_occluder))
+    gk = np.vstack((k.grad_target, k.grad_occluder))
     fd = _fd_gradient(a, b)
     scale = max(1.0, float(np.abs(g).max()))
-    assert np.abs(g - fd).max() <= 2e-5 * scale, (g, fd)
+    assert np.abs(g - fd).max() <= 2e-5 * scale, (g, fd)  # closed form (Danskin)
+    assert np.abs(gk - fd).max() <= 2e-5 * scale, (gk, fd)  # KKT sensitivity (29)-(30)
 
 
 def test_nonsmooth_point_every_encapsulating_active_set_gives_the_same_gradient():
