@@ -195,6 +195,8 @@ class CbfFilter:
         C[0, 0], C[1, 2], C[3, 3], C[4, 4], C[8, 4], C[7, 5] = -fx, 1.0, 1.0 / fy, -1.0 / fx, -fx, fx / fy
         C[0, 7], C[2, 8], C[5, 9], C[8, 9], C[3, 10], C[6, 11] = -fy, 1.0, 1.0 / fy, fy, -1.0 / fx, -fy / fx
         self._jcoef = C
+        self._sfro_coef = np.array([fx * fx + fy * fy, 1.0, 1.0])
+        self._features = np.zeros((0, 9))
 
     def _qp(self, n_cons: int) -> _Qp:
         if n_cons not in self._qps:
@@ -340,6 +342,7 @@ class CbfFilter:
         F[:, 6] = ux
         F[:, 7] = uy
         F[:, 8] = 1.0
+        self._features = F  # reused by the margin: |Sbar|_F^2 = F[:, :3]^2 . (fx^2 + fy^2, 1, 1)
         return (F @ self._jcoef).reshape(P, 2, 6)
 
     def _index(self, m: int, n: int):
@@ -407,14 +410,13 @@ class CbfFilter:
             delta = np.full(m, p.margin)
         else:
             jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
-            sn = J[:, :, :3]
-            s_w = p.W * np.sqrt((sn * sn).sum(axis=(1, 2)))  # |Sbar| W bounds the own motion [px/s]
+            f3 = self._features[:, :3]
+            s_w = p.W * np.sqrt((f3 * f3) @ self._sfro_coef)  # W |Sbar|_F bounds the own motion [px/s]
             rel = jv[None, :n0, None, :] - jv[n0:].reshape(m, 1, n, 2)  # (M,N0,N,2) relative rates
-            s = np.sqrt((rel * rel).sum(axis=3)).reshape(m, -1).max(axis=1)
-            s = s + s_w[:n0].max() + s_w[n0:].reshape(m, n).max(axis=1)
-            delta = p.sample_period_s * (
-                2.0 * p.gamma * np.sqrt((theta * theta).sum(axis=1)) * s + 2.0 * s * s
-            )
+            s = np.sqrt((rel * rel).sum(axis=3).reshape(m, -1).max(axis=1))
+            s += s_w[:n0].max() + s_w[n0:].reshape(m, n).max(axis=1)
+            theta_norm = np.sqrt((theta * theta).sum(axis=1))
+            delta = (2.0 * p.sample_period_s) * s * (p.gamma * theta_norm + s)  # T (2 g |th| s + 2 s^2)
         return h, psi0, psi1, delta
 
     def _filter(self, v_nom, tgt, occ, stacked, t0) -> CbfResult:
