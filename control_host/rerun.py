@@ -101,8 +101,10 @@ def rerun_bag(
     sets: Sequence[str] = (),
     duration_s: float | None = None,
     progress: bool = False,
+    return_commands: bool = False,
 ) -> dict:
-    """Rerun the bag's feature frames through a fresh ControlCore; returns the comparison summary."""
+    """Rerun the bag's feature frames through a fresh ControlCore; returns the comparison summary
+    (plus ``commands`` {frame_stamp_ns: twist (6,)} of the rerun if ``return_commands``)."""
     from tqdm import tqdm
 
     from common.features_wire import FrameDecoder
@@ -152,7 +154,7 @@ def rerun_bag(
         }
         for i, c in enumerate(COMPONENTS)
     }
-    return {
+    out = {
         "bag": str(reader.path),
         "scenario": sc.name,
         "controller": controller,
@@ -176,6 +178,9 @@ def rerun_bag(
         "per_component": per,
         "wall_s": time.perf_counter() - t0,
     }
+    if return_commands:
+        out["commands"] = new
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

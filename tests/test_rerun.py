@@ -67,9 +67,10 @@ def test_apply_sets(reader):
         apply_sets(sc, ["occluders[7].size_m=0.1"])
 
 
-def test_replay_into_a_live_control_service_reproduces_the_commands(reader, tmp_path):
+def test_replay_into_a_live_control_service_answers_as_the_offline_rerun(reader, tmp_path):
     """`sightline replay` of the bag's feature frames into a live `sightline control` (separate process,
-    lockstep clock, real Zenoh): it answers every frame with the recorded command."""
+    lockstep clock, real Zenoh, ``ibvs-cbf``: no MPC to build, so it starts fast) answers every frame with
+    exactly the command the offline rerun computes for it."""
     import os
     import subprocess
     import sys
@@ -83,6 +84,7 @@ def test_replay_into_a_live_control_service_reproduces_the_commands(reader, tmp_
     from common.recording.replay import Replayer
     from common.transport import build_config, free_tcp_port
 
+    controller = "ibvs-cbf"
     toml = tmp_path / "scenario.toml"
     toml.write_text(reader.metadata["sightline.scenario"]["toml"])  # the scenario as recorded
     keys = Keys("fr3")
@@ -98,7 +100,7 @@ def test_replay_into_a_live_control_service_reproduces_the_commands(reader, tmp_
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen(
         [sys.executable, "-m", "common.cli", "control", "--scenario", str(toml), "--clock", "lockstep",
-         "--controller", "hierarchical", "-m", "peer", "-e", ep],
+         "--controller", controller, "-m", "peer", "-e", ep],
         cwd=root, env=dict(os.environ, PYTHONPATH=str(root)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:
@@ -118,6 +120,6 @@ def test_replay_into_a_live_control_service_reproduces_the_commands(reader, tmp_
         proc.wait(10)
         sub.undeclare()
         session.close()
-    recorded = {m["frame_stamp_ns"]: np.array(m["twist"]) for _, m in reader.decoded("/control/cmd")}
     assert n >= 20 and len(got) == n  # the window is wall time of the recording: lockstep ran slower
-    assert max(float(np.max(np.abs(got[k] - recorded[k]))) for k in got) <= SOLVER_TOL
+    offline = rerun_bag(reader, controller=controller, return_commands=True)["commands"]
+    assert max(float(np.max(np.abs(got[k] - offline[k]))) for k in got) <= SOLVER_TOL
