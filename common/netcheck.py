@@ -71,6 +71,9 @@ class NetcheckOptions:
     cut_after_s: float | None = None  # sim time of the feature-link cut [s]
     kill_control_at_s: float | None = None  # sim time at which the control host is killed [s]
     restart_control_after_s: float = 0.5  # wall time until it is started again [s]
+    end_after_resume_s: float | None = (
+        None  # end the run this long after the restarted control's first command
+    )
     duration_s: float | None = None
     overrides: dict = field(default_factory=dict)  # scenario keys to override, {"estimator": {...}}
     timeout_s: float | None = None
@@ -538,6 +541,14 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                     pg.spawn("control", argv["control"])
                     info["control_restarted_at_s"] = monitor.progress_s()
                     info["commands_accepted_at_restart"] = _accepted(monitor)
+                if opts.end_after_resume_s is not None and killed_ns is not None:
+                    resumed = watch.resumed_after_s(killed_ns)
+                    if (
+                        resumed is not None
+                        and time.time_ns() - killed_ns > (resumed + opts.end_after_resume_s) * 1e9
+                    ):
+                        info["ended_by"] = "resumed"
+                        break
                 dead = [s.name for s in pg.dead() if s.name != "control" or killed_at is None]
                 if dead:
                     info["ended_by"] = f"service_exited:{','.join(dead)}"

@@ -154,11 +154,11 @@ def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
 
 
 # ---------------------------------------------------------------- the loop across namespaced hosts
-def _netcheck(lab, tmp_path, **kw) -> dict:
+def _netcheck(lab, tmp_path, ended_by: str = "finished", **kw) -> dict:
     from common.netcheck import NetcheckOptions, run_netcheck
 
     report = run_netcheck(NetcheckOptions(log_dir=str(tmp_path / "run"), **kw), lab=lab)
-    assert report["ended_by"] == "finished", report
+    assert report["ended_by"] == ended_by, report
     return report
 
 
@@ -210,8 +210,10 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
 @needs_netns
 @pytest.mark.slow
 def test_killing_and_restarting_the_control_host_resumes_control(lab, tmp_path):
-    r = _netcheck(lab, tmp_path, kill_control_at_s=2.0, duration_s=12.0)
+    # the restarted control needs ~5 s to start here (imports, MPC build), more under load: the run ends
+    # 2 s after its first command, at the latest at 40 s of sim
+    r = _netcheck(lab, tmp_path, "resumed", kill_control_at_s=2.0, duration_s=40.0, end_after_resume_s=2.0)
     assert r["control_sessions"] == 2  # the restarted controller (new session id) ...
     assert r["control_resumed_after_kill_s"] is not None
-    assert r["commands_accepted"] - r["commands_accepted_at_restart"] >= 30  # ... is obeyed by the robot
+    assert r["commands_accepted"] - r["commands_accepted_at_restart"] >= 20  # ... is obeyed by the robot
     assert r["watchdog_trips"] >= 1  # and meanwhile the watchdog stopped the arm
