@@ -1,16 +1,21 @@
-"""High-level MPC of Section III: problem (19) with the slack (20), solved on CasADi + IPOPT.
+"""High-level MPC of Section III: problem (19) with the slack (20), on CasADi.
 
 Per call: the fixed depths z(n|k) (after Remark 2) are forward-propagated by explicit Euler (11) from
-the previous solution's V sequence (shifted by one stage), the parametric problem for the current
-occluder count is taken from a pool (built once per count, on first use), warm-started from the
-shifted previous primal and dual solution, and solved. The problem itself is in
+the previous plan's V sequence (shifted by one stage), the parametric problem for the current occluder
+point-count signature is taken from a pool (built once, on first use or by :meth:`Mpc.prebuild`),
+warm-started from the shifted previous solution and solved. The problem is in
 :mod:`control_host.mpc_problem` (formulation ``fast``: states, lambda and mu eliminated -- the same
-optimum as the paper's transcription ``reference``).
+problem as the paper's transcription ``reference``); the default solver is the Gauss-Newton SQP of
+:mod:`control_host.mpc_sqp` (exact certificates, screening of inactive occluder stages), with IPOPT
+as rescue when the SQP iterate is not feasible; ``solver="ipopt"`` solves the same NLP with IPOPT.
 
 Never raises on bad state and never returns garbage: a failed, late or non-finite solve, bad input, or
 a configuration in which the hard constraint (19d) cannot hold even at the next stage (an occluder
-covering the target) returns the shifted previous plan (zero velocity when there is none) with
-``fallback=True`` and a flag saying why.
+covering the target: slack saturated at delta = d_min in stage 1) returns the shifted previous plan
+(zero velocity when there is none) with ``fallback=True`` and a flag saying why. More occluders than
+``max_occluders``: the nearest are kept (``culled`` lists the others, flag ``occluders_truncated``).
+
+Units: pixels [px] absolute in every input/output, depths [m], twists [m/s, rad/s] camera frame.
 """
 
 from __future__ import annotations
