@@ -248,6 +248,7 @@ class _Watch:
         self.cmd_latency_ns: list[int] = []  # capture -> command sent (stamps of the command) [ns]
         self.cmd_sessions: dict[int, tuple[int, int]] = {}  # session -> (first seq, last seq)
         self.cmd_stamps: list[tuple[int, int, int]] = []  # (session, seq, stamp_ns)
+        self.zero_cmd_stamps: list[int] = []  # zero commands the control sent because frames stopped
 
         def on_state(sample) -> None:
             try:
@@ -270,6 +271,8 @@ class _Watch:
             with self._lock:
                 if "no_frames" not in (m.get("flags") or []):
                     self.cmd_latency_ns.append(lat)
+                elif not any(abs(float(x)) > 0.0 for x in m.get("twist", [])):
+                    self.zero_cmd_stamps.append(int(m["stamp_ns"]))
                 first, _ = self.cmd_sessions.get(sess, (seq, seq))
                 self.cmd_sessions[sess] = (min(first, seq), seq)
                 self.cmd_stamps.append((sess, seq, int(m["stamp_ns"])))
@@ -629,7 +632,10 @@ def _cut_details(watch: _Watch, cut_ns: int) -> dict:
     for stamp, state in watch.watchdog:
         if stamp >= cut_ns and state in ("stopping", "stopped") and state not in first:
             first[state] = round((stamp - cut_ns) / 1e6, 1)
+    zeros = [t for t in watch.zero_cmd_stamps if t >= cut_ns]
     return {
+        # the control host's own reaction: zero commands once frames have stopped (target_timeout_s)
+        "control_zero_after_cut_ms": round((min(zeros) - cut_ns) / 1e6, 1) if zeros else None,
         "speed_at_cut": {"linear_m_s": before[-1][1], "angular_rad_s": before[-1][2]} if before else None,
         "watchdog_stopping_after_cut_ms": first.get("stopping"),
         "watchdog_stopped_after_cut_ms": first.get("stopped"),
@@ -651,8 +657,11 @@ def _accepted(monitor) -> int:
 
 
 def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
-    """Cut the feature link now: everything from the edge and every feature datagram, at the control host."""
-    cut_ns = time.time_ns()
+    """Cut the feature link now: everything from the edge and every feature datagram, at the control host.
+
+    Returns the cut time [ns, wall clock]: when nft returned, i.e. when the rule was in force (the
+    ``ip netns exec nft`` calls take 10-50 ms on a loaded machine).
+    """
     if use_nft:
         lab.set_ingress_rules(
             "control",
@@ -661,7 +670,7 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
     else:
         for name in ("relay0", "relay1"):
             pg[name].signal_group(signal.SIGUSR1)
-    return cut_ns
+    return time.time_ns()
 
 
 # ---------------------------------------------------------------- CLI

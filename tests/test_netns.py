@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from common.netns import NetnsLab, list_lab_namespaces, netns_unavailable_reason, nft_unavailable_reason
+from common.scenario import load_scenario
 
 pytestmark = pytest.mark.netns
 
@@ -205,6 +206,10 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
     r = _netcheck(lab, tmp_path, cut_after_s=3.0, duration_s=4.5)
     assert r["cut_at_s"] is not None
     assert r["robot_stop_after_cut_ms"] is not None and r["robot_stop_after_cut_ms"] <= 200.0, r
+    # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
+    timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
+    assert r["control_zero_after_cut_ms"] is not None
+    assert timeout_ms <= r["control_zero_after_cut_ms"] <= timeout_ms + 250.0
 
 
 @needs_netns
