@@ -7,8 +7,9 @@ Relaxed distance (23), with alpha and beta on the unit simplices and theta = Gam
 
     h_tilde = min ||theta||^2 + delta1 ||alpha||^2 + delta2 ||beta||^2          # [px^2]
 
-How it is solved exactly (our own dense active-set method, chosen by measurement over quadprog/OSQP,
-see docs/benchmarks.md ``## cbf``): for a fixed support S of alpha and T of beta the KKT system reduces,
+How it is solved exactly (a support/active-set method of our own around quadprog, chosen by measurement
+over quadprog and OSQP, see docs/benchmarks.md ``## cbf``): for a fixed support S of alpha and T of beta
+the KKT system reduces,
 after eliminating the multipliers, to one 2x2 SPD system in theta,
 
     (I + Sigma_S / delta1 + Sigma_T / delta2) theta = c_S - c_T,
@@ -16,10 +17,12 @@ after eliminating the multipliers, to one 2x2 SPD system in theta,
 with c_S, Sigma_S the centroid and scatter matrix sum_{i in S} (eta_i - c_S)(eta_i - c_S)^T of the support
 points. Then alpha_i = 1/|S| - (eta_0^i - c_S).theta / delta1 and beta_l = 1/|T| + (eta_j^l - c_T).theta /
 delta2; evaluated off the support these formulas are minus the scaled multipliers of alpha_i >= 0, so the
-KKT conditions are simply "formula >= 0 on the support and <= 0 off it". The supports are found by a
-semismooth Newton iteration on theta (new supports = supports of the simplex projections of
--Gamma^T theta / delta1 and Lambda^T theta / delta2), which is exact once the supports are right
-(usually 1-3 iterations, vectorised over occluders); a quadprog solve is the safeguard if it cycles.
+KKT conditions are simply "formula >= 0 on the support and <= 0 off it". Supports come from last
+frame (warm: checked exactly, all occluders in one vectorised pass; if they moved, semismooth Newton steps
+on theta: new supports = supports of the simplex projections of -Gamma^T theta / delta1 and
+Lambda^T theta / delta2) or, cold, from one quadprog solve (dense Goldfarb-Idnani), then verified by the
+same exact KKT test; Newton with backtracking on the concave 2-D dual is the last resort. Two steps of
+iterative refinement give a relative KKT residual ~1e-13 (:func:`kkt_residual`).
 
 Gradient (Danskin): the feasible set does not depend on eta and the minimiser is unique, so h_tilde is
 continuously differentiable with d h/d eta_0^i = 2 alpha_i theta and d h/d eta_j^l = -2 beta_l theta, even
