@@ -46,7 +46,9 @@ class RunOptions:
     summary: str | None = None
     robot_id: str = "fr3"
     kill_control_at: float | None = None  # sim time at which to SIGKILL the control process [s]
-    lockstep_timeout: float | None = None  # robot: wall-clock wait for an answer before a dropout [s]
+    # robot: wall-clock wait for the control's answer before a dropout [s]. Lockstep is for reproducible runs,
+    # so the launcher waits longer than the robot's own default (1 s): a busy machine must not change a run.
+    lockstep_timeout: float | None = 3.0
     duration: float | None = None  # override the scenario's duration [s]
     timeout_s: float | None = None  # wall-clock limit of the whole run [s]
     log_dir: str | None = None
@@ -69,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--lockstep-timeout",
         type=float,
         metavar="S",
-        help="robot: wall-clock wait for the control's answer before a dropout [s] (default 1)",
+        help="robot: wall-clock wait for the control's answer before a dropout [s] (default 3)",
     )
     parser.add_argument("--duration", type=float, metavar="S", help="override the scenario duration [s]")
     parser.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit of the run [s]")
@@ -87,7 +89,7 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         summary=args.summary,
         robot_id=args.robot_id,
         kill_control_at=args.kill_control_at,
-        lockstep_timeout=args.lockstep_timeout,
+        lockstep_timeout=args.lockstep_timeout or 3.0,
         duration=args.duration,
         timeout_s=args.timeout,
         log_dir=args.log_dir,

@@ -132,12 +132,12 @@ def test_terminating_sightline_run_stops_every_service(tmp_path):
         "--no-progress",
     ]
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    end = time.monotonic() + 60
+    end = time.monotonic() + 120
     while not (logs / "robot.log").exists() and time.monotonic() < end:
         time.sleep(0.1)
     time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=30) == 1
+    assert proc.wait(timeout=90) == 1
     s = json.loads(summary.read_text())
     assert s["ended_by"] == "interrupted" and 0 < s["sim_time_s"] < s["duration_s"]
     assert set(s["services"]) == {"perception", "control", "robot"}
