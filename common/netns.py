@@ -107,6 +107,7 @@ class NetnsLab:
 
     # ------------------------------------------------------------ lifecycle
     def __enter__(self) -> NetnsLab:
+        cleanup_stale()  # labs of processes that died without cleaning up (SIGKILL, power loss)
         try:
             self.create()
         except BaseException:

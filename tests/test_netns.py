@@ -112,6 +112,21 @@ def test_lab_is_removed_even_when_the_body_fails():
 
 
 @needs_netns
+def test_labs_of_dead_processes_are_cleaned_up():
+    from common.netns import cleanup_stale
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # a pid that no longer exists
+    ns = f"sightline{dead.pid}-orphan"
+    subprocess.run(["ip", "netns", "add", ns], check=True)
+    try:
+        assert ns in cleanup_stale()
+        assert ns not in list_lab_namespaces()
+    finally:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@needs_netns
 def test_hosts_are_isolated_except_over_the_veth_links(lab):
     code = "import socket,sys; s=socket.socket(); s.settimeout(1); sys.exit(s.connect_ex((sys.argv[1], 9)))"
     # the control host's own loopback is not the edge's; its veth address is reachable (refused = reached)
