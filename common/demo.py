@@ -14,7 +14,7 @@ from common.procs import sightline_command
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-o", "--output", default="demo-output", metavar="DIR", help="output directory")
+    parser.add_argument("-o", "--output", default="runs/demo", metavar="DIR", help="output directory")
     parser.add_argument("--scenario", default="three-static")
     parser.add_argument("--controller", default="hierarchical")
     parser.add_argument("--perception", choices=("rendered", "synthetic"), default="rendered")

@@ -29,7 +29,7 @@ PAPER_NOTE = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=("synthetic", "rendered"), default="synthetic")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    parser.add_argument("-o", "--output", default="experiments", metavar="DIR", help="output directory")
+    parser.add_argument("-o", "--output", default="runs/experiments", metavar="DIR", help="output directory")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), metavar="NAME")
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     parser.add_argument(
