@@ -46,8 +46,11 @@ def _payload(tags: int) -> bytearray:
     return bytearray(os.urandom(RECORD_BYTES * tags))
 
 
-def _zenoh_config(endpoint: str, listen: bool, batching: bool):
+def _zenoh_config(endpoint: str, listen: bool, batching: bool, lowlatency: bool = False):
     conf = build_config("peer", [] if listen else [endpoint], [endpoint] if listen else [])
+    if lowlatency:  # Zenoh's low-latency unicast transport: no tx pipeline thread; needs QoS off
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     if not batching:
         conf.insert_json5("transport/link/tx/queue/batching/enabled", "false")
     for key, value in json.loads(os.environ.get("SIGHTLINE_BENCH_ZENOH", "{}")).items():
@@ -58,7 +61,9 @@ def _zenoh_config(endpoint: str, listen: bool, batching: bool):
 
 
 # ---------------------------------------------------------------- child roles
-def _recv(endpoint: str, udp_port: int, count: int, batching: bool, timeout_s: float) -> dict:
+def _recv(
+    endpoint: str, udp_port: int, count: int, batching: bool, timeout_s: float, lowlatency: bool = False
+) -> dict:
     """Receiver: a Zenoh subscriber and a UDP socket thread in one process, stamping arrivals."""
     import threading
 
@@ -87,7 +92,9 @@ def _recv(endpoint: str, udp_port: int, count: int, batching: bool, timeout_s: f
     sock.settimeout(timeout_s)
     thread = threading.Thread(target=udp_loop, args=(sock,), daemon=True)
     thread.start()
-    with zenoh.open(_zenoh_config(endpoint, listen=True, batching=batching)) as session:
+    with zenoh.open(
+        _zenoh_config(endpoint, listen=True, batching=batching, lowlatency=lowlatency)
+    ) as session:
         sub = session.declare_subscriber(
             KEY, lambda sample: arrival("zenoh", sample.attachment.to_bytes(), time.monotonic_ns())
         )
@@ -109,7 +116,8 @@ def _send(
     datagram = bytearray(_HEAD.size) + bytearray(payload)
     half_period_s = period_us * 0.5e-6
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    with zenoh.open(_zenoh_config(endpoint, listen=False, batching=opts["batching"])) as session:
+    conf = _zenoh_config(endpoint, listen=False, batching=opts["batching"], lowlatency=opts["lowlatency"])
+    with zenoh.open(conf) as session:
         pub = session.declare_publisher(
             KEY,
             express=opts["express"],
@@ -210,12 +218,19 @@ def measure(
     priority: str = "real_time",
     congestion: str = "drop",
     batching: bool = True,
+    lowlatency: bool = False,
 ) -> dict:
     """One UDP-floor run and one Zenoh run with the given settings; latencies [us]."""
     timeout_s = 30.0 + (count + warmup) * period_us * 1e-6 * 3
     udp_port = _free_udp_port()
     endpoint = f"{locator}/127.0.0.1:{free_tcp_port() if locator == 'tcp' else _free_udp_port()}"
-    opts = {"express": express, "priority": priority, "congestion": congestion, "batching": batching}
+    opts = {
+        "express": express,
+        "priority": priority,
+        "congestion": congestion,
+        "batching": batching,
+        "lowlatency": lowlatency,
+    }
     lat = _pair(
         {
             "role": "recv",
@@ -223,6 +238,7 @@ def measure(
             "udp_port": udp_port,
             "count": count,
             "batching": batching,
+            "lowlatency": lowlatency,
             "timeout_s": timeout_s,
         },
         {
@@ -312,6 +328,8 @@ SWEEP = [  # (label, overrides): what each Zenoh knob buys, one at a time from t
     ("express+rt+drop", {"runtime": "default"}),
     ("low-latency runtime", {}),
     ("low-latency runtime, udp/", {"locator": "udp"}),
+    ("low-latency runtime, lowlatency transport (QoS off)", {"lowlatency": True}),
+    ("low-latency runtime, lowlatency transport, udp/", {"lowlatency": True, "locator": "udp"}),
     ("low-latency runtime, no batching", {"batching": False}),
 ]
 
@@ -332,6 +350,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--priority", choices=("real_time", "data"), default="real_time")
     parser.add_argument("--congestion", choices=("drop", "block"), default="drop")
     parser.add_argument("--no-batching", dest="batching", action="store_false")
+    parser.add_argument(
+        "--lowlatency", action="store_true", help="Zenoh lowlatency unicast transport (turns QoS off)"
+    )
     parser.add_argument("--sweep", action="store_true", help="run each setting of the sweep table")
     parser.add_argument("--repeat", type=int, default=3, help="independent runs; report the median over runs")
 
@@ -348,6 +369,7 @@ def run(args: argparse.Namespace) -> int:
         "priority": args.priority,
         "congestion": args.congestion,
         "batching": args.batching,
+        "lowlatency": args.lowlatency,
     }
     if args.sweep:
         results = [{"label": label, **repeated(args.repeat, **{**base, **over})} for label, over in SWEEP]
