@@ -61,7 +61,7 @@ class ControlNode:
         self._last_frame_seq: int | None = None
         self._last_capture_ns: int | None = None
         self._last_frame_wall = time.monotonic()
-        self._zeroed = True
+        self.zenoh_missed = 0  # misses reported by Zenoh (advanced publishers with miss detection)
         self._q: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.cmd_pub = session.declare_publisher(
@@ -92,6 +92,7 @@ class ControlNode:
             return self.session.declare_subscriber(key, on_sample), None
 
     def _on_miss(self, miss) -> None:
+        self.zenoh_missed += int(miss.nb)
         log.warning("zenoh reports %d missed feature frame(s)", miss.nb)
 
     # -- main loop --------------------------------------------------------------------------------------
@@ -176,6 +177,7 @@ class ControlNode:
             "commands": self.commands,
             "missed": self.frames_missed,
             "superseded": self.superseded,
+            "zenoh_missed": self.zenoh_missed,
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
         }
         self.diag_pub.put(protocol.pack(body))
