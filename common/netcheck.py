@@ -11,8 +11,10 @@ with the deploy/ profile of its role (``-c deploy/<role>.json5``; explicit ``-l/
             THROUGH the relays in the root namespace (common.relay)
 
 With an impairment the edge reaches the control host over the UDP link only (deploy/ adds a TCP
-link next to it, as here in unimpaired runs): with both links Zenoh now and then picked the TCP
-link for the features in this harness, and the impairment must provably apply to every frame. Loss is switched on once the links are
+link next to it, as here in unimpaired runs), and nftables drops everything the edge sends to the
+control host directly: Zenoh's gossip otherwise tells the edge the control host's own locators and
+it may open a direct TCP link around the relay (seen in this harness: frames unimpaired). The
+report's ``relay_forwarded`` counts show that the frames took the impaired path. Loss is switched on once the links are
 up, so that no link handshake or declaration is lost (a RELIABLE message over UDP is not resent).
 
 Impairments of the feature link: ``--loss`` by nftables on the control host's netdev ingress (UDP
