@@ -18,7 +18,8 @@ Per frame (30 Hz), in this order:
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
 Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
-``mpc_threaded`` is on (then the MPC result a frame sees depends on wall-clock solve time).
+``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc_process.py, and the
+MPC result a frame sees depends on wall-clock solve time).
 """
 
 from __future__ import annotations
@@ -201,11 +202,15 @@ class ControlCore:
             scenario
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
         self.ibvs = Ibvs(self.intrinsics, self.desired, ctl.ibvs.gain, ctl.mpc.v_max)
-        self.mpc_runner = (
-            MpcRunner(build_mpc(scenario, deterministic=not mpc_threaded), threaded=mpc_threaded)
-            if controller in _USES_MPC
-            else None
-        )
+        self.mpc_runner = None
+        if controller in _USES_MPC:
+            if mpc_threaded:
+                # realtime: the MPC runs in its own process so its GIL-holding solves never delay the CBF
+                from control_host.mpc_process import MpcProcessRunner
+
+                self.mpc_runner = MpcProcessRunner(scenario)
+            else:
+                self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True), threaded=False)
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
         self._robot_limits = (0.98 * lin, 0.98 * ang)  # stay strictly inside what the robot accepts
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
@@ -221,7 +226,11 @@ class ControlCore:
 
     def prebuild(self) -> None:
         """Build the MPC problems for every occluder count now, so the first frames are not slow."""
-        if self.mpc_runner is not None and hasattr(self.mpc_runner.mpc, "prebuild"):
+        if self.mpc_runner is None:
+            return
+        if hasattr(self.mpc_runner, "wait_ready"):
+            self.mpc_runner.wait_ready()
+        elif hasattr(self.mpc_runner.mpc, "prebuild"):
             self.mpc_runner.mpc.prebuild()
 
     def close(self) -> None:
