@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench experiments bags clean
+.PHONY: demo test lint bench experiments bags clean netns-tools
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -16,8 +16,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/sightline demo
 
-test: $(STAMP)
+test: $(STAMP) netns-tools
 	$(BIN)/python -m pytest -q
+
+# The network-namespace tests inject loss with nftables (netdev ingress). Best effort: as root with apt,
+# install it when missing; otherwise those tests skip with the reason.
+netns-tools:
+	@if [ "$$(id -u)" = 0 ] && ! command -v nft >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
+	  timeout 300 sh -c 'apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nftables' >/dev/null 2>&1 \
+	  || echo "nftables not installed: the netns loss/delay tests will skip"; fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
