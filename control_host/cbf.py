@@ -50,7 +50,12 @@ import scipy.sparse as sp
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.geometry import check_supports_stacked, projected_supports_stacked, solve_relaxed_batch
+from common.geometry import (
+    check_support_pair,
+    check_supports_stacked,
+    projected_supports_stacked,
+    solve_relaxed_batch,
+)
 from common.scenario import CbfSpec
 from common.validation import positive
 
@@ -185,6 +190,7 @@ class CbfFilter:
         self.params = params
         self.intrinsics = intrinsics
         self._bounds = None if params.v_max is None else np.asarray(params.v_max, dtype=float)
+        self._bounds_l = None if params.v_max is None else tuple(float(x) for x in params.v_max)
         self._qps: dict[int, _Qp] = {}
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
@@ -197,6 +203,10 @@ class CbfFilter:
         self._jcoef = C
         self._sfro_coef = np.array([fx * fx + fy * fy, 1.0, 1.0])
         self._features = np.zeros((0, 9))
+        self._jcoef3 = C.reshape(9, 2, 6)
+        self._jcoef_ext = np.zeros((9, 14))  # C | C V_nom (last two columns set per call)
+        self._jcoef_ext[:, :12] = C
+        self._pair_sign = np.array([1.0, -1.0])[None, :, None]  # alpha positive, beta negative
 
     def _qp(self, n_cons: int) -> _Qp:
         if n_cons not in self._qps:
@@ -273,10 +283,20 @@ class CbfFilter:
             total = float(np.abs(v_nom).sum())  # one reduction: NaN, inf and absurd values all fail it
             if not (math.isfinite(total) and total <= MAX_ABS_TWIST):
                 raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
-            tgt = _clean_points(target, "target")
+            tgt = np.asarray(target, dtype=float)
             occ = {int(k): np.asarray(v, dtype=float) for k, v in dict(occluders).items()}
-            stacked = None
-            if occ and len({a.shape for a in occ.values()}) == 1:  # the usual case: check all at once
+            stacked = allp = None
+            shape = tgt.shape
+            if occ and len(shape) == 2 and shape[1] == 3 and all(a.shape == shape for a in occ.values()):
+                # the usual case: target and occluders alike, all checked in one pass
+                allp = np.concatenate([tgt] + [occ[j] for j in sorted(occ)])
+                if shape[0] and math.isfinite(float(np.abs(allp).sum())) and float(allp[:, 2].min()) > 0.0:
+                    stacked = allp[shape[0] :].reshape(len(occ), *shape)
+                else:
+                    allp = None
+            if stacked is None:
+                _check_points(tgt, "target")
+            if stacked is None and occ and len({a.shape for a in occ.values()}) == 1:  # check all at once
                 stacked = np.array([occ[j] for j in sorted(occ)])
                 if stacked.ndim != 3 or stacked.shape[1] == 0 or stacked.shape[2] != 3:
                     stacked = None
@@ -289,7 +309,7 @@ class CbfFilter:
             reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
             return self._zero(("nonfinite", f"bad_{reason}"), t0)
         try:
-            return self._filter(v_nom, tgt, occ, stacked, t0)
+            return self._filter(v_nom, tgt, occ, stacked, t0, allp)
         except Exception as exc:  # never raise on a bad state: a stop is the safe answer
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
 
@@ -353,18 +373,35 @@ class CbfFilter:
             self._idx[key] = (rows, cols)
         return self._idx[key]
 
-    def _distances_stacked(self, tgt, pts, ids):
-        """Relaxed distances of the target against M occluders with as many points: warm supports
-        checked in one vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
+    def _distances_stacked(self, tgt, pts, ids, xy):
+        """Relaxed distances of the target against M occluders with as many points: last frame's supports
+        checked exactly pair by pair in plain floats (check_support_pair: far fewer numpy calls), the
+        pairs whose supports moved get semismooth Newton steps (vectorised), the rest
+        solve_relaxed_batch. xy: the (x, y) of target then occluder points as a list.
+        -> theta [(x, y)] [px], weights [(alpha, beta)], value [h_tilde] [px^2], as Python lists."""
         p = self.params
         m, n = pts.shape[0], pts.shape[1]
-        stacked = np.empty((m, 2, n, 2))
-        stacked[:, 0] = tgt[:, :2]
-        stacked[:, 1] = pts[:, :, :2]
+        n0 = tgt.shape[0]
         warm = [self._support.get(j) for j in ids]
         if all(x is not None and x.shape == (2, n) for x in warm):
+            tgt_xy = xy[:n0]
+            theta, w, value, ok_l = [], [], [], []
+            for k in range(m):
+                sa, sb = warm[k].tolist()
+                th, al, be, val, good = check_support_pair(
+                    tgt_xy, xy[n0 + k * n : n0 + (k + 1) * n], sa, sb, p.delta1, p.delta2
+                )
+                theta.append(th)
+                w.append((al, be))
+                value.append(val)
+                ok_l.append(good)
+            if all(ok_l):
+                return theta, w, value
+            theta, w, value, ok = np.array(theta), np.array(w), np.array(value), np.array(ok_l)
+            stacked = np.empty((m, 2, n, 2))
+            stacked[:, 0] = tgt[:, :2]
+            stacked[:, 1] = pts[:, :, :2]
             mask = np.array(warm)
-            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
             moved = ~ok
             for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
                 if ok.all():
@@ -386,40 +423,88 @@ class CbfFilter:
             theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
             for k, b in enumerate(bad):
                 self._support[ids[b]] = np.stack((s[k], t[k]))
-        return theta, w, value
+        return theta.tolist(), w.tolist(), value.tolist()
 
-    def _terms(self, v_nom, tgt, pts, ids):
-        """h (M,), psi_0 (M,), psi_1 (M,6), Delta (M,) of eqs. (32), (33) and Remark 6, vectorised."""
+    def _terms(self, v_nom, tgt, pts, ids, allp):
+        """h, psi_0, psi_1 (6-lists), Delta per occluder (eqs. 32, 33, Remark 6) as Python lists.
+
+        allp (P,3): target then occluder points. One matmul gives, per point, Jbar of eq. (21) (u-row
+        0-5, v-row 6-11; columns 0-2 and 6-8 are Sbar) and Jbar V_nom (12-13); the rest is plain floats
+        over the few points with a nonzero Danskin weight (the supports): with g_p = theta^T Jbar_p,
+        psi_1j = 2 sum_p w_p g_p and |dF/deta S_j| = 2 sqrt(sum_p w_p^2 |g_p[:3]|^2) (w_p = alpha on the
+        target, -beta on own points).
+        """
         p = self.params
         m, n = pts.shape[0], pts.shape[1]
         n0 = tgt.shape[0]
-        allp = np.concatenate((tgt, pts.reshape(-1, 3)))
-        J = self._jbar_flat(allp)  # (P,2,6)
-        theta, w, value = self._distances_stacked(tgt, pts, ids)
-        wm = np.zeros((m, allp.shape[0]))  # signed weights: alpha on the target, -beta on own points
-        wm[:, :n0] = w[:, 0]
-        rows, cols = self._index(m, n)
-        wm[rows, cols] = -w[:, 1].ravel()
-        G = (2.0 * wm)[:, :, None] * theta[:, None, :]  # (M,P,2) = dF/deta (eq. 30 / Danskin)
-        psi1 = G.reshape(m, -1) @ J.reshape(-1, 6)  # (33b)
-        gs = G.transpose(1, 0, 2) @ J[:, :, :3]  # (P,M,3) blocks of dF/deta S_j
-        gs_norm = np.sqrt((gs * gs).sum(axis=(0, 2)))
-        h = value - p.h_offset
-        psi0 = p.gamma * h - (p.W * math.sqrt(n0 + n)) * gs_norm  # (33a)
-        if p.margin > 0.0:
-            delta = np.full(m, p.margin)
-        else:
-            jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
-            f3 = self._features[:, :3]
-            s_w = p.W * np.sqrt((f3 * f3) @ self._sfro_coef)  # W |Sbar|_F bounds the own motion [px/s]
-            rel = jv[None, :n0, None, :] - jv[n0:].reshape(m, 1, n, 2)  # (M,N0,N,2) relative rates
-            s = np.sqrt((rel * rel).sum(axis=3).reshape(m, -1).max(axis=1))
-            s += s_w[:n0].max() + s_w[n0:].reshape(m, n).max(axis=1)
-            theta_norm = np.sqrt((theta * theta).sum(axis=1))
-            delta = (2.0 * p.sample_period_s) * s * (p.gamma * theta_norm + s)  # T (2 g |th| s + 2 s^2)
-        return h, psi0, psi1, delta
+        JX = self._jbar_ext(allp, v_nom).tolist()  # (P,14)
+        theta, w, value = self._distances_stacked(tgt, pts, ids, allp[:, :2].tolist())
+        h_off, gamma, W = p.h_offset, p.gamma, p.W
+        w_robust = 2.0 * W * math.sqrt(n0 + n)
+        derived = not p.margin > 0.0
+        two_t = 2.0 * p.sample_period_s
+        hypot = math.hypot
+        jt = JX[:n0]
+        if derived:
+            fro_t = max(
+                r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[6] * r[6] + r[7] * r[7] + r[8] * r[8] for r in jt
+            )
+            rate_t = [(r[12], r[13]) for r in jt]
+        hs, psi0s, psi1s, deltas = [], [], [], []
+        for k in range(m):
+            tx, ty = theta[k]
+            al, be = w[k]
+            own = JX[n0 + k * n : n0 + (k + 1) * n]
+            ps = [0.0] * 6
+            q = 0.0
+            for rows, ws, sign in ((jt, al, 1.0), (own, be, -1.0)):
+                for r, wt in zip(rows, ws, strict=False):
+                    if wt:
+                        wt = sign * wt
+                        g = [tx * r[c] + ty * r[6 + c] for c in range(6)]
+                        for c in range(6):
+                            ps[c] += wt * g[c]
+                        q += wt * wt * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            psi1 = [2.0 * x for x in ps]  # (33b)
+            h = value[k] - h_off  # (32)
+            psi0 = gamma * h - w_robust * math.sqrt(q)  # (33a)
+            if derived:
+                s = max(hypot(ut - r[12], vt - r[13]) for r in own for ut, vt in rate_t)
+                fro_o = max(
+                    r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[6] * r[6] + r[7] * r[7] + r[8] * r[8]
+                    for r in own
+                )
+                s += W * (math.sqrt(fro_t) + math.sqrt(fro_o))  # W |Sbar|_F bounds the own motion [px/s]
+                delta = two_t * s * (gamma * hypot(tx, ty) + s)  # T (2 g |th| s + 2 s^2)
+            else:
+                delta = p.margin
+            hs.append(h)
+            psi0s.append(psi0)
+            psi1s.append(psi1)
+            deltas.append(delta)
+        return hs, psi0s, psi1s, deltas
 
-    def _filter(self, v_nom, tgt, occ, stacked, t0) -> CbfResult:
+    def _jbar_ext(self, e: np.ndarray, v_nom: np.ndarray) -> np.ndarray:
+        """(P,14): Jbar u-row (0-5), v-row (6-11) of eq. (21) and Jbar V_nom (12-13) for points e (P,3)."""
+        intr = self.intrinsics
+        P = e.shape[0]
+        F = np.empty((P, 9))
+        ux = e[:, 0] - intr.cx
+        uy = e[:, 1] - intr.cy
+        F[:, 0] = iz = 1.0 / e[:, 2]
+        F[:, 1] = ux * iz
+        F[:, 2] = uy * iz
+        F[:, 3] = ux * uy
+        F[:, 4] = ux * ux
+        F[:, 5] = uy * uy
+        F[:, 6] = ux
+        F[:, 7] = uy
+        F[:, 8] = 1.0
+        C = self._jcoef_ext
+        C[:, 12:] = self._jcoef3 @ v_nom
+        return F @ C
+
+    def _filter(self, v_nom, tgt, occ, stacked, t0, allp=None) -> CbfResult:
         flags: list[str] = []
         if not occ:
             v = v_nom if self._bounds is None else np.clip(v_nom, -self._bounds, self._bounds)
@@ -432,43 +517,59 @@ class CbfFilter:
             for j in [j for j in store if j not in occ]:
                 del store[j]
         if stacked is not None and stacked.shape[1] == tgt.shape[0]:
-            h_a, psi0_a, psi1_a, delta_a = self._terms(v_nom, tgt, stacked, ids)
+            if allp is None:
+                allp = np.concatenate((tgt, stacked.reshape(-1, 3)))
+            h_l, psi0_l, psi1_l, delta_l = self._terms(v_nom, tgt, stacked, ids, allp)
         else:  # mixed point counts: one pass per occluder (the stacked form needs N0 = Nj)
             parts = [self._terms_single(v_nom, tgt, occ[j], j) for j in ids]
-            h_a, psi0_a, psi1_a, delta_a = (np.concatenate([x[k] for x in parts]) for k in range(4))
-        hval = dict(zip(ids, h_a.tolist(), strict=True))
-        psi0 = dict(zip(ids, psi0_a.tolist(), strict=True))
-        psi1 = dict(zip(ids, psi1_a, strict=True))
-        margin = dict(zip(ids, delta_a.tolist(), strict=True))
-        rows = psi1_a
-        rhs = delta_a - psi0_a
-        norms = np.sqrt((rows * rows).sum(axis=1))
-        scale = np.where(norms > 1e-12, norms, 1.0)
-        rows_n = rows / scale[:, None]
-        rhs_n = rhs / scale
-        in_bounds = self._bounds is None or bool((np.abs(v_nom) <= self._bounds).all())
+            h_l, psi0_l, psi1_l, delta_l = (np.concatenate([x[k] for x in parts]).tolist() for k in range(4))
+        hval = dict(zip(ids, h_l, strict=True))
+        psi0 = dict(zip(ids, psi0_l, strict=True))
+        psi1 = {j: np.array(r) for j, r in zip(ids, psi1_l, strict=True)}
+        margin = dict(zip(ids, delta_l, strict=True))
+        # normalised rows (plain floats: M x 6 is too small for numpy to pay off)
+        vl = v_nom.tolist()
+        rows_l, rhs_l, lhs_l, norms_l = [], [], [], []
+        for r, d, p0 in zip(psi1_l, delta_l, psi0_l, strict=True):
+            nrm = math.sqrt(sum(x * x for x in r))
+            sc = nrm if nrm > 1e-12 else 1.0
+            rn = [x / sc for x in r]
+            b = (d - p0) / sc
+            rows_l.append(rn)
+            rhs_l.append(b)
+            norms_l.append(nrm)
+            lhs_l.append(sum(x * y for x, y in zip(rn, vl, strict=False)) - b)
+        if not math.isfinite(sum(lhs_l)):  # degenerate geometry: no constraint to trust, stop
+            raise FloatingPointError("non-finite CBF constraint")
+        bounds = self._bounds_l
+        in_bounds = bounds is None or all(abs(x) <= b for x, b in zip(vl, bounds, strict=False))
         infeasible = False
         slack = dict.fromkeys(ids, 0.0)
-        lhs = rows_n @ v_nom - rhs_n
         v = None
-        if in_bounds and float(lhs.min()) >= -FEAS_TOL:
+        lhs_min = min(lhs_l)
+        if in_bounds and lhs_min >= -FEAS_TOL:
             v = v_nom  # already safe: the exact solution of (37)
             active = dict.fromkeys(ids, False)
-        elif in_bounds and self.params.closed_form and int((lhs < -FEAS_TOL).sum()) == 1:
+        elif in_bounds and self.params.closed_form and sum(x < -FEAS_TOL for x in lhs_l) == 1:
             # one violated row: its projection is (37)'s exact solution if it keeps the others and the
             # bounds (KKT with a single active constraint, multiplier -lhs_j > 0); else OSQP decides
-            k = int(lhs.argmin())
-            cand = v_nom - lhs[k] * rows_n[k]
+            k = lhs_l.index(lhs_min)
+            cand = [x - lhs_min * y for x, y in zip(vl, rows_l[k], strict=False)]
             if (
-                norms[k] > 1e-12
-                and float((rows_n @ cand - rhs_n).min()) >= -FEAS_TOL
-                and (self._bounds is None or bool((np.abs(cand) <= self._bounds).all()))
+                norms_l[k] > 1e-12
+                and min(
+                    sum(x * y for x, y in zip(r, cand, strict=False)) - b
+                    for r, b in zip(rows_l, rhs_l, strict=False)
+                )
+                >= -FEAS_TOL
+                and (bounds is None or all(abs(x) <= b for x, b in zip(cand, bounds, strict=False)))
             ):
-                v = cand
+                v = np.array(cand)
                 active = dict.fromkeys(ids, False)
                 active[ids[k]] = True
                 flags += ["active", "closed_form"]
         if v is None:
+            rows_n, rhs_n = np.array(rows_l), np.array(rhs_l)
             v, infeasible = self._solve_qp(rows_n, rhs_n, v_nom, flags)
             if v is None:
                 return self._zero(("infeasible", "solver_failed"), t0, hval)
