@@ -35,6 +35,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--states", type=int, default=0, help="replay only the first N states (0 = all)")
     parser.add_argument("--no-reference", action="store_true", help="time ours only")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="replay ours R times (history reset in between: identical solves) and also report the "
+        "statistics of each state's best time over the R passes (filters the host's scheduling stalls)",
+    )
+    parser.add_argument(
+        "--per-state", action="store_true", help="also list every state's time, iterations and flags"
+    )
 
 
 def _cpu_model() -> str:
@@ -77,7 +87,7 @@ def _check(res, d_min: float) -> tuple[float, float]:
 
 
 def _replay(mpc, data, n_states: int, d_min: float) -> dict:
-    times, cpu, iters, v0, obj, flags = [], [], [], [], [], {}
+    times, cpu, iters, v0, obj, flags, per_state = [], [], [], [], [], {}, []
     worst20, worstwd, fallbacks = 0.0, 0.0, 0
     for s, (tgt, tw, occ) in enumerate(mpc_states.states(data)):
         if n_states and s >= n_states:
@@ -92,6 +102,16 @@ def _replay(mpc, data, n_states: int, d_min: float) -> dict:
         for f in res.flags:
             flags[f] = flags.get(f, 0) + 1
         fallbacks += int(res.fallback)
+        per_state.append(
+            {
+                "state": s,
+                "ms": round(times[-1], 3),
+                "cpu_ms": round(cpu[-1], 3),
+                "iterations": int(res.iterations),
+                "flags": list(res.flags),
+                "status": res.status,
+            }
+        )
         if res.success:
             a, b = _check(res, d_min)
             worst20, worstwd = max(worst20, a), max(worstwd, b)
@@ -106,6 +126,7 @@ def _replay(mpc, data, n_states: int, d_min: float) -> dict:
             "flags": flags,
             "max_violation_eq20_px": worst20,
             "max_weak_duality_violation_px": worstwd,
+            "per_state": per_state,
         }
     )
     return out, np.asarray(v0), np.asarray(obj)
@@ -133,6 +154,26 @@ def run(args: argparse.Namespace) -> int:
         }.get(str(m)),
     }
     result["ours"], v0_ours, obj_ours = _replay(ours, data, args.states, ours.params.d_min)
+    if args.repeat > 1:
+        # the same sequence again from a reset history: the solves are identical (deterministic
+        # iterations), only the machine differs; a state's best time is its cost without host stalls
+        ms = [[r["ms"] for r in result["ours"]["per_state"]]]
+        cpu = [[r["cpu_ms"] for r in result["ours"]["per_state"]]]
+        repeat_dv = 0.0  # 0 unless a wall-clock cap (sqp_time_cap_s) cut a solve short in some pass
+        for _ in range(args.repeat - 1):
+            ours.reset()
+            again, v0_again, _ = _replay(ours, data, args.states, ours.params.d_min)
+            repeat_dv = max(repeat_dv, float(np.max(np.abs(v0_again - v0_ours))))
+            ms.append([r["ms"] for r in again["per_state"]])
+            cpu.append([r["cpu_ms"] for r in again["per_state"]])
+        best = np.min(np.asarray(ms), axis=0)
+        result["ours"]["best_of_repeats"] = {
+            "repeats": args.repeat,
+            **_stats(best),
+            **{f"cpu_{k}": v for k, v in _stats(np.min(np.asarray(cpu), axis=0)).items()},
+            "raw_max_ms_per_pass": [float(np.max(m)) for m in ms],
+            "max_abs_v0_diff_between_passes": repeat_dv,
+        }
     if not args.no_reference:
         ref = Mpc(MpcParams(**common, formulation="reference", warm_start=False, solver="ipopt"), intr)
         ref.prebuild(m)
@@ -160,6 +201,9 @@ def run(args: argparse.Namespace) -> int:
                 for k in far[:10]
             ],
         }
+    if not args.per_state:
+        for name in ("ours", "reference"):
+            result.get(name, {}).pop("per_state", None)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -169,6 +213,17 @@ def run(args: argparse.Namespace) -> int:
                 print(
                     f"{name:<10} mean {r['mean_ms']:7.2f}  min {r['min_ms']:7.2f}  max {r['max_ms']:7.2f}  "
                     f"std {r['std_ms']:6.2f} ms (CPU mean {r['cpu_mean_ms']:.2f} max {r['cpu_max_ms']:.2f})  iters {r['iterations_mean']:.1f}  fallbacks {r['fallbacks']}"
+                )
+                if "best_of_repeats" in r:
+                    b = r["best_of_repeats"]
+                    print(
+                        f"  best of {b['repeats']} per state: mean {b['mean_ms']:7.2f}  min {b['min_ms']:7.2f}  "
+                        f"max {b['max_ms']:7.2f}  std {b['std_ms']:6.2f} ms  (raw max per pass {b['raw_max_ms_per_pass']})"
+                    )
+            for row in result.get(name, {}).get("per_state", []) if name in result else []:
+                print(
+                    f"  {name:<9} state {row['state']:4d} {row['ms']:8.2f} ms (CPU {row['cpu_ms']:7.2f}) "
+                    f"iters {row['iterations']:3d}  {','.join(row['flags'])}  {row['status']}"
                 )
         if "speedup" in result:
             print(f"speedup {result['speedup']:.1f}x  agreement {result['agreement']}")

@@ -54,7 +54,7 @@ class MpcParams:
     warm_start: bool = True  # shifted previous primal + dual (fast only)
     tol: float = 1e-6  # IPOPT tol
     solver: str = "sqp"  # fast formulation: "sqp" (Gauss-Newton SQP + quadprog, IPOPT rescue) | "ipopt"
-    sqp_max_iter: int = 15
+    sqp_max_iter: int = 12  # deterministic cap: a feasible iterate is returned (flag sqp_inexact)
     sqp_accept_inexact: bool = True  # a feasible iterate after sqp_max_iter is returned (flag sqp_inexact)
     sqp_time_cap_s: float = 0.05  # SQP stops iterating after this wall time (feasible iterate, sqp_inexact)
 

@@ -34,6 +34,10 @@ from control_host.mpc_problem import N0, Built
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
+SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
+FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
+V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
+EXTRAPOLATION_FACTORS = (2.0, 4.0)  # longer steps tried along an accepted full step (see _extrapolate)
 SCREEN_MARGIN_PX = (
     3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
 )
@@ -84,6 +88,13 @@ class FnBuffer:
             self.buf.set_arg(k, memoryview(a))
         self.ev()
         return [o.T for o in self.out]
+
+
+def eye_rows(n: int, mask: np.ndarray) -> np.ndarray:
+    """Rows of the n x n identity selected by a boolean mask."""
+    out = np.zeros((int(np.count_nonzero(mask)), n))
+    out[np.arange(out.shape[0]), np.flatnonzero(mask)] = 1.0
+    return out
 
 
 _PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -139,6 +150,7 @@ class GaussNewtonSqp:
         self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
         self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
         self.gb = [FnBuffer(f, 2) for f in built.gb]
+        self.extrapolate = True
         self.pred = FnBuffer(built.predicted, 2)
         self.N = built.idx_V.shape[0]
         self.M = len(built.occ_points)
@@ -167,6 +179,58 @@ class GaussNewtonSqp:
             nu, xi, zeta, delta = exact_certificates(gam, lam, self.d_min)
             x[self.b.idx_occ[j]] = np.column_stack((nu, xi, zeta, delta))
         return x
+
+    def _extrapolate(self, x1, phi1, viol1, xv, d, var, lbx, ubx, p, rho):
+        """Longer steps along an accepted full QP step d while the merit keeps decreasing.
+
+        Why: where an occluder is being passed the Gauss-Newton model (no curvature of the distance
+        in the rotation of nu) under-predicts the step: successive full steps point the same way and
+        shrink by a factor ~0.6, i.e. linear convergence over 15-30 iterations. Trying 2x, 4x the step
+        (accepted only if the merit is lower and no constraint gets more violated) follows that valley
+        in a few iterations. The QP, the certificates and the stopping test are unchanged, so a
+        converged point is the same KKT point of (19)."""
+        best, phi_best = x1, phi1
+        for factor in EXTRAPOLATION_FACTORS:
+            x_try = best.copy()
+            x_try[var] = np.clip(xv + factor * d, lbx, ubx)
+            self._polish(x_try, p)
+            phi, _, viol = self._merit(x_try, p, rho)
+            if not (phi < phi_best and viol <= max(viol1, 1e-9)):
+                break
+            best, phi_best = x_try, phi
+        return best, phi_best
+
+    def _screen_rows(self, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf):
+        """Masks (lo rows, hi rows, lower bounds, upper bounds) of the QP: FOV rows (19i) farther than
+        FOV_SCREEN_PX from their bound and twist bounds (19h) farther than V_SCREEN_FRAC of their range
+        are left out. Why: quadprog's cost per active-set step is O(n m) in the number m of rows, and
+        ~60 % of the rows are FOV and twist bounds that are far from active. Not a different QP: if
+        the step of the reduced QP violates a left-out row, the full QP is solved instead (a solution
+        of a relaxation that satisfies all constraints is the solution of the full QP)."""
+        self._all_rows = (lo, hi, blo, bhi)
+        if not SCREEN_SIMPLE_ROWS:
+            return self._all_rows
+        k_lo, k_hi = lo.copy(), hi.copy()
+        k_lo[:nf] &= (gs[:nf] - lbg[:nf]) < FOV_SCREEN_PX
+        k_hi[:nf] &= (ubg[:nf] - gs[:nf]) < FOV_SCREEN_PX
+        nV = 6 * self.N  # the twist entries come first in var
+        rng = np.where(blo & bhi, ubx - lbx, np.inf)
+        k_blo, k_bhi = blo.copy(), bhi.copy()
+        k_blo[:nV] &= (xv[:nV] - lbx[:nV]) < V_SCREEN_FRAC * rng[:nV]
+        k_bhi[:nV] &= (ubx[:nV] - xv[:nV]) < V_SCREEN_FRAC * rng[:nV]
+        return (k_lo, k_hi, k_blo, k_bhi)
+
+    @staticmethod
+    def _satisfies(d, Jg, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, tol=1e-9) -> bool:
+        """Does the step d satisfy every linearised row and bound of the full QP?"""
+        lin = gs + Jg @ d
+        xn = xv + d
+        return bool(
+            np.all(lin[lo] >= lbg[lo] - tol)
+            and np.all(lin[hi] <= ubg[hi] + tol)
+            and np.all(xn[blo] >= lbx[blo] - tol)
+            and np.all(xn[bhi] <= ubx[bhi] + tol)
+        )
 
     def _merit(self, x, p, rho):
         r, g = self.fr(x, p)
@@ -230,21 +294,40 @@ class GaussNewtonSqp:
             lo, hi = np.isfinite(lbg), np.isfinite(ubg)
             xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
             blo, bhi = np.isfinite(lbx), np.isfinite(ubx)
-            eye = np.eye(var.shape[0])
-            C = np.vstack((Jg_s[lo], -Jg_s[hi], eye[blo], -eye[bhi]))
-            c = np.concatenate((lbg[lo] - gs[lo], gs[hi] - ubg[hi], lbx[blo] - xv[blo], xv[bhi] - ubx[bhi]))
+            keep = self._screen_rows(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf)
             s = 1.0 / np.sqrt(np.diag(H))  # Jacobi scaling d = s * d_s
-            try:
-                sol = quadprog.solve_qp(H * s[:, None] * s[None, :], -grad * s, (C * s[None, :]).T, c, 0)
-            except ValueError as exc:  # inconsistent linearised constraints
-                return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball)
-            d = sol[0] * s
+            Hs, gs_ = H * s[:, None] * s[None, :], -grad * s
+            while True:
+                k_lo, k_hi, k_blo, k_bhi = keep
+                C = np.vstack((Jg_s[k_lo], -Jg_s[k_hi], eye_rows(nv, k_blo), -eye_rows(nv, k_bhi)))
+                c = np.concatenate(
+                    (
+                        lbg[k_lo] - gs[k_lo],
+                        gs[k_hi] - ubg[k_hi],
+                        lbx[k_blo] - xv[k_blo],
+                        xv[k_bhi] - ubx[k_bhi],
+                    )
+                )
+                try:
+                    if C.shape[0]:
+                        sol = quadprog.solve_qp(Hs, gs_, (C * s[None, :]).T, c, 0)
+                    else:  # every row screened: the unconstrained minimiser (quadprog needs a row)
+                        sol = (np.linalg.solve(Hs, gs_), None, None, None, np.zeros(0))
+                except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
+                    return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball)
+                d = sol[0] * s
+                if keep is self._all_rows or self._satisfies(
+                    d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
+                ):
+                    break
+                keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
             mult = sol[4]
             rho = max(rho, 1.5 * float(np.max(np.abs(mult), initial=0.0)))
             # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
-            hi_idx = np.flatnonzero(hi)
+            n_lo = np.count_nonzero(k_lo)
+            hi_idx = np.flatnonzero(k_hi)
             y_hi = np.zeros(rows.shape[0])
-            y_hi[hi_idx] = mult[np.count_nonzero(lo) : np.count_nonzero(lo) + hi_idx.shape[0]]
+            y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
             for k, (j, n) in enumerate(near):
                 ball[j, n] = y_hi[ball_pos[k]]
             phi0, _, _ = self._merit(x, p, rho)
@@ -253,10 +336,12 @@ class GaussNewtonSqp:
                 x_try = x.copy()
                 x_try[var] = np.clip(xv + alpha * d, lbx, ubx)
                 self._polish(x_try, p)
-                phi, _, _ = self._merit(x_try, p, rho)
+                phi, _, viol = self._merit(x_try, p, rho)
                 if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
                     break
                 alpha *= 0.5
+            if alpha == 1.0 and self.extrapolate:
+                x_try, phi = self._extrapolate(x_try, phi, viol, xv, d, var, lbx, ubx, p, rho)
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
             x = x_try
             if step <= self.tol_v:
