@@ -541,12 +541,12 @@ def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2:
     i1, i2 = 1.0 / delta1, 1.0 / delta2
     ns = nt = 0.0
     sx = sy = tx = ty = 0.0
-    for (x, y), s in zip(target, s_alpha, strict=True):
+    for (x, y), s in zip(target, s_alpha, strict=False):
         if s:
             ns += 1.0
             sx += x
             sy += y
-    for (x, y), s in zip(occluder, s_beta, strict=True):
+    for (x, y), s in zip(occluder, s_beta, strict=False):
         if s:
             nt += 1.0
             tx += x
@@ -554,13 +554,13 @@ def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2:
     sx, sy, tx, ty = sx / ns, sy / ns, tx / nt, ty / nt
     axx = ayy = 1.0
     axy = 0.0
-    for (x, y), s in zip(target, s_alpha, strict=True):
+    for (x, y), s in zip(target, s_alpha, strict=False):
         if s:
             rx, ry = x - sx, y - sy
             axx += rx * rx * i1
             axy += rx * ry * i1
             ayy += ry * ry * i1
-    for (x, y), s in zip(occluder, s_beta, strict=True):
+    for (x, y), s in zip(occluder, s_beta, strict=False):
         if s:
             rx, ry = x - tx, y - ty
             axx += rx * rx * i2
@@ -573,7 +573,7 @@ def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2:
     ok = True
     a0, b0 = 1.0 / ns, 1.0 / nt
     alpha = []
-    for (x, y), s in zip(target, s_alpha, strict=True):
+    for (x, y), s in zip(target, s_alpha, strict=False):
         f = a0 - ((x - sx) * thx + (y - sy) * thy) * i1
         if s:
             ok = ok and f >= -KKT_TOL
@@ -582,7 +582,7 @@ def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2:
             ok = ok and f <= KKT_TOL
             alpha.append(0.0)
     beta = []
-    for (x, y), s in zip(occluder, s_beta, strict=True):
+    for (x, y), s in zip(occluder, s_beta, strict=False):
         f = b0 + ((x - tx) * thx + (y - ty) * thy) * i2
         if s:
             ok = ok and f >= -KKT_TOL

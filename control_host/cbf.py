@@ -40,6 +40,7 @@ Speed: the relaxed distances of all occluders are checked at once from last fram
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -206,6 +207,16 @@ class CbfFilter:
         self._jcoef3 = C.reshape(9, 2, 6)
         self._jcoef_ext = np.zeros((9, 14))  # C | C V_nom (last two columns set per call)
         self._jcoef_ext[:, :12] = C
+        # the same coefficients over the outer-product features of _jbar_ext: row of (i, k) = 3 i + k,
+        # i over (1/z, u_x, u_y, 1), k over (u_x, u_y, 1); features: 1/z = (0,2), u_x/z = (0,0),
+        # u_y/z = (0,1), u_x u_y = (1,1), u_x^2 = (1,0), u_y^2 = (2,1), u_x = (1,2), u_y = (2,2), 1 = (3,2)
+        O = np.zeros((12, 14))
+        for feat, row in enumerate((2, 0, 1, 4, 3, 7, 5, 8, 11)):
+            O[row, :12] = C[feat]
+        self._ocoef_ext = O
+        self._ocoef3 = O[:, :12].reshape(12, 2, 6).copy()
+        self._ofro_coef = np.array([1.0, 1.0, fx * fx + fy * fy])
+        self._centre = np.array([intrinsics.cx, intrinsics.cy])
         self._pair_sign = np.array([1.0, -1.0])[None, :, None]  # alpha positive, beta negative
 
     def _qp(self, n_cons: int) -> _Qp:
@@ -437,71 +448,66 @@ class CbfFilter:
         p = self.params
         m, n = pts.shape[0], pts.shape[1]
         n0 = tgt.shape[0]
-        JX = self._jbar_ext(allp, v_nom).tolist()  # (P,14)
+        JXa = self._jbar_ext(allp, v_nom)  # (P,14)
         theta, w, value = self._distances_stacked(tgt, pts, ids, allp[:, :2].tolist())
-        h_off, gamma, W = p.h_offset, p.gamma, p.W
-        w_robust = 2.0 * W * math.sqrt(n0 + n)
-        derived = not p.margin > 0.0
-        two_t = 2.0 * p.sample_period_s
-        hypot = math.hypot
-        jt = JX[:n0]
-        if derived:
-            fro_t = max(
-                r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[6] * r[6] + r[7] * r[7] + r[8] * r[8] for r in jt
-            )
-            rate_t = [(r[12], r[13]) for r in jt]
-        hs, psi0s, psi1s, deltas = [], [], [], []
+        h_off, gamma = p.h_offset, p.gamma
+        w_robust = 2.0 * p.W * math.sqrt(n0 + n)
+        if p.margin > 0.0:
+            deltas = [p.margin] * m
+        else:  # Remark 6, all occluders at once: s_j from the image rates Jbar V_nom and |Sbar|_F
+            jv = JXa[:, 12:14].copy().view(complex)[:, 0]  # Jbar V_nom as u + i v [px/s]
+            rel = np.abs(np.subtract.outer(jv[n0:], jv[:n0])).reshape(m, n * n0).max(axis=1)
+            f3 = self._outer[:, :3]  # u_x/z, u_y/z, 1/z
+            fro2 = (f3 * f3) @ self._ofro_coef  # |Sbar|_F^2 per point
+            s_w = np.sqrt(fro2[n0:].reshape(m, n).max(axis=1)) + math.sqrt(fro2[:n0].max())
+            two_t, W = 2.0 * p.sample_period_s, p.W
+            deltas = [  # T (2 g |th| s + 2 s^2); W |Sbar|_F bounds the own motion [px/s]
+                two_t * s * (gamma * math.hypot(*th) + s)
+                for s, th in zip((rel + W * s_w).tolist(), theta, strict=True)
+            ]
+        JX = JXa[:, :9].tolist()  # Jbar u-row 0-5, v-row columns 0-2 (6-8): psi_1 needs 6, Sbar 3 + 3
+        JV = JXa[:, 9:12].tolist()
+        hs, psi0s, psi1s = [], [], []
         for k in range(m):
             tx, ty = theta[k]
             al, be = w[k]
-            own = JX[n0 + k * n : n0 + (k + 1) * n]
-            ps = [0.0] * 6
-            q = 0.0
-            for rows, ws, sign in ((jt, al, 1.0), (own, be, -1.0)):
-                for r, wt in zip(rows, ws, strict=False):
-                    if wt:
-                        wt = sign * wt
-                        g = [tx * r[c] + ty * r[6 + c] for c in range(6)]
-                        for c in range(6):
-                            ps[c] += wt * g[c]
-                        q += wt * wt * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
-            psi1 = [2.0 * x for x in ps]  # (33b)
+            lo = n0 + k * n
+            p0 = p1 = p2 = p3 = p4 = p5 = q = 0.0
+            for r, rv, wt in zip(
+                JX[:n0] + JX[lo : lo + n], JV[:n0] + JV[lo : lo + n], al + [-x for x in be], strict=True
+            ):
+                if wt:  # g = theta^T Jbar_p; psi_1 += w g; |.S|^2 += w^2 |g[:3]|^2
+                    g0 = tx * r[0] + ty * r[6]
+                    g1 = tx * r[1] + ty * r[7]
+                    g2 = tx * r[2] + ty * r[8]
+                    p0 += wt * g0
+                    p1 += wt * g1
+                    p2 += wt * g2
+                    p3 += wt * (tx * r[3] + ty * rv[0])
+                    p4 += wt * (tx * r[4] + ty * rv[1])
+                    p5 += wt * (tx * r[5] + ty * rv[2])
+                    q += wt * wt * (g0 * g0 + g1 * g1 + g2 * g2)
             h = value[k] - h_off  # (32)
-            psi0 = gamma * h - w_robust * math.sqrt(q)  # (33a)
-            if derived:
-                s = max(hypot(ut - r[12], vt - r[13]) for r in own for ut, vt in rate_t)
-                fro_o = max(
-                    r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[6] * r[6] + r[7] * r[7] + r[8] * r[8]
-                    for r in own
-                )
-                s += W * (math.sqrt(fro_t) + math.sqrt(fro_o))  # W |Sbar|_F bounds the own motion [px/s]
-                delta = two_t * s * (gamma * hypot(tx, ty) + s)  # T (2 g |th| s + 2 s^2)
-            else:
-                delta = p.margin
             hs.append(h)
-            psi0s.append(psi0)
-            psi1s.append(psi1)
-            deltas.append(delta)
+            psi0s.append(gamma * h - w_robust * math.sqrt(q))  # (33a)
+            psi1s.append([2.0 * p0, 2.0 * p1, 2.0 * p2, 2.0 * p3, 2.0 * p4, 2.0 * p5])  # (33b)
         return hs, psi0s, psi1s, deltas
 
     def _jbar_ext(self, e: np.ndarray, v_nom: np.ndarray) -> np.ndarray:
-        """(P,14): Jbar u-row (0-5), v-row (6-11) of eq. (21) and Jbar V_nom (12-13) for points e (P,3)."""
-        intr = self.intrinsics
+        """(P,14): Jbar u-row (0-5), v-row (6-11) of eq. (21) and Jbar V_nom (12-13) for points e (P,3).
+
+        The outer product (1/z, u_x, u_y, 1) x (u_x, u_y, 1) holds every feature of _jbar_flat (some
+        twice; those rows of the coefficient matrix are zero), so Jbar is two numpy products.
+        """
         P = e.shape[0]
-        F = np.empty((P, 9))
-        ux = e[:, 0] - intr.cx
-        uy = e[:, 1] - intr.cy
-        F[:, 0] = iz = 1.0 / e[:, 2]
-        F[:, 1] = ux * iz
-        F[:, 2] = uy * iz
-        F[:, 3] = ux * uy
-        F[:, 4] = ux * ux
-        F[:, 5] = uy * uy
-        F[:, 6] = ux
-        F[:, 7] = uy
-        F[:, 8] = 1.0
-        C = self._jcoef_ext
-        C[:, 12:] = self._jcoef3 @ v_nom
+        a = np.empty((P, 4))
+        a[:, 1:3] = e[:, :2] - self._centre
+        a[:, 0] = 1.0 / e[:, 2]
+        a[:, 3] = 1.0
+        F = (a[:, :, None] * a[:, None, 1:]).reshape(P, 12)
+        self._outer = F  # reused by the margin: |Sbar|_F^2 = F[:, :3]^2 . (1, 1, fx^2 + fy^2)
+        C = self._ocoef_ext
+        C[:, 12:] = self._ocoef3 @ v_nom
         return F @ C
 
     def _filter(self, v_nom, tgt, occ, stacked, t0, allp=None) -> CbfResult:
@@ -525,20 +531,20 @@ class CbfFilter:
             h_l, psi0_l, psi1_l, delta_l = (np.concatenate([x[k] for x in parts]).tolist() for k in range(4))
         hval = dict(zip(ids, h_l, strict=True))
         psi0 = dict(zip(ids, psi0_l, strict=True))
-        psi1 = {j: np.array(r) for j, r in zip(ids, psi1_l, strict=True)}
+        psi1 = dict(zip(ids, np.array(psi1_l), strict=True))  # rows (6,)
         margin = dict(zip(ids, delta_l, strict=True))
         # normalised rows (plain floats: M x 6 is too small for numpy to pay off)
         vl = v_nom.tolist()
         rows_l, rhs_l, lhs_l, norms_l = [], [], [], []
         for r, d, p0 in zip(psi1_l, delta_l, psi0_l, strict=True):
-            nrm = math.sqrt(sum(x * x for x in r))
+            nrm = math.hypot(*r)
             sc = nrm if nrm > 1e-12 else 1.0
             rn = [x / sc for x in r]
             b = (d - p0) / sc
             rows_l.append(rn)
             rhs_l.append(b)
             norms_l.append(nrm)
-            lhs_l.append(sum(x * y for x, y in zip(rn, vl, strict=False)) - b)
+            lhs_l.append(sum(map(operator.mul, rn, vl)) - b)
         if not math.isfinite(sum(lhs_l)):  # degenerate geometry: no constraint to trust, stop
             raise FloatingPointError("non-finite CBF constraint")
         bounds = self._bounds_l
@@ -557,10 +563,7 @@ class CbfFilter:
             cand = [x - lhs_min * y for x, y in zip(vl, rows_l[k], strict=False)]
             if (
                 norms_l[k] > 1e-12
-                and min(
-                    sum(x * y for x, y in zip(r, cand, strict=False)) - b
-                    for r, b in zip(rows_l, rhs_l, strict=False)
-                )
+                and min(sum(map(operator.mul, r, cand)) - b for r, b in zip(rows_l, rhs_l, strict=False))
                 >= -FEAS_TOL
                 and (bounds is None or all(abs(x) <= b for x, b in zip(cand, bounds, strict=False)))
             ):
