@@ -37,6 +37,7 @@ PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
+EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps)
 EXTRAPOLATION_FACTORS = (2.0, 4.0)  # longer steps tried along an accepted full step (see _extrapolate)
 SCREEN_MARGIN_PX = (
     3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
@@ -180,7 +181,7 @@ class GaussNewtonSqp:
             x[self.b.idx_occ[j]] = np.column_stack((nu, xi, zeta, delta))
         return x
 
-    def _extrapolate(self, x1, phi1, viol1, xv, d, var, lbx, ubx, p, rho):
+    def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho):
         """Longer steps along an accepted full QP step d while the merit keeps decreasing.
 
         Why: where an occluder is being passed the Gauss-Newton model (no curvature of the distance
@@ -189,16 +190,16 @@ class GaussNewtonSqp:
         (accepted only if the merit is lower and no constraint gets more violated) follows that valley
         in a few iterations. The QP, the certificates and the stopping test are unchanged, so a
         converged point is the same KKT point of (19)."""
-        best, phi_best = x1, phi1
+        best, phi_best, f_best, viol_best = x1, phi1, f1, viol1
         for factor in EXTRAPOLATION_FACTORS:
             x_try = best.copy()
             x_try[var] = np.clip(xv + factor * d, lbx, ubx)
             self._polish(x_try, p)
-            phi, _, viol = self._merit(x_try, p, rho)
+            phi, f, viol = self._merit(x_try, p, rho)
             if not (phi < phi_best and viol <= max(viol1, 1e-9)):
                 break
-            best, phi_best = x_try, phi
-        return best, phi_best
+            best, phi_best, f_best, viol_best = x_try, phi, f, viol
+        return best, f_best, viol_best
 
     def _screen_rows(self, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf):
         """Masks (lo rows, hi rows, lower bounds, upper bounds) of the QP: FOV rows (19i) farther than
@@ -251,6 +252,7 @@ class GaussNewtonSqp:
         x = self._polish(np.clip(x0, b.lbx, b.ubx), p)
         ball = np.zeros((M, N)) if ball_mult0 is None else np.maximum(ball_mult0, 0.0)
         rho = 1e4
+        _, f_x, viol_x = self._merit(x, p, rho)
         for it in range(1, self.max_iter + 1):
             # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
             bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
@@ -330,18 +332,19 @@ class GaussNewtonSqp:
             y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
             for k, (j, n) in enumerate(near):
                 ball[j, n] = y_hi[ball_pos[k]]
-            phi0, _, _ = self._merit(x, p, rho)
+            phi0 = f_x + rho * viol_x  # merit of the current iterate (its f, viol are cached)
             alpha = 1.0
             while True:
                 x_try = x.copy()
                 x_try[var] = np.clip(xv + alpha * d, lbx, ubx)
                 self._polish(x_try, p)
-                phi, _, viol = self._merit(x_try, p, rho)
+                phi, f_try, viol = self._merit(x_try, p, rho)
                 if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
                     break
                 alpha *= 0.5
-            if alpha == 1.0 and self.extrapolate:
-                x_try, phi = self._extrapolate(x_try, phi, viol, xv, d, var, lbx, ubx, p, rho)
+            if alpha == 1.0 and self.extrapolate and it >= EXTRAPOLATE_FROM_ITER:
+                x_try, f_try, viol = self._extrapolate(x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho)
+            f_x, viol_x = f_try, viol
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
             x = x_try
             if step <= self.tol_v:
