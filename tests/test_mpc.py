@@ -221,3 +221,44 @@ def test_occluders_entering_and_leaving_use_the_pool_and_keep_warm_starts(mpc_pa
         assert "warm" in res.flags or ids == ()
         world.step(res.v0, mpc_params.dt)
     assert {k[0] for k in mpc._pool} == {(), (4,), (4, 4)}  # one problem per occluder count, built once
+
+
+def test_screening_far_fov_rows_and_twist_bounds_does_not_change_the_qp_solution(mpc_params, monkeypatch):
+    from control_host import mpc_sqp
+
+    params = _no_wall_caps(mpc_params)
+    runs = {}
+    for screen in (True, False):
+        monkeypatch.setattr(mpc_sqp, "SCREEN_SIMPLE_ROWS", screen)
+        mpc, world, out = Mpc(params, INTR), _occluder_world(), []
+        for _ in range(12):
+            tgt, tw = world.observe(0)
+            res = mpc.solve(tgt, tw, {1: world.observe(1)}, DESIRED)
+            assert res.success and "sqp" in res.flags, res.status
+            out.append((res.objective, res.V, res.iterations))
+            world.step(res.v0, params.dt)
+        runs[screen] = out
+    for (fa, Va, ia), (fb, Vb, ib) in zip(runs[True], runs[False], strict=True):
+        assert ia == ib  # the same iterates: the reduced QP's step is the full QP's step
+        assert abs(fa - fb) <= 1e-9 * abs(fb)
+        np.testing.assert_allclose(Va, Vb, atol=1e-9)
+
+
+def test_iteration_cap_returns_a_feasible_flagged_plan(mpc_params):
+    # sqp_max_iter = 1: the SQP stops after one step; the plan must still satisfy (19d)-(20), (19h),
+    # (19i) and weak duality exactly (the certificates are exact), flagged sqp_inexact
+    params = MpcParams(**{**_no_wall_caps(mpc_params).__dict__, "sqp_max_iter": 1})
+    mpc, world = Mpc(params, INTR), _occluder_world()
+    inexact = 0
+    for _ in range(20):
+        (res,), _ = closed_loop(mpc, world, DESIRED, 1, occluder_ids=(1,))
+        assert res.success and not res.fallback, res.status
+        assert res.iterations <= 1
+        inexact += int("sqp_inexact" in res.flags)
+        bound, slack = res.dual_bounds[1], res.slack[1]
+        assert np.all(bound >= params.d_min - slack - 1e-6)
+        assert np.all(np.abs(res.V) <= np.asarray(params.v_max) + 1e-9)
+        for n in range(1, params.horizon + 1):
+            d = exact_distance(res.predicted_target[n], res.predicted_occluders[1][n])
+            assert d >= bound[n - 1] - 1e-6
+    assert inexact >= 5
