@@ -539,33 +539,27 @@ def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2:
     Returns (theta (x, y) [px], alpha list, beta list, value [px^2], ok); unchecked hot-path kernel.
     """
     i1, i2 = 1.0 / delta1, 1.0 / delta2
-    ns = nt = 0.0
-    sx = sy = tx = ty = 0.0
-    for (x, y), s in zip(target, s_alpha, strict=False):
-        if s:
-            ns += 1.0
-            sx += x
-            sy += y
-    for (x, y), s in zip(occluder, s_beta, strict=False):
-        if s:
-            nt += 1.0
-            tx += x
-            ty += y
-    sx, sy, tx, ty = sx / ns, sy / ns, tx / nt, ty / nt
+    on_s = [q for q, s in zip(target, s_alpha, strict=False) if s]
+    on_t = [q for q, s in zip(occluder, s_beta, strict=False) if s]
+    if not on_s or not on_t:  # no support: nothing to check, the caller solves it cold
+        return (0.0, 0.0), [0.0] * len(target), [0.0] * len(occluder), 0.0, False
+    ns, nt = float(len(on_s)), float(len(on_t))
+    sx = sum([q[0] for q in on_s]) / ns
+    sy = sum([q[1] for q in on_s]) / ns
+    tx = sum([q[0] for q in on_t]) / nt
+    ty = sum([q[1] for q in on_t]) / nt
     axx = ayy = 1.0
     axy = 0.0
-    for (x, y), s in zip(target, s_alpha, strict=False):
-        if s:
-            rx, ry = x - sx, y - sy
-            axx += rx * rx * i1
-            axy += rx * ry * i1
-            ayy += ry * ry * i1
-    for (x, y), s in zip(occluder, s_beta, strict=False):
-        if s:
-            rx, ry = x - tx, y - ty
-            axx += rx * rx * i2
-            axy += rx * ry * i2
-            ayy += ry * ry * i2
+    for x, y in on_s:
+        rx, ry = x - sx, y - sy
+        axx += rx * rx * i1
+        axy += rx * ry * i1
+        ayy += ry * ry * i1
+    for x, y in on_t:
+        rx, ry = x - tx, y - ty
+        axx += rx * rx * i2
+        axy += rx * ry * i2
+        ayy += ry * ry * i2
     bx, by = sx - tx, sy - ty
     det = axx * ayy - axy * axy
     thx = (ayy * bx - axy * by) / det
