@@ -20,6 +20,10 @@ its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
   are satisfied with zero multipliers, so a KKT point of the reduced problem plus these certificates
   is a KKT point of (19)); a block enters the QP as soon as its margin drops below SCREEN_MARGIN_PX.
 * CasADi functions are called through zero-copy buffers (a plain call costs ~80 us in conversions).
+* Worst cases (docs/benchmarks.md ## mpc): where an occluder is being passed the Gauss-Newton steps
+  shrink geometrically (linear convergence); from the 3rd iteration on an accepted full step is
+  extrapolated (2x, 4x, merit-checked), and far-from-active FOV rows / twist bounds are left out of the
+  QP (full QP re-solved if the reduced step violates one of them).
 """
 
 from __future__ import annotations
