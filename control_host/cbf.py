@@ -61,6 +61,7 @@ from common.scenario import CbfSpec
 from common.validation import positive
 
 MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
+PAIR_LOOP_MAX = 4  # up to this many occluders the per-pair plain-float path is faster than numpy
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
 
 
@@ -384,6 +385,73 @@ class CbfFilter:
             self._idx[key] = (rows, cols)
         return self._idx[key]
 
+    def _distances_vec(self, tgt, pts, ids):
+        """Many occluders (M > PAIR_LOOP_MAX): relaxed distances with warm supports checked in one
+        vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
+        p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        stacked = np.empty((m, 2, n, 2))
+        stacked[:, 0] = tgt[:, :2]
+        stacked[:, 1] = pts[:, :, :2]
+        warm = [self._support.get(j) for j in ids]
+        if all(x is not None and x.shape == (2, n) for x in warm):
+            mask = np.array(warm)
+            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
+            moved = ~ok
+            for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
+                if ok.all():
+                    break
+                bad = np.flatnonzero(~ok)
+                mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
+                th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
+                theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
+            for k in np.flatnonzero(moved & ok):
+                self._support[ids[k]] = mask[k]
+        else:
+            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
+            ok = np.zeros(m, dtype=bool)
+        if not ok.all():
+            bad = np.flatnonzero(~ok)  # new occluders or a jump: cold solve (quadprog supports)
+            val, al, be, th, s, t, *_ = solve_relaxed_batch(
+                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
+            )
+            theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
+            for k, b in enumerate(bad):
+                self._support[ids[b]] = np.stack((s[k], t[k]))
+        return theta, w, value
+
+    def _terms_vec(self, v_nom, tgt, pts, ids):
+        """h (M,), psi_0 (M,), psi_1 (M,6), Delta (M,) of eqs. (32), (33) and Remark 6, vectorised over M
+        (numpy arrays; for many occluders, where the per-pair float loops of _terms cost more)."""
+        p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        n0 = tgt.shape[0]
+        allp = np.concatenate((tgt, pts.reshape(-1, 3)))
+        J = self._jbar_flat(allp)  # (P,2,6)
+        theta, w, value = self._distances_vec(tgt, pts, ids)
+        wm = np.zeros((m, allp.shape[0]))  # signed weights: alpha on the target, -beta on own points
+        wm[:, :n0] = w[:, 0]
+        rows, cols = self._index(m, n)
+        wm[rows, cols] = -w[:, 1].ravel()
+        G = (2.0 * wm)[:, :, None] * theta[:, None, :]  # (M,P,2) = dF/deta (eq. 30 / Danskin)
+        psi1 = G.reshape(m, -1) @ J.reshape(-1, 6)  # (33b)
+        gs = G.transpose(1, 0, 2) @ J[:, :, :3]  # (P,M,3) blocks of dF/deta S_j
+        gs_norm = np.sqrt((gs * gs).sum(axis=(0, 2)))
+        h = value - p.h_offset
+        psi0 = p.gamma * h - (p.W * math.sqrt(n0 + n)) * gs_norm  # (33a)
+        if p.margin > 0.0:
+            delta = np.full(m, p.margin)
+        else:
+            jv = (J.reshape(-1, 6) @ v_nom).reshape(-1, 2)
+            f3 = self._features[:, :3]
+            s_w = p.W * np.sqrt((f3 * f3) @ self._sfro_coef)  # W |Sbar|_F bounds the own motion [px/s]
+            rel = jv[None, :n0, None, :] - jv[n0:].reshape(m, 1, n, 2)  # (M,N0,N,2) relative rates
+            s = np.sqrt((rel * rel).sum(axis=3).reshape(m, -1).max(axis=1))
+            s += s_w[:n0].max() + s_w[n0:].reshape(m, n).max(axis=1)
+            theta_norm = np.sqrt((theta * theta).sum(axis=1))
+            delta = (2.0 * p.sample_period_s) * s * (p.gamma * theta_norm + s)  # T (2 g |th| s + 2 s^2)
+        return h, psi0, psi1, delta
+
     def _distances_stacked(self, tgt, pts, ids, xy):
         """Relaxed distances of the target against M occluders with as many points: last frame's supports
         checked exactly pair by pair in plain floats (check_support_pair: far fewer numpy calls), the
@@ -525,26 +593,40 @@ class CbfFilter:
         if stacked is not None and stacked.shape[1] == tgt.shape[0]:
             if allp is None:
                 allp = np.concatenate((tgt, stacked.reshape(-1, 3)))
-            h_l, psi0_l, psi1_l, delta_l = self._terms(v_nom, tgt, stacked, ids, allp)
+            if len(ids) <= PAIR_LOOP_MAX:
+                terms = self._terms(v_nom, tgt, stacked, ids, allp)
+            else:
+                terms = self._terms_vec(v_nom, tgt, stacked, ids)
         else:  # mixed point counts: one pass per occluder (the stacked form needs N0 = Nj)
             parts = [self._terms_single(v_nom, tgt, occ[j], j) for j in ids]
-            h_l, psi0_l, psi1_l, delta_l = (np.concatenate([x[k] for x in parts]).tolist() for k in range(4))
+            terms = tuple(np.concatenate([x[k] for x in parts]) for k in range(4))
+        vl = v_nom.tolist()
+        if isinstance(terms[0], list):  # few occluders: normalised rows in plain floats
+            h_l, psi0_l, psi1_l, delta_l = terms
+            psi1 = dict(zip(ids, np.array(psi1_l), strict=True))  # rows (6,)
+            rows_l, rhs_l, lhs_l, norms_l = [], [], [], []
+            for r, d, p0 in zip(psi1_l, delta_l, psi0_l, strict=True):
+                nrm = math.hypot(*r)
+                sc = nrm if nrm > 1e-12 else 1.0
+                rn = [x / sc for x in r]
+                b = (d - p0) / sc
+                rows_l.append(rn)
+                rhs_l.append(b)
+                norms_l.append(nrm)
+                lhs_l.append(sum(map(operator.mul, rn, vl)) - b)
+        else:  # many occluders (arrays): normalised rows by numpy
+            h_a, psi0_a, psi1_a, delta_a = terms
+            h_l, psi0_l, delta_l = h_a.tolist(), psi0_a.tolist(), delta_a.tolist()
+            psi1 = dict(zip(ids, psi1_a, strict=True))
+            norms = np.sqrt((psi1_a * psi1_a).sum(axis=1))
+            scale = np.where(norms > 1e-12, norms, 1.0)
+            rows_n = psi1_a / scale[:, None]
+            rhs_n = (delta_a - psi0_a) / scale
+            rows_l, rhs_l, norms_l = rows_n.tolist(), rhs_n.tolist(), norms.tolist()
+            lhs_l = (rows_n @ v_nom - rhs_n).tolist()
         hval = dict(zip(ids, h_l, strict=True))
         psi0 = dict(zip(ids, psi0_l, strict=True))
-        psi1 = dict(zip(ids, np.array(psi1_l), strict=True))  # rows (6,)
         margin = dict(zip(ids, delta_l, strict=True))
-        # normalised rows (plain floats: M x 6 is too small for numpy to pay off)
-        vl = v_nom.tolist()
-        rows_l, rhs_l, lhs_l, norms_l = [], [], [], []
-        for r, d, p0 in zip(psi1_l, delta_l, psi0_l, strict=True):
-            nrm = math.hypot(*r)
-            sc = nrm if nrm > 1e-12 else 1.0
-            rn = [x / sc for x in r]
-            b = (d - p0) / sc
-            rows_l.append(rn)
-            rhs_l.append(b)
-            norms_l.append(nrm)
-            lhs_l.append(sum(map(operator.mul, rn, vl)) - b)
         if not math.isfinite(sum(lhs_l)):  # degenerate geometry: no constraint to trust, stop
             raise FloatingPointError("non-finite CBF constraint")
         bounds = self._bounds_l
