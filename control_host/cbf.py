@@ -33,8 +33,11 @@ when it already satisfies every constraint, which is the exact solution of (37) 
 violates exactly one row and that row's projection keeps all other rows and the bounds, the projection
 is returned (again (37)'s exact solution: one active constraint, positive multiplier; ``closed_form``).
 
-Speed: the relaxed distances of all occluders are checked at once from last frame's supports
-(common.geometry.check_supports_stacked), psi_1 is one matmul over all points; see docs/benchmarks.md.
+Speed (docs/benchmarks.md ``## cbf``): at this size numpy's ~1 us per call, not arithmetic, is the
+cost. Up to PAIR_LOOP_MAX occluders the relaxed distances are checked from last frame's supports pair
+by pair in plain floats (common.geometry.check_support_pair) and psi_0, psi_1 and the rows of (37)
+are float sums over the support points; beyond that everything is vectorised over the occluders
+(check_supports_stacked, one matmul for psi_1). Both give the same numbers (to ~1e-10).
 """
 
 from __future__ import annotations
