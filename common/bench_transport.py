@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from common.bench import cpu_model
 from common.transport import LOW_LATENCY_RUNTIME, build_config, free_tcp_port
 
 RECORD_BYTES = 72  # one tag record on perception/features [B]
@@ -273,7 +274,7 @@ def measure(
             "clock": "CLOCK_MONOTONIC (time.monotonic_ns) in both processes",
             **opts,
         },
-        "machine": {"cpus": os.cpu_count(), "processor": _cpu_name(), "python": platform.python_version()},
+        "machine": {"cpus": os.cpu_count(), "processor": cpu_model(), "python": platform.python_version()},
     }
 
 
@@ -309,17 +310,6 @@ def _runtime_env(runtime: str) -> str | None:
     if runtime == "default":
         return None
     return runtime
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 SWEEP = [  # (label, overrides): what each Zenoh knob buys, one at a time from the defaults

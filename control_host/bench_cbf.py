@@ -30,6 +30,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from common.bench import cpu_model
 from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
 from common.geometry import kkt_gradient
 from control_host.cbf import CbfFilter, CbfParams
@@ -192,17 +193,6 @@ class ReferenceFilter:
 # ----------------------------------------------------------------------------- run
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _osqp_calibration_us(n: int = 400) -> float:
     """Median wall time of a fixed 6-variable, 6-constraint OSQP update()+solve() [us]: the figure
     environment-notes quotes (20-30 us on a quiet machine), so readers can scale for machine load."""
@@ -297,7 +287,7 @@ def run(args: argparse.Namespace) -> int:
         "median_abs_dv_vs_reference": float(statistics.median(dv)) if dv else None,
         "machine": {
             "nproc": os.cpu_count(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "loadavg_1min": round(os.getloadavg()[0], 2),
             "osqp_6var_calibration_us": calibration,
             "python": platform.python_version(),

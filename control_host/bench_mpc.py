@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from common.bench import cpu_model
 from common.camera import CameraIntrinsics
 from control_host import mpc_states
 
@@ -45,17 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--per-state", action="store_true", help="also list every state's time, iterations and flags"
     )
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _stats(ms: np.ndarray) -> dict:
@@ -146,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         "target": "mpc",
         "occluders": m,
         "states": int(args.states or data["target"].shape[0]),
-        "machine": {"nproc": os.cpu_count(), "cpu": _cpu_model(), "python": platform.python_version()},
+        "machine": {"nproc": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version()},
         "paper_table_i_ms": {
             "1": [23.721, 16.450, 33.102, 3.145],
             "2": [35.311, 31.220, 40.895, 1.988],

@@ -15,12 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 
 import cv2
 import numpy as np
 
+from common.bench import cpu_model
 from common.camera import CameraIntrinsics
 from common.scenario import PerceptionSpec
 from perception_edge.detect import TagDetector
@@ -47,16 +47,6 @@ def _stats(x) -> dict:
 def _err_stats(x) -> dict:
     a = np.asarray(x, dtype=float)
     return {"median": float(np.median(a)), "max": float(a.max()), "mean": float(a.mean())} if a.size else {}
-
-
-def _cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) -> dict:
@@ -133,7 +123,7 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         },
         "machine": {
             "nproc": os.cpu_count(),
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "opencv": cv2.__version__,
             "cv2_threads": cv2.getNumThreads(),
         },
