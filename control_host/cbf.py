@@ -400,28 +400,40 @@ class CbfFilter:
         if all(x is not None and x.shape == (2, n) for x in warm):
             mask = np.array(warm)
             theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
-            moved = ~ok
-            for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
-                if ok.all():
-                    break
-                bad = np.flatnonzero(~ok)
-                mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
-                th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
-                theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-            for k in np.flatnonzero(moved & ok):
-                self._support[ids[k]] = mask[k]
+            self._newton_supports(stacked, ids, mask, theta, w, value, ok)
         else:
             theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
             ok = np.zeros(m, dtype=bool)
-        if not ok.all():
-            bad = np.flatnonzero(~ok)  # new occluders or a jump: cold solve (quadprog supports)
-            val, al, be, th, s, t, *_ = solve_relaxed_batch(
-                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
-            )
-            theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
-            for k, b in enumerate(bad):
-                self._support[ids[b]] = np.stack((s[k], t[k]))
+        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
         return theta, w, value
+
+    def _newton_supports(self, stacked, ids, mask, theta, w, value, ok) -> None:
+        """Pairs whose warm supports moved (ok False): two semismooth Newton steps from the new theta
+        (local, no line search), in place; pairs that then pass keep their new supports."""
+        p = self.params
+        moved = ~ok
+        for _ in range(2):
+            if ok.all():
+                break
+            bad = np.flatnonzero(~ok)
+            mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
+            th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
+            theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
+        for k in np.flatnonzero(moved & ok):
+            self._support[ids[k]] = mask[k]
+
+    def _cold_supports(self, tgt, pts, ids, theta, w, value, ok) -> None:
+        """New occluders or a jump (ok still False): cold solve with quadprog supports, in place."""
+        if ok.all():
+            return
+        p = self.params
+        bad = np.flatnonzero(~ok)
+        val, al, be, th, s, t, *_ = solve_relaxed_batch(
+            tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
+        )
+        theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
+        for k, b in enumerate(bad):
+            self._support[ids[b]] = np.stack((s[k], t[k]))
 
     def _terms_vec(self, v_nom, tgt, pts, ids):
         """h (M,), psi_0 (M,), psi_1 (M,6), Delta (M,) of eqs. (32), (33) and Remark 6, vectorised over M
@@ -483,28 +495,11 @@ class CbfFilter:
             stacked = np.empty((m, 2, n, 2))
             stacked[:, 0] = tgt[:, :2]
             stacked[:, 1] = pts[:, :, :2]
-            mask = np.array(warm)
-            moved = ~ok
-            for _ in range(2):  # supports moved: Newton steps from the new theta (local, no line search)
-                if ok.all():
-                    break
-                bad = np.flatnonzero(~ok)
-                mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
-                th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
-                theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-            for k in np.flatnonzero(moved & ok):
-                self._support[ids[k]] = mask[k]
+            self._newton_supports(stacked, ids, np.array(warm), theta, w, value, ok)
         else:
             theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
             ok = np.zeros(m, dtype=bool)
-        if not ok.all():
-            bad = np.flatnonzero(~ok)  # new occluders or a jump: cold solve (quadprog supports)
-            val, al, be, th, s, t, *_ = solve_relaxed_batch(
-                tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
-            )
-            theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
-            for k, b in enumerate(bad):
-                self._support[ids[b]] = np.stack((s[k], t[k]))
+        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
         return theta.tolist(), w.tolist(), value.tolist()
 
     def _terms(self, v_nom, tgt, pts, ids, allp):
