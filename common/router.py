@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 
 from common.errors import TransportError
+from common.procs import stop_on_signals
 from common.transport import add_zenoh_args, build_config
 
 log = logging.getLogger("sightline.router")
@@ -57,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if log.getEffectiveLevel() > logging.INFO:
         log.setLevel(logging.INFO)  # who connects is the router's output, not debug noise
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     session = open_router(args)
     try:
 

@@ -17,7 +17,6 @@ import argparse
 import logging
 import queue
 import random
-import signal
 import threading
 import time
 
@@ -26,6 +25,7 @@ import numpy as np
 from common import protocol
 from common.errors import DecodeError
 from common.features_wire import FrameDecoder, decode_attachment
+from common.procs import stop_on_signals
 from common.scenario import load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.core import CONTROLLERS, ControlCore
@@ -202,11 +202,7 @@ def run(args: argparse.Namespace) -> int:
     session = zenoh.open(config_from_args(args))
     node = ControlNode(session, keys_from_args(args), core, args.clock)
 
-    def on_term(signum, _frame):
-        node.stop.set()
-
-    signal.signal(signal.SIGTERM, on_term)
-    signal.signal(signal.SIGINT, on_term)
+    stop_on_signals(node.stop)
     log.info("control %s on %s, session %d", args.controller, scenario.name, node.session_id)
     try:
         node.spin(args.max_runtime)

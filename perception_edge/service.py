@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 from collections import Counter, deque
@@ -23,6 +22,7 @@ import numpy as np
 
 from common.errors import DecodeError, TransportError
 from common.features_wire import encode_attachment, encode_frame
+from common.procs import stop_on_signals
 from common.protocol import now_ns, pack
 from common.scenario import Scenario, load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
@@ -231,12 +231,7 @@ def run(args: argparse.Namespace) -> int:
     keys = keys_from_args(args)
     stop = threading.Event()
 
-    def on_signal(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop_on_signals(stop, log)
     try:
         session = zenoh.open(config_from_args(args))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, ...

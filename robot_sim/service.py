@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 
 from common import protocol
 from common.errors import DecodeError
+from common.procs import stop_on_signals
 from common.scenario import load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from robot_sim.sim import STEP_NS, Simulation
@@ -212,11 +212,7 @@ def run(args: argparse.Namespace) -> int:
     session = zenoh.open(config_from_args(args))
     node = RobotNode(session, keys_from_args(args), sim, args.lockstep_timeout)
 
-    def on_term(signum, _frame):
-        node.stop.set()
-
-    signal.signal(signal.SIGTERM, on_term)
-    signal.signal(signal.SIGINT, on_term)
+    stop_on_signals(node.stop)
     try:
         if not node.wait_for_subscribers(args.start_wait):
             log.warning(
