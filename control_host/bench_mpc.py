@@ -14,6 +14,15 @@ mean/min/max/std of the solve wall time [ms] (the columns of the paper's Table I
 time (``cpu_*``: what one core spends, robust to the machine being shared), the speedup of the means, the agreement of the two (V(0|k), objective) and the constraint satisfaction of both plans:
 the worst violation of (20) and of weak duality (exact polygon distance of the predicted hulls minus
 the dual bound, which must be >= 0).
+
+JSON fields of ``ours`` besides the Table I columns: ``median_ms``, ``p99_ms``, ``cpu_*`` (thread CPU
+time), ``iterations_mean/max``, ``flags`` (counts), ``best_of_repeats`` (with ``--repeat R``: the same
+statistics over each state's best time of the R passes -- the solver's own cost without host stalls --
+plus ``raw_max_ms_per_pass``), ``over_goal`` (every raw solve above GOAL_MAX_MS with its state's best
+time: ``of_which_best_over`` = 0 means each of them was fast in another pass, i.e. the host stalled).
+``host_stall_probe`` (control_host/mpc_stall_probe.py): a fixed workload (~1 ms) timed right after every
+solve of ours, in every pass: ``median_ms``, ``p99_ms``, ``max_ms``, ``calls_gt_factor_x_median`` (calls
+> 3x the median: stalls of the host, since the workload never changes) and ``stalled_ms_total``.
 """
 
 from __future__ import annotations
@@ -29,6 +38,9 @@ import numpy as np
 from common.bench import cpu_model
 from common.camera import CameraIntrinsics
 from control_host import mpc_states
+from control_host.mpc_stall_probe import StallProbe
+
+GOAL_MAX_MS = 25.0  # issue 3: max solve time at M = 3 [ms]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +88,7 @@ def _check(res, d_min: float) -> tuple[float, float]:
     return v20, vwd
 
 
-def _replay(mpc, data, n_states: int, d_min: float) -> dict:
+def _replay(mpc, data, n_states: int, d_min: float, probe: StallProbe | None = None) -> dict:
     times, cpu, iters, v0, obj, flags, per_state = [], [], [], [], [], {}, []
     worst20, worstwd, fallbacks = 0.0, 0.0, 0
     for s, (tgt, tw, occ) in enumerate(mpc_states.states(data)):
@@ -85,6 +97,8 @@ def _replay(mpc, data, n_states: int, d_min: float) -> dict:
         c0 = time.thread_time()
         res = mpc.solve(tgt, tw, occ, data["desired"])
         cpu.append((time.thread_time() - c0) * 1e3)
+        if probe is not None:  # the fixed workload right after every solve: same load, same moment
+            probe.probe()
         times.append(res.solve_time_s * 1e3)
         iters.append(res.iterations)
         v0.append(res.v0)
@@ -122,6 +136,22 @@ def _replay(mpc, data, n_states: int, d_min: float) -> dict:
     return out, np.asarray(v0), np.asarray(obj)
 
 
+def _over_goal(ms: np.ndarray) -> dict:
+    """The raw solves (passes x states, ms) above GOAL_MAX_MS, each with its state's best time over the
+    passes: a solve that was fast in another pass (identical arithmetic) was slow because of the host."""
+    best = ms.min(axis=0)
+    over = np.argwhere(ms > GOAL_MAX_MS)
+    rows = [
+        {"pass": int(k), "state": int(s), "ms": float(ms[k, s]), "best_ms": float(best[s])} for k, s in over
+    ]
+    return {
+        "goal_ms": GOAL_MAX_MS,
+        "raw_solves_over": len(rows),
+        "of_which_best_over": sum(r["best_ms"] > GOAL_MAX_MS for r in rows),
+        "solves": rows[:20],
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     from control_host.mpc import Mpc, MpcParams
 
@@ -143,16 +173,17 @@ def run(args: argparse.Namespace) -> int:
             "3": [41.338, 29.550, 58.112, 4.875],
         }.get(str(m)),
     }
-    result["ours"], v0_ours, obj_ours = _replay(ours, data, args.states, ours.params.d_min)
+    probe = StallProbe()
+    result["ours"], v0_ours, obj_ours = _replay(ours, data, args.states, ours.params.d_min, probe)
+    ms = [[r["ms"] for r in result["ours"]["per_state"]]]
     if args.repeat > 1:
         # the same sequence again from a reset history: the solves are identical (deterministic
         # iterations), only the machine differs; a state's best time is its cost without host stalls
-        ms = [[r["ms"] for r in result["ours"]["per_state"]]]
         cpu = [[r["cpu_ms"] for r in result["ours"]["per_state"]]]
         repeat_dv = 0.0  # 0 unless a wall-clock cap (sqp_time_cap_s) cut a solve short in some pass
         for _ in range(args.repeat - 1):
             ours.reset()
-            again, v0_again, _ = _replay(ours, data, args.states, ours.params.d_min)
+            again, v0_again, _ = _replay(ours, data, args.states, ours.params.d_min, probe)
             repeat_dv = max(repeat_dv, float(np.max(np.abs(v0_again - v0_ours))))
             ms.append([r["ms"] for r in again["per_state"]])
             cpu.append([r["cpu_ms"] for r in again["per_state"]])
@@ -164,6 +195,8 @@ def run(args: argparse.Namespace) -> int:
             "raw_max_ms_per_pass": [float(np.max(m)) for m in ms],
             "max_abs_v0_diff_between_passes": repeat_dv,
         }
+    result["host_stall_probe"] = probe.summary()
+    result["ours"]["over_goal"] = _over_goal(np.asarray(ms))
     if not args.no_reference:
         ref = Mpc(MpcParams(**common, formulation="reference", warm_start=False, solver="ipopt"), intr)
         ref.prebuild(m)
@@ -215,6 +248,13 @@ def run(args: argparse.Namespace) -> int:
                     f"  {name:<9} state {row['state']:4d} {row['ms']:8.2f} ms (CPU {row['cpu_ms']:7.2f}) "
                     f"iters {row['iterations']:3d}  {','.join(row['flags'])}  {row['status']}"
                 )
+        if "host_stall_probe" in result:
+            h, o = result["host_stall_probe"], result["ours"]["over_goal"]
+            print(
+                f"host stall probe: {h['calls']} calls, median {h['median_ms']:.2f} p99 {h['p99_ms']:.2f} "
+                f"max {h['max_ms']:.1f} ms, {h['calls_gt_factor_x_median']} calls > {h['stall_factor']:.0f}x median; "
+                f"raw solves > {o['goal_ms']:.0f} ms: {o['raw_solves_over']} (best-of-R also over: {o['of_which_best_over']})"
+            )
         if "speedup" in result:
             print(f"speedup {result['speedup']:.1f}x  agreement {result['agreement']}")
     return 0
