@@ -62,6 +62,7 @@ from common.geometry import (
 )
 from common.scenario import CbfSpec
 from common.validation import positive
+from control_host import cbf_kernel
 
 MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
 PAIR_LOOP_MAX = 4  # up to this many occluders the per-pair plain-float path is faster than numpy
@@ -222,6 +223,18 @@ class CbfFilter:
         self._ofro_coef = np.array([1.0, 1.0, fx * fx + fy * fy])
         self._centre = np.array([intrinsics.cx, intrinsics.cy])
         self._pair_sign = np.array([1.0, -1.0])[None, :, None]  # alpha positive, beta negative
+        p = params
+        self._kprm = np.array([intrinsics.cx, intrinsics.cy, p.delta1, p.delta2, p.h_offset, p.gamma, p.W,
+                               p.margin, p.sample_period_s])  # fmt: skip
+        self._kbuf: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._ksup: dict[tuple[int, int, int], list] = {}  # support arrays last copied into the buffer
+        inf = np.full(6, np.inf)
+        self._kbounds = inf if params.v_max is None else np.asarray(params.v_max, dtype=float)
+        self._kflags = [
+            np.array([MAX_ABS_TWIST, float(params.closed_form), FEAS_TOL, have]) for have in (0.0, 1.0)
+        ]
+        self.use_kernel = cbf_kernel.AVAILABLE  # False: the plain numpy/float path (the reference)
+        cbf_kernel.warm_up()  # compile / load the kernels now, not in the first control period
 
     def _qp(self, n_cons: int) -> _Qp:
         if n_cons not in self._qps:
@@ -293,6 +306,15 @@ class CbfFilter:
     def filter(self, v_nominal, target, occluders: Mapping[int, np.ndarray]) -> CbfResult:
         """Filter the nominal twist (6,) [m/s, rad/s] given the target (N0,3) and occluders {id: (Nj,3)}."""
         t0 = time.perf_counter()
+        if self.use_kernel:
+            try:
+                res = self._filter_kernel(v_nominal, target, occluders, t0)
+            except (ValueError, TypeError, AttributeError):
+                res = None  # not the plain case (odd types, shapes): the general path decides
+            except Exception as exc:  # never raise on a bad state: a stop is the safe answer
+                return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
+            if res is not None:
+                return res
         try:
             v_nom = np.asarray(v_nominal, dtype=float).reshape(6)
             total = float(np.abs(v_nom).sum())  # one reduction: NaN, inf and absurd values all fail it
@@ -629,8 +651,6 @@ class CbfFilter:
             raise FloatingPointError("non-finite CBF constraint")
         bounds = self._bounds_l
         in_bounds = bounds is None or all(abs(x) <= b for x, b in zip(vl, bounds, strict=False))
-        infeasible = False
-        slack = dict.fromkeys(ids, 0.0)
         v = None
         lhs_min = min(lhs_l)
         if in_bounds and lhs_min >= -FEAS_TOL:
@@ -653,6 +673,17 @@ class CbfFilter:
                 flags += ["active", "closed_form"]
         if v is None:
             rows_n, rhs_n = np.array(rows_l), np.array(rhs_l)
+            active = dict.fromkeys(ids, False)
+        else:
+            rows_n = rhs_n = None
+        return self._finish(t0, ids, v_nom, v, active, flags, rows_n, rhs_n, (hval, psi0, margin, psi1))
+
+    def _finish(self, t0, ids, v_nom, v, active, flags, rows_n, rhs_n, terms) -> CbfResult:
+        """The result of (37); v None: solve the QP with the normalised rows (rows_n V >= rhs_n)."""
+        hval, psi0, margin, psi1 = terms
+        infeasible = False
+        slack = dict.fromkeys(ids, 0.0)
+        if v is None:
             v, infeasible = self._solve_qp(rows_n, rhs_n, v_nom, flags)
             if v is None:
                 return self._zero(("infeasible", "solver_failed"), t0, hval)
@@ -679,3 +710,89 @@ class CbfFilter:
             psi0=psi0,
             psi1=psi1,
         )
+
+    def _resolve_pairs(self, tgt, pts, ids, sol, sup) -> None:
+        """Pairs of the kernel's sol whose supports failed (ok column 0): semismooth Newton from their new
+        theta when warm supports existed (sup), cold solve for the rest; written back into sol, and the
+        new supports stored (as _distances_stacked does)."""
+        m, n = pts.shape[0], pts.shape[1]
+        n0 = tgt.shape[0]
+        theta, value = sol[:, :2].copy(), sol[:, 2].copy()
+        w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
+        if sup is not None:
+            ok = sol[:, 3 + n0 + n] > 0.0
+            stacked = np.empty((m, 2, n, 2))
+            stacked[:, 0] = tgt[:, :2]
+            stacked[:, 1] = pts[:, :, :2]
+            self._newton_supports(stacked, ids, sup.copy(), theta, w, value, ok)
+        else:
+            ok = np.zeros(m, dtype=bool)
+        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
+        sol[:, :2] = theta
+        sol[:, 2] = value
+        sol[:, 3 : 3 + n0] = w[:, 0]
+        sol[:, 3 + n0 : 3 + n0 + n] = w[:, 1]
+
+    def _filter_kernel(self, v_nominal, target, occluders, t0) -> CbfResult | None:
+        """The usual frame in one compiled call (cbf_kernel.filter_step): target and M occluders of as many
+        points, last frame's supports. None when the input is not that case or fails validation: the
+        general path then handles it (and names the bad argument)."""
+        K = cbf_kernel
+        v_nom = np.ascontiguousarray(v_nominal, dtype=float)
+        tgt = np.asarray(target, dtype=float)
+        if v_nom.shape != (6,) or tgt.ndim != 2 or tgt.shape[1] != 3 or not tgt.shape[0] or not occluders:
+            return None
+        occ = {int(k): np.asarray(a, dtype=float) for k, a in occluders.items()}
+        ids = sorted(occ)
+        parts = [occ[j] for j in ids]
+        if any(a.shape != tgt.shape for a in parts):
+            return None
+        allp = np.concatenate([tgt] + parts)
+        m, n0 = len(ids), tgt.shape[0]
+        for store in (self._theta, self._support):  # forget occluders that are gone
+            if len(store) > m or not store.keys() <= occ.keys():
+                for j in [j for j in store if j not in occ]:
+                    del store[j]
+        key = (m, n0, n0)
+        if key not in self._kbuf:
+            self._kbuf[key] = (np.empty((m, 4 + 2 * n0)), np.empty((n0 + m * n0, 15)), np.empty((m, 2, n0)))
+            self._ksup[key] = [None] * m
+        sol, jac, sup = self._kbuf[key]
+        copied = self._ksup[key]
+        warm = [self._support.get(j) for j in ids]
+        have = all(x is not None and x.shape == (2, n0) for x in warm)
+        if have and any(a is not b for a, b in zip(warm, copied, strict=True)):
+            for k, x in enumerate(warm):  # supports changed since last copied into the kernel's buffer
+                sup[k] = x
+            copied[:] = warm
+        out = np.empty((m, K.OUT_COLS))
+        vout = np.empty(6)
+        code, k = K.filter_step(
+            allp, n0, m, n0, sup, v_nom, self._jcoef, self._kprm, self._kbounds, self._kflags[have],
+            sol, jac, out, vout,
+        )  # fmt: skip
+        if code == -3:
+            return None
+        if code == -2:  # a support moved (or a new occluder): re-solve those pairs, then rows and screen
+            self._resolve_pairs(tgt, allp[n0:].reshape(m, n0, 3), ids, sol, sup if have else None)
+            K.rows(allp, n0, m, n0, v_nom, self._jcoef, self._kprm, sol, jac, out)
+            code, k = K.screen(m, v_nom, out, self._kbounds, self.params.closed_form, FEAS_TOL, vout)
+        if code == -1:
+            raise FloatingPointError("non-finite CBF constraint")
+        cols = out.T.tolist()
+        terms = (
+            dict(zip(ids, cols[K.H], strict=True)),
+            dict(zip(ids, cols[K.PSI0], strict=True)),
+            dict(zip(ids, cols[K.DELTA], strict=True)),
+            dict(zip(ids, out[:, K.PSI1 : K.PSI1 + 6], strict=True)),  # views of this call's array
+        )
+        active = dict.fromkeys(ids, False)
+        flags: list[str] = []
+        if code == 0:
+            return self._finish(t0, ids, v_nom, v_nom, active, flags, None, None, terms)
+        if code == 1:
+            active[ids[k]] = True
+            flags += ["active", "closed_form"]
+            return self._finish(t0, ids, v_nom, vout, active, flags, None, None, terms)
+        rows_n = np.ascontiguousarray(out[:, K.ROW : K.ROW + 6])
+        return self._finish(t0, ids, v_nom, None, active, flags, rows_n, out[:, K.RHS].copy(), terms)

@@ -1,0 +1,297 @@
+"""Compiled hot path of one CBF filter step (numba): relaxed distances from warm supports and the rows of (37).
+
+Why compiled: at M = 3 a filter step is ~130 tiny numpy and Python operations of ~1 us each, while the
+arithmetic is a few thousand flops. numba (LLVM) turns the per-pair support check of the relaxed QP (23),
+the Danskin gradient, psi_0 / psi_1 of (33) and the margin Delta_j of Remark 6 into one loop nest called
+once per step. The plain-numpy path in control_host/cbf.py computes the same numbers (tests/test_cbf.py
+checks they agree to 1e-9) and remains the one used when numba is missing or a support moved.
+
+Layout (all float64, C-contiguous; written in place, nothing allocated per call):
+    allp  (P,3)        target points then occluder points, (u [px], v [px], z [m]), P = N0 + M N
+    sup   (M,2,N0|N)   last frame's 0/1 supports: [:,0] of alpha (target), [:,1] of beta (occluder)
+    coef  (9,12)       Jbar of eq. (21) = features @ coef, features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2,
+                       u_y^2, u_x, u_y, 1); columns 0-5 the u-row, 6-11 the v-row (cbf.CbfFilter._jcoef)
+    prm   (9,)         cx, cy [px], delta1, delta2, h_offset [px^2], gamma [1/s], W [m/s], margin, T [s]
+    sol   (M,4+N0+N)   theta_x, theta_y [px], h_tilde [px^2], alpha (N0), beta (N), ok (1: supports hold)
+    out   (M,OUT_COLS) h [px^2], psi_0 [px^2/s], Delta [px^2/s], |psi_1|, rhs, lhs, row (6), psi_1 (6):
+                       the normalised row of (37) is row . V >= rhs, lhs = row . V_nom - rhs
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a declared dependency; the numpy path stays usable without it (and is the reference)
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba cannot be installed
+    njit = None
+
+OUT_COLS = 18
+H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1 = 0, 1, 2, 3, 4, 5, 6, 12
+KKT_TOL = 1e-9  # same acceptance as common.geometry.KKT_TOL (dimensionless support weights)
+
+
+def _supports(allp, n0, m, n, sup, d1, d2, sol):
+    """Support system of each pair (centroids, 2x2 solve, weight formulas) and its exact KKT check.
+    Returns the number of pairs whose supports no longer hold (their sol rows are then meaningless)."""
+    i1, i2 = 1.0 / d1, 1.0 / d2
+    bad = 0
+    for k in range(m):
+        lo = n0 + k * n
+        ns = nt = 0.0
+        sx = sy = tx = ty = 0.0
+        for i in range(n0):
+            if sup[k, 0, i] > 0.0:
+                ns += 1.0
+                sx += allp[i, 0]
+                sy += allp[i, 1]
+        for l in range(n):
+            if sup[k, 1, l] > 0.0:
+                nt += 1.0
+                tx += allp[lo + l, 0]
+                ty += allp[lo + l, 1]
+        if ns == 0.0 or nt == 0.0:
+            bad += 1
+            sol[k, 2] = math.nan
+            sol[k, 3 + n0 + n] = 0.0
+            continue
+        sx /= ns
+        sy /= ns
+        tx /= nt
+        ty /= nt
+        axx = ayy = 1.0
+        axy = 0.0
+        for i in range(n0):
+            if sup[k, 0, i] > 0.0:
+                rx, ry = allp[i, 0] - sx, allp[i, 1] - sy
+                axx += rx * rx * i1
+                axy += rx * ry * i1
+                ayy += ry * ry * i1
+        for l in range(n):
+            if sup[k, 1, l] > 0.0:
+                rx, ry = allp[lo + l, 0] - tx, allp[lo + l, 1] - ty
+                axx += rx * rx * i2
+                axy += rx * ry * i2
+                ayy += ry * ry * i2
+        bx, by = sx - tx, sy - ty
+        det = axx * ayy - axy * axy
+        thx = (ayy * bx - axy * by) / det
+        thy = (axx * by - axy * bx) / det
+        ok = True
+        a0, b0 = 1.0 / ns, 1.0 / nt
+        for i in range(n0):
+            f = a0 - ((allp[i, 0] - sx) * thx + (allp[i, 1] - sy) * thy) * i1
+            if sup[k, 0, i] > 0.0:
+                ok = ok and f >= -KKT_TOL
+                sol[k, 3 + i] = f if f > 0.0 else 0.0
+            else:
+                ok = ok and f <= KKT_TOL
+                sol[k, 3 + i] = 0.0
+        for l in range(n):
+            f = b0 + ((allp[lo + l, 0] - tx) * thx + (allp[lo + l, 1] - ty) * thy) * i2
+            if sup[k, 1, l] > 0.0:
+                ok = ok and f >= -KKT_TOL
+                sol[k, 3 + n0 + l] = f if f > 0.0 else 0.0
+            else:
+                ok = ok and f <= KKT_TOL
+                sol[k, 3 + n0 + l] = 0.0
+        sol[k, 0] = thx
+        sol[k, 1] = thy
+        sol[k, 2] = bx * thx + by * thy + d1 / ns + d2 / nt  # dual identity, exact at the support solution
+        sol[k, 3 + n0 + n] = 1.0 if ok else 0.0
+        if not ok:
+            bad += 1
+    return bad
+
+
+def _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out):
+    """h (32), psi_0 / psi_1 (33), Delta (Remark 6) and the normalised row of (37) for every pair."""
+    cx, cy, h_off, gamma, w_bound, margin, period = prm[0], prm[1], prm[4], prm[5], prm[6], prm[7], prm[8]
+    p_all = allp.shape[0]
+    feat = np.empty(9)
+    for p in range(p_all):  # jac[p] = (Jbar u-row (6), v-row (6), Jbar V_nom (2), |Sbar|_F^2)
+        ux = allp[p, 0] - cx
+        uy = allp[p, 1] - cy
+        iz = 1.0 / allp[p, 2]
+        feat[0] = iz
+        feat[1] = ux * iz
+        feat[2] = uy * iz
+        feat[3] = ux * uy
+        feat[4] = ux * ux
+        feat[5] = uy * uy
+        feat[6] = ux
+        feat[7] = uy
+        feat[8] = 1.0
+        for c in range(12):
+            acc = 0.0
+            for f in range(9):
+                acc += feat[f] * coef[f, c]
+            jac[p, c] = acc
+        ju = jv = fro = 0.0
+        for c in range(6):
+            ju += jac[p, c] * v_nom[c]
+            jv += jac[p, 6 + c] * v_nom[c]
+        for c in range(3):
+            fro += jac[p, c] * jac[p, c] + jac[p, 6 + c] * jac[p, 6 + c]
+        jac[p, 12] = ju
+        jac[p, 13] = jv
+        jac[p, 14] = fro
+    w_robust = 2.0 * w_bound * math.sqrt(n0 + n)
+    fro_t = 0.0
+    for i in range(n0):
+        fro_t = max(fro_t, jac[i, 14])
+    g = np.empty(6)
+    for k in range(m):
+        lo = n0 + k * n
+        thx, thy = sol[k, 0], sol[k, 1]
+        psi = np.zeros(6)
+        q = 0.0
+        for j in range(n0 + n):  # Danskin weights: alpha on the target, -beta on the occluder's points
+            if j < n0:
+                p, wt = j, sol[k, 3 + j]
+            else:
+                p, wt = lo + j - n0, -sol[k, 3 + j]
+            if wt == 0.0:
+                continue
+            for c in range(6):  # g = theta^T Jbar_p
+                g[c] = thx * jac[p, c] + thy * jac[p, 6 + c]
+                psi[c] += wt * g[c]
+            q += wt * wt * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+        h = sol[k, 2] - h_off  # (32)
+        out[k, H] = h
+        out[k, PSI0] = gamma * h - w_robust * math.sqrt(q)  # (33a); |dF/deta S_j| = 2 sqrt(q)
+        nrm2 = 0.0
+        for c in range(6):
+            psi[c] *= 2.0  # (33b)
+            out[k, PSI1 + c] = psi[c]
+            nrm2 += psi[c] * psi[c]
+        if margin > 0.0:
+            delta = margin
+        else:  # Remark 6: s_j bounds the relative image speed of the pair [px/s]
+            rel = 0.0
+            fro_o = 0.0
+            for l in range(n):
+                pl = lo + l
+                fro_o = max(fro_o, jac[pl, 14])
+                for i in range(n0):
+                    rel = max(rel, math.hypot(jac[pl, 12] - jac[i, 12], jac[pl, 13] - jac[i, 13]))
+            s = rel + w_bound * (math.sqrt(fro_o) + math.sqrt(fro_t))
+            delta = 2.0 * period * s * (gamma * math.hypot(thx, thy) + s)
+        out[k, DELTA] = delta
+        nrm = math.sqrt(nrm2)
+        sc = nrm if nrm > 1e-12 else 1.0
+        rhs = (delta - out[k, PSI0]) / sc
+        lhs = -rhs
+        for c in range(6):
+            out[k, ROW + c] = psi[c] / sc
+            lhs += out[k, ROW + c] * v_nom[c]
+        out[k, NORM] = nrm
+        out[k, RHS] = rhs
+        out[k, LHS] = lhs
+
+
+def _valid(allp, v_nom, max_twist):
+    """Every number finite, every depth > 0, sum |V_nom| <= max_twist (what CbfFilter.filter checks)."""
+    total = 0.0
+    for c in range(v_nom.shape[0]):
+        total += abs(v_nom[c])
+    if not (total <= max_twist):  # also False for NaN
+        return False
+    for p in range(allp.shape[0]):
+        if not (math.isfinite(allp[p, 0]) and math.isfinite(allp[p, 1]) and allp[p, 2] > 0.0):
+            return False
+        if not math.isfinite(allp[p, 2]):
+            return False
+    return True
+
+
+def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
+    """The cases of (37) that need no QP. Returns (status, k):
+    0: V_nom keeps every row and bound (vout = V_nom, exact); 1: only row k is violated and its projection
+    keeps the others and the bounds (vout = that projection: (37)'s KKT point with one active row);
+    2: a QP is needed; -1: a non-finite row (degenerate geometry)."""
+    total = 0.0
+    k = 0
+    n_viol = 0
+    for j in range(m):
+        total += out[j, LHS]
+        if out[j, LHS] < out[k, LHS]:
+            k = j
+        if out[j, LHS] < -feas_tol:
+            n_viol += 1
+    if not math.isfinite(total):
+        return -1, k
+    for c in range(6):
+        if abs(v_nom[c]) > bounds[c]:
+            return 2, k
+    if n_viol == 0:
+        for c in range(6):
+            vout[c] = v_nom[c]
+        return 0, k
+    if not closed_form or n_viol != 1 or out[k, NORM] <= 1e-12:
+        return 2, k
+    lhs_min = out[k, LHS]
+    for c in range(6):
+        vout[c] = v_nom[c] - lhs_min * out[k, ROW + c]
+        if abs(vout[c]) > bounds[c]:
+            return 2, k
+    for j in range(m):
+        acc = -out[j, RHS]
+        for c in range(6):
+            acc += out[j, ROW + c] * vout[c]
+        if acc < -feas_tol:
+            return 2, k
+    return 1, k
+
+
+def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, bounds, flags, sol, jac, out, vout):
+    """One call for the usual frame: validate, check warm supports, rows, screen.
+    flags = (max_twist, closed_form (0/1), feas_tol, have_supports (0/1)).
+    Returns (code, k): code -3 bad input, -2 supports moved (sol partly stale: re-solve, then rows and
+    screen), else _screen's status."""
+    if not _valid(allp, v_nom, flags[0]):
+        return -3, 0
+    if flags[3] == 0.0 or _supports(allp, n0, m, n, sup, prm[2], prm[3], sol) != 0:
+        return -2, 0
+    _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out)
+    return _screen(m, v_nom, out, bounds, flags[1] != 0.0, flags[2], vout)
+
+
+if njit is not None:
+    _supports = njit(cache=True)(_supports)
+    _rows = njit(cache=True)(_rows)
+    _valid = njit(cache=True)(_valid)
+    _screen = njit(cache=True)(_screen)
+    _filter_step = njit(cache=True)(_filter_step)
+
+AVAILABLE = njit is not None
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel now, on a tiny frame, so that a service's
+    first real filter step does not pay ~0.3 s (cache) to ~3 s (first compile after a change)."""
+    global _warm
+    if _warm or not AVAILABLE:
+        return
+    allp = np.array([[0.0, 0.0, 1.0], [10.0, 0.0, 1.0], [100.0, 0.0, 1.0], [110.0, 0.0, 1.0]])
+    sup = np.ones((1, 2, 2))
+    v = np.zeros(6)
+    coef = np.zeros((9, 12))
+    prm = np.array([0.0, 0.0, 0.1, 0.1, 400.2, 5.0, 0.0, 0.0, 1.0 / 30.0])
+    bounds = np.full(6, np.inf)
+    sol, jac, out, vout = np.empty((1, 8)), np.empty((4, 15)), np.empty((1, OUT_COLS)), np.empty(6)
+    _filter_step(
+        allp, 2, 1, 2, sup, v, coef, prm, bounds, np.array([1e3, 1.0, 1e-9, 1.0]), sol, jac, out, vout
+    )
+    _rows(allp, 2, 1, 2, v, coef, prm, sol, jac, out)
+    _screen(1, v, out, bounds, True, 1e-9, vout)
+    _warm = True
+
+
+rows = _rows
+supports = _supports
+screen = _screen
+filter_step = _filter_step
