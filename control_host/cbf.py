@@ -34,10 +34,12 @@ violates exactly one row and that row's projection keeps all other rows and the 
 is returned (again (37)'s exact solution: one active constraint, positive multiplier; ``closed_form``).
 
 Speed (docs/benchmarks.md ``## cbf``): at this size numpy's ~1 us per call, not arithmetic, is the
-cost. Up to PAIR_LOOP_MAX occluders the relaxed distances are checked from last frame's supports pair
-by pair in plain floats (common.geometry.check_support_pair) and psi_0, psi_1 and the rows of (37)
-are float sums over the support points; beyond that everything is vectorised over the occluders
-(check_supports_stacked, one matmul for psi_1). Both give the same numbers (to ~1e-10).
+cost. The usual frame (target and M occluders with as many points, last frame's supports) is one call of
+the compiled kernel (control_host/cbf_kernel.py, numba): validation, the exact support check of each
+relaxed distance, psi_0, psi_1, Delta_j, the normalised rows and the no-QP cases of (37). Pairs whose
+supports moved are re-solved here (semismooth Newton, then cold); the OSQP step is unchanged. The plain
+path below (per-pair float loops up to PAIR_LOOP_MAX occluders, vectorised beyond) computes the same
+numbers (to ~1e-10) and is used for mixed point counts, when numba is missing, or with use_kernel False.
 """
 
 from __future__ import annotations

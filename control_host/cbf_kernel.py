@@ -259,12 +259,21 @@ def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, bounds, flags, sol, jac,
     return _screen(m, v_nom, out, bounds, flags[1] != 0.0, flags[2], vout)
 
 
+def _compile(fn):
+    """njit with numba's on-disk cache; without it where no cache directory is writable (a read-only
+    install without NUMBA_CACHE_DIR): then each process compiles once, ~3 s, in warm_up())."""
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return njit(fn)
+
+
 if njit is not None:
-    _supports = njit(cache=True)(_supports)
-    _rows = njit(cache=True)(_rows)
-    _valid = njit(cache=True)(_valid)
-    _screen = njit(cache=True)(_screen)
-    _filter_step = njit(cache=True)(_filter_step)
+    _supports = _compile(_supports)
+    _rows = _compile(_rows)
+    _valid = _compile(_valid)
+    _screen = _compile(_screen)
+    _filter_step = _compile(_filter_step)
 
 AVAILABLE = njit is not None
 _warm = False
