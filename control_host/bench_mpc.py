@@ -91,6 +91,7 @@ def _check(res, d_min: float) -> tuple[float, float]:
 def _replay(mpc, data, n_states: int, d_min: float, probe: StallProbe | None = None) -> dict:
     times, cpu, iters, v0, obj, flags, per_state = [], [], [], [], [], {}, []
     worst20, worstwd, fallbacks = 0.0, 0.0, 0
+    hot0, qps0 = getattr(mpc, "qp_hot", 0), getattr(mpc, "qp_count", 0)
     for s, (tgt, tw, occ) in enumerate(mpc_states.states(data)):
         if n_states and s >= n_states:
             break
@@ -127,6 +128,8 @@ def _replay(mpc, data, n_states: int, d_min: float, probe: StallProbe | None = N
             "fallbacks": fallbacks,
             "iterations_mean": float(np.mean(iters)),
             "iterations_max": int(np.max(iters)),
+            # SQP QPs whose hot-started active set was optimal (control_host/mpc_qp.py) / all SQP QPs
+            "qp_hot_start_hits": [getattr(mpc, "qp_hot", 0) - hot0, getattr(mpc, "qp_count", 0) - qps0],
             "flags": flags,
             "max_violation_eq20_px": worst20,
             "max_weak_duality_violation_px": worstwd,

@@ -146,6 +146,8 @@ class Mpc:
         self._V_prev: np.ndarray | None = None  # last returned plan (N,6), also after fallbacks
         self._build_s = 0.0  # accumulated problem build time [s]
         self._sqp: dict[int, GaussNewtonSqp] = {}
+        self._ball, self._active = None, None
+        self.qp_hot, self.qp_count = 0, 0  # SQP QPs solved by the hot-started active set / all (diagnostics)
         if params.solver == "sqp":
             limit_blas_threads(1)
 
@@ -264,8 +266,9 @@ class Mpc:
             V_seq if warm else None,
             p.d_min,
         )
+        same = warm and self._prev["prob"] is prob and self._prev["ids"] == ids
         x, g, f, lam_x, lam_g, status, iters, how = self._run(
-            prob, x0, lam_x0, lam_g0, par, ball_guess(self._prev, ids, N)
+            prob, x0, lam_x0, lam_g0, par, ball_guess(self._prev, ids, N), self._prev["active"] if same else None
         )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)
@@ -304,6 +307,7 @@ class Mpc:
             "lam_g": lam_g,
             "prob": prob,
             "ball": {k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {},
+            "active": self._active,  # the last QP's active row keys (hot start of the next solve's first QP)
         }
         self._V_prev = V.copy()
         flags = (("warm",) if warm else ("cold",)) + how
@@ -329,16 +333,18 @@ class Mpc:
             depths=depths,
         )
 
-    def _run(self, prob: Built, x0, lam_x0, lam_g0, par, ball_mult0):
+    def _run(self, prob: Built, x0, lam_x0, lam_g0, par, ball_mult0, active_prev=None):
         """Solve: Gauss-Newton SQP (+ exact certificate polish), IPOPT if the SQP does not converge.
         Returns (x, g, f, lam_x, lam_g, status, iterations, how-flags); x is None on failure."""
         p = self.params
         iters, how = 0, ()
-        self._ball = None
+        self._ball, self._active = None, None
         t_start = time.perf_counter()
         if p.solver == "sqp" and prob.gn is not None:
             sqp = self._sqp_for(prob)
-            out = sqp.solve(x0, par, ball_mult0, deadline=t_start + p.sqp_time_cap_s)
+            active0 = None if active_prev is None else sqp.shift_keys(active_prev)
+            out = sqp.solve(x0, par, ball_mult0, deadline=t_start + p.sqp_time_cap_s, active0=active0)
+            self.qp_hot, self.qp_count = self.qp_hot + out.qp_hot, self.qp_count + out.iterations
             iters = out.iterations
             # not converged within sqp_max_iter but feasible (certificates are exact by construction):
             # a feasible, nearly stationary plan is what a real-time iteration would return anyway
@@ -347,7 +353,7 @@ class Mpc:
                 r, g = (np.asarray(v).ravel() for v in sqp.fr(x, par))
                 viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
                 if viol <= 1e-6:
-                    self._ball = out.ball_mult
+                    self._ball, self._active = out.ball_mult, out.active_keys
                     zx, zg = np.zeros_like(x), np.zeros_like(g)
                     how = ("sqp",) if out.converged else ("sqp", "sqp_inexact")
                     return x, g, float(r @ r), zx, zg, f"sqp_{out.status}", iters, how

@@ -32,9 +32,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import quadprog
 
 from control_host.mpc_problem import N0, Built
+from control_host.mpc_qp import StageShift, row_keys, solve_qp
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
@@ -146,6 +146,8 @@ class SqpOutcome:
     converged: bool
     status: str
     ball_mult: np.ndarray  # (M,N) multipliers of ||nu||^2 <= 1 (for the next warm start)
+    active_keys: np.ndarray  # row keys (control_host/mpc_qp.row_keys) active in the last QP
+    qp_hot: int = 0  # QPs solved by the hot-started active set (no quadprog call)
 
 
 class GaussNewtonSqp:
@@ -165,6 +167,9 @@ class GaussNewtonSqp:
         offs = np.cumsum([0, N0 * self.N] + [nj * self.N for nj in built.occ_points])
         self.geo_cols = [slice(offs[k], offs[k + 1]) for k in range(self.M + 1)]
         self.uniform = self.M > 0 and len(set(built.occ_points)) == 1
+        self.n_g = built.lbg.shape[0]
+        x_blocks = [built.idx_V] + [built.idx_occ[j] for j in range(self.M)]
+        self.shift_keys = StageShift(built.idx_g_stage, x_blocks, self.n_g, built.lbx.shape[0])
 
     def _polish(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
         """Replace every certificate by the exact optimal one for x's V (in place, returns x)."""
@@ -250,13 +255,16 @@ class GaussNewtonSqp:
         p: np.ndarray,
         ball_mult0: np.ndarray | None = None,
         deadline: float = float("inf"),
+        active0: np.ndarray | None = None,
     ) -> SqpOutcome:
-        """Iterate from x0 until the V step is below tol_v, max_iter, or time.perf_counter() > deadline."""
+        """Iterate from x0 until the V step is below tol_v, max_iter, or time.perf_counter() > deadline.
+        active0: row keys guessed active in the first QP (the previous solve's, shifted), or None."""
         b, N, M = self.b, self.N, self.M
         x = self._polish(np.clip(x0, b.lbx, b.ubx), p)
         ball = np.zeros((M, N)) if ball_mult0 is None else np.maximum(ball_mult0, 0.0)
         rho = 1e4
         _, f_x, viol_x = self._merit(x, p, rho)
+        act_keys, hot = active0, 0
         for it in range(1, self.max_iter + 1):
             # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
             bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
@@ -314,20 +322,24 @@ class GaussNewtonSqp:
                         xv[k_bhi] - ubx[k_bhi],
                     )
                 )
+                keys = row_keys(rows, var, keep, self.n_g)
+                guess = None if act_keys is None else np.flatnonzero(np.isin(keys, act_keys))
                 try:
                     if C.shape[0]:
-                        sol = quadprog.solve_qp(Hs, gs_, (C * s[None, :]).T, c, 0)
-                    else:  # every row screened: the unconstrained minimiser (quadprog needs a row)
-                        sol = (np.linalg.solve(Hs, gs_), None, None, None, np.zeros(0))
+                        qs = solve_qp(Hs, gs_, C * s[None, :], c, guess)
+                        d_s, mult, new_keys = qs.x, qs.mult, keys[qs.active]
+                        hot += qs.hot
+                    else:  # every row screened: the unconstrained minimiser
+                        d_s, mult, new_keys = np.linalg.solve(Hs, gs_), np.zeros(0), keys
                 except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
-                    return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball)
-                d = sol[0] * s
+                    return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball, keys[:0], hot)
+                d = d_s * s
                 if keep is self._all_rows or self._satisfies(
                     d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
                 ):
                     break
                 keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
-            mult = sol[4]
+            act_keys = new_keys
             rho = max(rho, 1.5 * float(np.max(np.abs(mult), initial=0.0)))
             # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
             n_lo = np.count_nonzero(k_lo)
@@ -352,7 +364,7 @@ class GaussNewtonSqp:
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
             x = x_try
             if step <= self.tol_v:
-                return SqpOutcome(x, it, True, "converged", ball)
+                return SqpOutcome(x, it, True, "converged", ball, act_keys, hot)
             if time.perf_counter() > deadline:
-                return SqpOutcome(x, it, False, "time_cap", ball)
-        return SqpOutcome(x, self.max_iter, False, "max_iter", ball)
+                return SqpOutcome(x, it, False, "time_cap", ball, act_keys, hot)
+        return SqpOutcome(x, self.max_iter, False, "max_iter", ball, act_keys, hot)
