@@ -713,23 +713,14 @@ class CbfFilter:
             psi1=psi1,
         )
 
-    def _resolve_pairs(self, tgt, pts, ids, sol, sup) -> None:
-        """Pairs of the kernel's sol whose supports failed (ok column 0): semismooth Newton from their new
-        theta when warm supports existed (sup), cold solve for the rest; written back into sol, and the
-        new supports stored (as _distances_stacked does)."""
-        m, n = pts.shape[0], pts.shape[1]
-        n0 = tgt.shape[0]
+    def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
+        """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
+        degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
+        the new supports are stored as the plain path does."""
+        n, n0 = pts.shape[1], tgt.shape[0]
         theta, value = sol[:, :2].copy(), sol[:, 2].copy()
         w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
-        if sup is not None:
-            ok = sol[:, 3 + n0 + n] > 0.0
-            stacked = np.empty((m, 2, n, 2))
-            stacked[:, 0] = tgt[:, :2]
-            stacked[:, 1] = pts[:, :, :2]
-            self._newton_supports(stacked, ids, sup.copy(), theta, w, value, ok)
-        else:
-            ok = np.zeros(m, dtype=bool)
-        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
+        self._cold_supports(tgt, pts, ids, theta, w, value, sol[:, 3 + n0 + n] > 0.0)
         sol[:, :2] = theta
         sol[:, 2] = value
         sol[:, 3 : 3 + n0] = w[:, 0]
@@ -775,8 +766,12 @@ class CbfFilter:
         )  # fmt: skip
         if code == -3:
             return None
-        if code == -2:  # a support moved (or a new occluder): re-solve those pairs, then rows and screen
-            self._resolve_pairs(tgt, allp[n0:].reshape(m, n0, 3), ids, sol, sup if have else None)
+        how = sol[:, -1].tolist()  # 1: warm supports held, 2: new supports found by the kernel, 0: not solved
+        for k, h in enumerate(how):
+            if h == 2.0:
+                copied[k] = self._support[ids[k]] = sup[k].copy()
+        if code == -2:  # a pair the kernel could not solve: cold solve here, then rows and screen
+            self._resolve_pairs(tgt, allp[n0:].reshape(m, n0, 3), ids, sol)
             K.rows(allp, n0, m, n0, v_nom, self._jcoef, self._kprm, sol, jac, out)
             code, k = K.screen(m, v_nom, out, self._kbounds, self.params.closed_form, FEAS_TOL, vout)
         if code == -1:

@@ -12,7 +12,7 @@ Layout (all float64, C-contiguous; written in place, nothing allocated per call)
     coef  (9,12)       Jbar of eq. (21) = features @ coef, features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2,
                        u_y^2, u_x, u_y, 1); columns 0-5 the u-row, 6-11 the v-row (cbf.CbfFilter._jcoef)
     prm   (9,)         cx, cy [px], delta1, delta2, h_offset [px^2], gamma [1/s], W [m/s], margin, T [s]
-    sol   (M,4+N0+N)   theta_x, theta_y [px], h_tilde [px^2], alpha (N0), beta (N), ok (1: supports hold)
+    sol   (M,4+N0+N)   theta_x, theta_y [px], h_tilde [px^2], alpha (N0), beta (N), how (1 warm, 2 new, 0 not)
     out   (M,OUT_COLS) h [px^2], psi_0 [px^2/s], Delta [px^2/s], |psi_1|, rhs, lhs, row (6), psi_1 (6):
                        the normalised row of (37) is row . V >= rhs, lhs = row . V_nom - rhs
 """
@@ -31,77 +31,111 @@ except ImportError:  # pragma: no cover - exercised only where numba cannot be i
 OUT_COLS = 18
 H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1 = 0, 1, 2, 3, 4, 5, 6, 12
 KKT_TOL = 1e-9  # same acceptance as common.geometry.KKT_TOL (dimensionless support weights)
+SEARCH_MAX_POINTS = 5  # exhaustive support search up to this many points per set (31 x 31 systems)
 
 
-def _supports(allp, n0, m, n, sup, d1, d2, sol):
-    """Support system of each pair (centroids, 2x2 solve, weight formulas) and its exact KKT check.
-    Returns the number of pairs whose supports no longer hold (their sol rows are then meaningless)."""
+def _pair(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
+    """Support system of pair k for supports sa (N0,), sb (N,) (0/1): centroids c_S, c_T,
+    A = I + Sigma_S / d1 + Sigma_T / d2, theta = A^-1 (c_S - c_T), the weight formulas
+    alpha_i = 1/|S| - (eta_0^i - c_S).theta / d1, beta_l = 1/|T| + (eta_j^l - c_T).theta / d2, written to
+    sol[k]; returns whether they satisfy the KKT conditions of (23) exactly (then sol[k] is its unique
+    solution). Same formulas as common.geometry.check_support_pair."""
     i1, i2 = 1.0 / d1, 1.0 / d2
+    ns = nt = 0.0
+    sx = sy = tx = ty = 0.0
+    for i in range(n0):
+        if sa[i] > 0.0:
+            ns += 1.0
+            sx += allp[i, 0]
+            sy += allp[i, 1]
+    for l in range(n):
+        if sb[l] > 0.0:
+            nt += 1.0
+            tx += allp[lo + l, 0]
+            ty += allp[lo + l, 1]
+    if ns == 0.0 or nt == 0.0:
+        return False
+    sx /= ns
+    sy /= ns
+    tx /= nt
+    ty /= nt
+    axx = ayy = 1.0
+    axy = 0.0
+    for i in range(n0):
+        if sa[i] > 0.0:
+            rx, ry = allp[i, 0] - sx, allp[i, 1] - sy
+            axx += rx * rx * i1
+            axy += rx * ry * i1
+            ayy += ry * ry * i1
+    for l in range(n):
+        if sb[l] > 0.0:
+            rx, ry = allp[lo + l, 0] - tx, allp[lo + l, 1] - ty
+            axx += rx * rx * i2
+            axy += rx * ry * i2
+            ayy += ry * ry * i2
+    bx, by = sx - tx, sy - ty
+    det = axx * ayy - axy * axy
+    thx = (ayy * bx - axy * by) / det
+    thy = (axx * by - axy * bx) / det
+    a0, b0 = 1.0 / ns, 1.0 / nt
+    for i in range(n0):  # early exit: most candidate supports of the exhaustive search fail here
+        f = a0 - ((allp[i, 0] - sx) * thx + (allp[i, 1] - sy) * thy) * i1
+        if sa[i] > 0.0:
+            if not f >= -KKT_TOL:
+                return False
+            sol[k, 3 + i] = f if f > 0.0 else 0.0
+        else:
+            if not f <= KKT_TOL:
+                return False
+            sol[k, 3 + i] = 0.0
+    for l in range(n):
+        f = b0 + ((allp[lo + l, 0] - tx) * thx + (allp[lo + l, 1] - ty) * thy) * i2
+        if sb[l] > 0.0:
+            if not f >= -KKT_TOL:
+                return False
+            sol[k, 3 + n0 + l] = f if f > 0.0 else 0.0
+        else:
+            if not f <= KKT_TOL:
+                return False
+            sol[k, 3 + n0 + l] = 0.0
+    sol[k, 0] = thx
+    sol[k, 1] = thy
+    sol[k, 2] = bx * thx + by * thy + d1 / ns + d2 / nt  # dual identity, exact at the support solution
+    return True
+
+
+def _search(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
+    """Exhaustive support search for pair k: every nonempty (S, T) until one passes the KKT check
+    (the QP (23) is strictly convex, so the supports passing it give its unique solution). Cost
+    (2^N0 - 1)(2^N - 1) support systems at most (225 for two tags); sa, sb hold the winner."""
+    for ms in range(1, 1 << n0):
+        for i in range(n0):
+            sa[i] = 1.0 if (ms >> i) & 1 else 0.0
+        for mt in range(1, 1 << n):
+            for l in range(n):
+                sb[l] = 1.0 if (mt >> l) & 1 else 0.0
+            if _pair(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
+                return True
+    return False
+
+
+def _supports(allp, n0, m, n, sup, have, d1, d2, sol):
+    """Relaxed distance (23) of every pair: last frame's supports (have) checked exactly, else (or if they
+    moved) the exhaustive search when N0, N <= SEARCH_MAX_POINTS. sol[k, -1] = 1 (warm supports held),
+    2 (new supports in sup[k]) or 0 (not solved: the caller re-solves). Returns the count of 0s."""
     bad = 0
     for k in range(m):
         lo = n0 + k * n
-        ns = nt = 0.0
-        sx = sy = tx = ty = 0.0
-        for i in range(n0):
-            if sup[k, 0, i] > 0.0:
-                ns += 1.0
-                sx += allp[i, 0]
-                sy += allp[i, 1]
-        for l in range(n):
-            if sup[k, 1, l] > 0.0:
-                nt += 1.0
-                tx += allp[lo + l, 0]
-                ty += allp[lo + l, 1]
-        if ns == 0.0 or nt == 0.0:
-            bad += 1
-            sol[k, 2] = math.nan
+        if have and _pair(allp, n0, lo, n, sup[k, 0], sup[k, 1], d1, d2, sol, k):
+            sol[k, 3 + n0 + n] = 1.0
+        elif (
+            n0 <= SEARCH_MAX_POINTS
+            and n <= SEARCH_MAX_POINTS
+            and _search(allp, n0, lo, n, sup[k, 0], sup[k, 1], d1, d2, sol, k)
+        ):
+            sol[k, 3 + n0 + n] = 2.0
+        else:
             sol[k, 3 + n0 + n] = 0.0
-            continue
-        sx /= ns
-        sy /= ns
-        tx /= nt
-        ty /= nt
-        axx = ayy = 1.0
-        axy = 0.0
-        for i in range(n0):
-            if sup[k, 0, i] > 0.0:
-                rx, ry = allp[i, 0] - sx, allp[i, 1] - sy
-                axx += rx * rx * i1
-                axy += rx * ry * i1
-                ayy += ry * ry * i1
-        for l in range(n):
-            if sup[k, 1, l] > 0.0:
-                rx, ry = allp[lo + l, 0] - tx, allp[lo + l, 1] - ty
-                axx += rx * rx * i2
-                axy += rx * ry * i2
-                ayy += ry * ry * i2
-        bx, by = sx - tx, sy - ty
-        det = axx * ayy - axy * axy
-        thx = (ayy * bx - axy * by) / det
-        thy = (axx * by - axy * bx) / det
-        ok = True
-        a0, b0 = 1.0 / ns, 1.0 / nt
-        for i in range(n0):
-            f = a0 - ((allp[i, 0] - sx) * thx + (allp[i, 1] - sy) * thy) * i1
-            if sup[k, 0, i] > 0.0:
-                ok = ok and f >= -KKT_TOL
-                sol[k, 3 + i] = f if f > 0.0 else 0.0
-            else:
-                ok = ok and f <= KKT_TOL
-                sol[k, 3 + i] = 0.0
-        for l in range(n):
-            f = b0 + ((allp[lo + l, 0] - tx) * thx + (allp[lo + l, 1] - ty) * thy) * i2
-            if sup[k, 1, l] > 0.0:
-                ok = ok and f >= -KKT_TOL
-                sol[k, 3 + n0 + l] = f if f > 0.0 else 0.0
-            else:
-                ok = ok and f <= KKT_TOL
-                sol[k, 3 + n0 + l] = 0.0
-        sol[k, 0] = thx
-        sol[k, 1] = thy
-        sol[k, 2] = bx * thx + by * thy + d1 / ns + d2 / nt  # dual identity, exact at the support solution
-        sol[k, 3 + n0 + n] = 1.0 if ok else 0.0
-        if not ok:
             bad += 1
     return bad
 
@@ -249,11 +283,12 @@ def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
 def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, bounds, flags, sol, jac, out, vout):
     """One call for the usual frame: validate, check warm supports, rows, screen.
     flags = (max_twist, closed_form (0/1), feas_tol, have_supports (0/1)).
-    Returns (code, k): code -3 bad input, -2 supports moved (sol partly stale: re-solve, then rows and
-    screen), else _screen's status."""
+    Returns (code, k): code -3 bad input, -2 a pair not solved here (sol[k, -1] == 0: re-solve it, then
+    rows and screen), else _screen's status. Pairs with sol[k, -1] == 2 have new supports in sup[k]."""
     if not _valid(allp, v_nom, flags[0]):
         return -3, 0
-    if flags[3] == 0.0 or _supports(allp, n0, m, n, sup, prm[2], prm[3], sol) != 0:
+    # sup is read (warm) and written (new supports of re-solved pairs, sol[k, -1] == 2)
+    if _supports(allp, n0, m, n, sup, flags[3] != 0.0, prm[2], prm[3], sol) != 0:
         return -2, 0
     _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out)
     return _screen(m, v_nom, out, bounds, flags[1] != 0.0, flags[2], vout)
@@ -269,6 +304,8 @@ def _compile(fn):
 
 
 if njit is not None:
+    _pair = _compile(_pair)
+    _search = _compile(_search)
     _supports = _compile(_supports)
     _rows = _compile(_rows)
     _valid = _compile(_valid)

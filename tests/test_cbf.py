@@ -288,12 +288,15 @@ def test_compiled_kernel_matches_the_numpy_path(m):
         a, b = fast.filter(v, tgt, occ), plain.filter(v, tgt, occ)
         assert not a.nonfinite and not b.nonfinite
         assert set(a.flags) - {"qp_fallback"} == set(b.flags) - {"qp_fallback"}
-        np.testing.assert_allclose(a.v_cbf, b.v_cbf, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(
+            a.v_cbf, b.v_cbf, rtol=0, atol=1e-6
+        )  # OSQP eps 1e-10, ill-conditioned rows
         for j in occ:
             assert a.h[j] == pytest.approx(b.h[j], rel=1e-9, abs=1e-6)
             assert a.psi0[j] == pytest.approx(b.psi0[j], rel=1e-9, abs=1e-6)
             assert a.margin[j] == pytest.approx(b.margin[j], rel=1e-9, abs=1e-6)
-            np.testing.assert_allclose(a.psi1[j], b.psi1[j], rtol=1e-9, atol=1e-6)
+            scale = 1e-9 * float(np.linalg.norm(b.psi1[j])) + 1e-9  # relative to the row: cold starts differ
+            np.testing.assert_allclose(a.psi1[j], b.psi1[j], rtol=0, atol=scale)  # by refinement only
         assert all(np.isfinite(a.v_cbf))
         kinds.add("closed_form" if "closed_form" in a.flags else "qp" if "active" in a.flags else "free")
     # every branch of the screen was exercised (with ten occluders every frame needs the QP)
