@@ -209,12 +209,18 @@ def test_params_from_spec_and_validation():
 # ----------------------------------------------------------------------------- closed loop on (22)
 
 
-def _simulate(filtered: bool, seconds: float = 4.0):
+def _simulate(filtered: bool, seconds: float = 4.0, noise_px: float | None = None):
     """Target tag at 0.6 m, occluder tag at 0.4 m moving left at 2 cm/s; the nominal camera twist also
     slides the (closer) occluder left into the target. Exact point kinematics at 1 kHz; V held between
-    filter calls at 30 Hz. Returns the exact polygon distance [px] at every millisecond."""
+    filter calls at 30 Hz. noise_px: the filter sees EKF estimates (control_host.estimation.TagTracker)
+    fed with pixel measurements carrying that Gaussian noise, not the exact features.
+    Returns the exact polygon distance [px] at every millisecond."""
+    from control_host.estimation import TagTracker
+
     params = CbfParams(d_min=20.0, gamma=20.0, W=0.021, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
     f = CbfFilter(params, INTR)
+    tracker = TagTracker(INTR, target_id=0)
+    rng = np.random.default_rng(3)
     corners = np.column_stack((SQ * 0.05, np.zeros(4)))
     target = corners + [0.0, 0.0, 0.6]
     occ = corners * 0.6 + [0.16, 0.01, 0.4]
@@ -229,6 +235,14 @@ def _simulate(filtered: bool, seconds: float = 4.0):
         eta_o = np.column_stack((INTR.project(occ), occ[:, 2]))
         dists.append(polygon_distance(eta_t[:, :2], eta_o[:, :2]))
         if filtered and k % period == 0:
+            if noise_px is not None:  # measure, fuse, and filter on the estimates
+                t_s = k * dt
+                tracker.predict_all(t_s, v)
+                for tid, e in ((0, eta_t), (1, eta_o)):
+                    meas = e.copy()
+                    meas[:, :2] += rng.normal(0.0, noise_px, size=(4, 2))
+                    tracker.update(tid, meas, t_s)
+                eta_t, eta_o = tracker.get(0).eta_bar, tracker.get(1).eta_bar
             res = f.filter(v_nom, eta_t, {1: eta_o})
             flags.update(res.flags)
             v = res.v_cbf
@@ -246,6 +260,14 @@ def test_closed_loop_keeps_the_margin_while_the_nominal_violates_it():
     assert d_safe.min() >= 20.0 - 0.5
     assert d_safe.min() < 35.0  # it let the occluder come close (not just stopping far away)
     assert "active" in flags and "infeasible" not in flags
+
+
+def test_closed_loop_with_the_estimator_in_the_loop_keeps_the_margin():
+    """The same run with the filter fed EKF estimates of 0.3 px-noisy measurements: the margin holds
+    within 1 px (the estimate's error), while the unfiltered run violates it by more than 5 px."""
+    d_safe, flags = _simulate(filtered=True, noise_px=0.3)
+    assert d_safe.min() >= 20.0 - 1.0
+    assert d_safe.min() < 35.0 and "active" in flags and "infeasible" not in flags
 
 
 def test_bench_cbf_reports_json_and_agrees_with_the_literal_reference(capfd):
