@@ -38,11 +38,14 @@ from control_host.mpc_qp import StageShift, row_keys, solve_qp
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
+ALIGNED_TEST = True
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
 EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps)
 EXTRAPOLATION_FACTORS = (2.0, 4.0)  # longer steps tried along an accepted full step (see _extrapolate)
+EXTRAPOLATE_MIN_COS = 0.9  # ... only if it points the way of the previous full step (cosine) ...
+EXTRAPOLATE_MIN_RATIO = 0.3  # ... and is not much shorter than it (fast convergence: nothing to gain)
 SCREEN_MARGIN_PX = (
     3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
 )
@@ -210,6 +213,20 @@ class GaussNewtonSqp:
             best, phi_best, f_best, viol_best = x_try, phi, f, viol
         return best, f_best, viol_best
 
+    @staticmethod
+    def _aligned(d, d_prev) -> bool:
+        """Is the full step d a continuation of the previous full step (the slow, linearly converging
+        valley that extrapolation follows)? Measured: without this test 9 of 10 extrapolation tries
+        were rejected, each costing a certificate polish and a merit evaluation."""
+        if not ALIGNED_TEST:
+            return True
+        if d_prev is None:
+            return False
+        n0, n1 = float(np.linalg.norm(d_prev)), float(np.linalg.norm(d))
+        if n0 == 0.0 or n1 == 0.0:
+            return False
+        return float(d @ d_prev) >= EXTRAPOLATE_MIN_COS * n0 * n1 and n1 >= EXTRAPOLATE_MIN_RATIO * n0
+
     def _screen_rows(self, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf):
         """Masks (lo rows, hi rows, lower bounds, upper bounds) of the QP: FOV rows (19i) farther than
         FOV_SCREEN_PX from their bound and twist bounds (19h) farther than V_SCREEN_FRAC of their range
@@ -265,6 +282,7 @@ class GaussNewtonSqp:
         rho = 1e4
         _, f_x, viol_x = self._merit(x, p, rho)
         act_keys, hot = active0, 0
+        d_prev = None  # the previous iteration's full QP step in V (None after a shortened step)
         for it in range(1, self.max_iter + 1):
             # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
             bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
@@ -358,8 +376,10 @@ class GaussNewtonSqp:
                 if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
                     break
                 alpha *= 0.5
-            if alpha == 1.0 and self.extrapolate and it >= EXTRAPOLATE_FROM_ITER:
+            dV = d[: 6 * N]
+            if alpha == 1.0 and self.extrapolate and it >= EXTRAPOLATE_FROM_ITER and self._aligned(dV, d_prev):
                 x_try, f_try, viol = self._extrapolate(x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho)
+            d_prev = dV if alpha == 1.0 else None
             f_x, viol_x = f_try, viol
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
             x = x_try
