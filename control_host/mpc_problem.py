@@ -104,13 +104,15 @@ class Built:
     idx_occ: np.ndarray  # (M,N,5) indices into x of (nu0, nu1, xi, zeta, delta)
     idx_g_stage: list  # per g block: (N, k) index arrays (for shifting duals); fast only
     predicted: ca.Function  # (x, p) -> target points (2, 4*(N+1)) centred
-    gn: ca.Function | None = None  # fast: (x, p) -> (r, dr/dx, g_fov, dg_fov/dV) for Gauss-Newton SQP
+    gn: ca.Function | None = None  # fast: (x, p) -> (r_V, dr_V/dV, g_fov, dg_fov/dV) for the SQP (r_V: (19a)
+    # residuals without the slack ones sqrt(p) delta)
     gb: list | None = None  # fast: per occluder (x, p) -> (g_j, dg_j/d[V, occ_j]) (its block rows)
     fr: ca.Function | None = None  # fast: (x, p) -> (r, g)
     geo: ca.Function | None = None  # fast: (x, p) -> (2, (N0 + sum Nj) N) all points at stages 1..N
     idx_states: list | None = None  # reference: per object (N+1, npts, 2) indices of the states in x
     idx_lam: list | None = None  # reference: per occluder (N, N0) indices of lambda
     idx_mu: list | None = None  # reference: per occluder (N, Nj) indices of mu
+    slack_penalty: float = 0.0  # p of Remark 2 (the SQP adds the slack residuals' 2p I itself)
 
 
 def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -177,8 +179,14 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     deltas = [occ[j][4, :].T for j in range(M)]
     r = ca.vertcat(_residuals(tgt, V, desired, cfg), *[np.sqrt(cfg.slack_penalty) * d for d in deltas])
     g_fov = ca.vertcat(*fov)
+    # Gauss-Newton pieces in V only: the slack residuals sqrt(p) delta are linear in x (their block of
+    # J^T J is 2p I, added by the SQP), so a Jacobian over all of x would be mostly zeros (M = 10:
+    # 176 x 392 instead of 106 x 42) and J^T J ten times the flops
+    r_v = _residuals(tgt, V, desired, cfg)
     gn = ca.Function(
-        "gn", [x, P], [r, ca.densify(ca.jacobian(r, x)), g_fov, ca.densify(ca.jacobian(g_fov, ca.vec(V)))]
+        "gn",
+        [x, P],
+        [r_v, ca.densify(ca.jacobian(r_v, ca.vec(V))), g_fov, ca.densify(ca.jacobian(g_fov, ca.vec(V)))],
     )
     gb = [
         ca.Function(
@@ -204,6 +212,7 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
         gb,
         fr,
         geo,
+        slack_penalty=cfg.slack_penalty,
     )
 
 

@@ -162,6 +162,7 @@ class GaussNewtonSqp:
         self.gb = [FnBuffer(f, 2) for f in built.gb]
         self.extrapolate = True
         self.pred = FnBuffer(built.predicted, 2)
+        self.p_slack = built.slack_penalty
         self.N = built.idx_V.shape[0]
         self.M = len(built.occ_points)
         fov = built.idx_g_stage[0].ravel()
@@ -291,7 +292,7 @@ class GaussNewtonSqp:
             pair_rows = [self.blk_rows[j][n] for j, n in near]
             rows = np.concatenate([self.fov_rows] + pair_rows)
             ball_pos = self.fov_rows.shape[0] + np.cumsum([0] + [r_.shape[0] for r_ in pair_rows])[1:] - 2
-            r, Jr, gf, Jgf = self.gn(x, p)
+            r, Jr, gf, Jgf = self.gn(x, p)  # residuals of (19a) and their Jacobian in V only
             r = r.ravel()
             nf, nv = self.fov_rows.shape[0], var.shape[0]
             gs = np.empty(rows.shape[0])
@@ -313,15 +314,19 @@ class GaussNewtonSqp:
                     sl, 6 * N + 5 * n : 6 * N + 5 * n + 5
                 ]
                 at += w
-            Jr_s = Jr[:, var]
-            H = 2.0 * Jr_s.T @ Jr_s
-            hd = np.zeros(var.shape[0])
+            nV = 6 * N
+            H = np.zeros((nv, nv))
+            H[:nV, :nV] = 2.0 * Jr.T @ Jr
+            grad = np.zeros(nv)
+            grad[:nV] = 2.0 * Jr.T @ r
+            hd = np.zeros(nv)
             for k, (j, n) in enumerate(near):
-                base = 6 * N + 5 * k
+                base = nV + 5 * k
                 hd[base : base + 2] = PROX_NU + 2.0 * ball[j, n]
                 hd[base + 2 : base + 4] = PROX_XZ
+                hd[base + 4] = 2.0 * self.p_slack  # p delta^2: Hessian 2p, gradient 2p delta
+                grad[base + 4] = 2.0 * self.p_slack * x[b.idx_occ[j, n, 4]]
             H[np.diag_indices_from(H)] += hd
-            grad = 2.0 * Jr_s.T @ r
             lbg, ubg = b.lbg[rows], b.ubg[rows]
             lo, hi = np.isfinite(lbg), np.isfinite(ubg)
             xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
