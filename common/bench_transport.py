@@ -8,7 +8,22 @@ in the same invocation: that is the floor no middleware can beat on this machine
 
 Zenoh settings that matter (see docs/benchmarks.md ``## transport``): express (no batching wait),
 priority REAL_TIME, congestion control DROP, ZENOH_RUNTIME handover (common.transport.LOW_LATENCY_RUNTIME),
-and the locator (tcp/ or udp/).
+the locator (tcp/ or udp/), the lowlatency unicast transport, and above all the number of thread
+wake-ups per sample, which is what a sample costs on a small VM (each wake-up 15-50 us here):
+
+* raw UDP: 1 (the receiving thread);
+* Zenoh, standard transport: +1 on the sender (``put`` queues the message and wakes the tx task);
+  ``--lowlatency`` writes from the calling thread instead;
+* Zenoh, receiver: the network thread, +1 if the Python code runs on another thread
+  (``--receiver thread``: zenoh-python's default for a plain callable; ``queue``: that callback feeding
+  a queue.Queue read by the main thread, as control_host/service.py does; ``fifo``: a FifoChannel read by
+  the main thread), +0 for ``direct`` (``zenoh.handlers.Callback(..., indirect=False)``: the callback runs
+  on the network thread).
+
+``--layout`` pins both processes: ``same-cpu`` (the receiver only runs once the sender sleeps) or
+``split-cpu`` (every wake-up is a cross-CPU one, as between two hosts); ``free`` leaves placement to the
+scheduler, which on this 2-vCPU VM puts the raw-UDP receiver on the sender's CPU almost always and the
+Zenoh network thread there only sometimes (reported as ``same_cpu_fraction``).
 
 Children are started as ``python -m common.bench_transport <role> ...`` so that each gets its own
 ZENOH_RUNTIME (read once, at the first zenoh.open of a process).
@@ -17,13 +32,16 @@ ZENOH_RUNTIME (read once, at the first zenoh.open of a process).
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import platform
+import queue
 import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -35,6 +53,15 @@ RECORD_BYTES = 72  # one tag record on perception/features [B]
 KEY = "sightline/bench/transport"
 _HEAD = struct.Struct("<QQ")  # (seq, send monotonic ns): also the feature attachment layout
 _STOP_SEQ = 2**63
+RECEIVERS = ("thread", "queue", "fifo", "direct")
+LAYOUTS = ("free", "same-cpu", "split-cpu")
+
+try:  # which CPU a stamp was taken on (vDSO getcpu, < 1 us): tells same-CPU from cross-CPU wake-ups
+    _getcpu = ctypes.CDLL(None).sched_getcpu
+except (OSError, AttributeError):  # not glibc/Linux: report -1
+
+    def _getcpu() -> int:
+        return -1
 
 
 def _free_udp_port() -> int:
@@ -62,12 +89,29 @@ def _zenoh_config(endpoint: str, listen: bool, batching: bool, lowlatency: bool 
 
 
 # ---------------------------------------------------------------- child roles
-def _recv(
-    endpoint: str, udp_port: int, count: int, batching: bool, timeout_s: float, lowlatency: bool = False
-) -> dict:
-    """Receiver: a Zenoh subscriber and a UDP socket thread in one process, stamping arrivals."""
-    import threading
+def _keep_thread_state() -> None:
+    """Give the calling (Zenoh network) thread a Python thread state that outlives this callback.
 
+    A ``direct`` callback runs on a thread Python does not know; without this, every call creates and
+    destroys a thread state (strace: gettid + mmap + munmap per sample). PyGILState_Ensure without a
+    matching Release keeps it until the process exits (one per network thread).
+    """
+    ctypes.pythonapi.PyGILState_Ensure()
+
+
+def _recv(
+    endpoint: str,
+    udp_port: int,
+    count: int,
+    batching: bool,
+    timeout_s: float,
+    lowlatency: bool = False,
+    receiver: str = "thread",
+) -> dict:
+    """Receiver: a Zenoh subscriber and a UDP socket thread in one process, stamping arrivals.
+
+    Each arrival is kept as (latency [ns], CPU it was stamped on).
+    """
     import zenoh
 
     lat = {"zenoh": [], "udp": []}
@@ -78,7 +122,7 @@ def _recv(
         if seq == _STOP_SEQ:
             done[kind].set()
         else:
-            lat[kind].append(now - sent)
+            lat[kind].append((seq, now - sent, _getcpu()))
 
     def udp_loop(sock: socket.socket) -> None:
         while not done["udp"].is_set():
@@ -88,6 +132,9 @@ def _recv(
                 return
             arrival("udp", data, time.monotonic_ns())
 
+    def on_sample(sample) -> None:
+        arrival("zenoh", sample.attachment.to_bytes(), time.monotonic_ns())
+
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", udp_port))
     sock.settimeout(timeout_s)
@@ -96,11 +143,39 @@ def _recv(
     with zenoh.open(
         _zenoh_config(endpoint, listen=True, batching=batching, lowlatency=lowlatency)
     ) as session:
-        sub = session.declare_subscriber(
-            KEY, lambda sample: arrival("zenoh", sample.attachment.to_bytes(), time.monotonic_ns())
-        )
+        deadline = time.monotonic() + timeout_s
+        if receiver == "direct":
+            kept = threading.local()
+
+            def on_network_thread(sample) -> None:
+                if not getattr(kept, "done", False):
+                    _keep_thread_state()
+                    kept.done = True
+                on_sample(sample)
+
+            sub = session.declare_subscriber(KEY, zenoh.handlers.Callback(on_network_thread, indirect=False))
+        elif receiver == "fifo":
+            sub = session.declare_subscriber(KEY, zenoh.handlers.FifoChannel(256))
+        elif receiver == "queue":
+            q: queue.Queue = queue.Queue()
+            sub = session.declare_subscriber(
+                KEY, lambda sample: q.put((sample.attachment.to_bytes(), sample.payload.to_bytes()))
+            )
+        else:
+            sub = session.declare_subscriber(KEY, on_sample)
         print("READY", flush=True)
-        done["zenoh"].wait(timeout_s)
+        if receiver == "fifo":  # the main thread blocks in recv (GIL released) until a sample is queued
+            while not done["zenoh"].is_set() and time.monotonic() < deadline:
+                on_sample(sub.recv())
+        elif receiver == "queue":  # the control host's pattern: get with a timeout on the main thread
+            while not done["zenoh"].is_set() and time.monotonic() < deadline:
+                try:
+                    head, _ = q.get(timeout=0.033)
+                except queue.Empty:
+                    continue
+                arrival("zenoh", head, time.monotonic_ns())
+        else:
+            done["zenoh"].wait(timeout_s)
         done["udp"].wait(1.0)
         sub.undeclare()
     sock.close()
@@ -131,11 +206,17 @@ def _send(
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.1)
+        cpu = {"zenoh": [], "udp": []}
+        put_ns = []
         for seq in range(warmup + count):
             _HEAD.pack_into(datagram, 0, seq, time.monotonic_ns())
             udp.sendto(datagram, ("127.0.0.1", udp_port))
+            cpu["udp"].append(_getcpu())
             time.sleep(half_period_s)
-            pub.put(payload, attachment=_HEAD.pack(seq, time.monotonic_ns()))
+            t0 = time.monotonic_ns()
+            pub.put(payload, attachment=_HEAD.pack(seq, t0))
+            put_ns.append(time.monotonic_ns() - t0)
+            cpu["zenoh"].append(_getcpu())
             time.sleep(half_period_s)
         for _ in range(5):  # the stop markers may be lost (udp/ locator, raw UDP)
             _HEAD.pack_into(datagram, 0, _STOP_SEQ, 0)
@@ -143,12 +224,15 @@ def _send(
             pub.put(b"", attachment=_HEAD.pack(_STOP_SEQ, 0))
             time.sleep(0.02)
     udp.close()
-    return {}
+    return {"cpu": cpu, "put_ns": put_ns[warmup:]}
 
 
 def _child_main(argv: list[str]) -> int:
     spec = json.loads(argv[0])
     role = spec.pop("role")
+    cpu = spec.pop("cpu", None)
+    if cpu is not None:  # before zenoh starts its threads: they inherit the affinity
+        os.sched_setaffinity(0, {cpu})
     fn = {"recv": _recv, "send": _send}[role]
     out = fn(**spec)
     print("RESULT " + json.dumps(out), flush=True)
@@ -187,25 +271,46 @@ def _pair(recv_spec: dict, send_spec: dict, runtime: str | None, timeout_s: floa
         line = recv.stdout.readline()
         if not line.startswith("READY"):
             raise RuntimeError("bench receiver did not start")
-        _result(_spawn(send_spec, runtime), timeout_s)
-        return _result(recv, timeout_s)
+        sent = _result(_spawn(send_spec, runtime), timeout_s)
+        return {"recv": _result(recv, timeout_s), "send": sent}
     finally:
         if recv.poll() is None:
             recv.kill()
             recv.wait()
 
 
-def _stats(lat_ns: list[int], sent: int) -> dict:
-    if not lat_ns:
+def _stats(arrivals: list, sent: int, send_cpu: list[int] | None = None) -> dict:
+    """Latency statistics [us] of (seq, latency ns, receiver CPU) arrivals.
+
+    ``same_cpu_fraction``: share of samples stamped on the CPU the sender was on just after sending
+    (the receiving thread was woken on the sender's CPU, and ran once the sender slept).
+    """
+    if not arrivals:
         return {"median_us": None, "p99_us": None, "max_us": None, "received": 0, "sent": sent}
-    us = np.asarray(lat_ns, dtype=float) / 1e3
-    return {
+    us = np.asarray([a[1] for a in arrivals], dtype=float) / 1e3
+    out = {
         "median_us": round(float(np.median(us)), 1),
         "p99_us": round(float(np.percentile(us, 99)), 1),
         "max_us": round(float(us.max()), 1),
         "received": int(us.size),
         "sent": sent,
     }
+    if send_cpu:
+        same = [a[2] >= 0 and a[0] < len(send_cpu) and a[2] == send_cpu[a[0]] for a in arrivals]
+        out["same_cpu_fraction"] = round(sum(same) / len(same), 2)
+    return out
+
+
+def _layout_cpus(layout: str) -> tuple[int | None, int | None]:
+    """(sender CPU, receiver CPU) for a layout; None = not pinned."""
+    if layout == "free":
+        return None, None
+    cpus = sorted(os.sched_getaffinity(0))
+    if layout == "same-cpu":
+        return cpus[-1], cpus[-1]
+    if len(cpus) < 2:
+        raise ValueError("layout split-cpu needs 2 CPUs")
+    return cpus[0], cpus[-1]
 
 
 def measure(
@@ -220,8 +325,11 @@ def measure(
     congestion: str = "drop",
     batching: bool = True,
     lowlatency: bool = False,
+    receiver: str = "thread",
+    layout: str = "free",
 ) -> dict:
     """One UDP-floor run and one Zenoh run with the given settings; latencies [us]."""
+    send_cpu, recv_cpu = _layout_cpus(layout)
     timeout_s = 30.0 + (count + warmup) * period_us * 1e-6 * 3
     udp_port = _free_udp_port()
     endpoint = f"{locator}/127.0.0.1:{free_tcp_port() if locator == 'tcp' else _free_udp_port()}"
@@ -241,6 +349,8 @@ def measure(
             "batching": batching,
             "lowlatency": lowlatency,
             "timeout_s": timeout_s,
+            "receiver": receiver,
+            "cpu": recv_cpu,
         },
         {
             "role": "send",
@@ -251,12 +361,16 @@ def measure(
             "period_us": period_us,
             "tags": tags,
             "opts": opts,
+            "cpu": send_cpu,
         },
         _runtime_env(runtime),
         timeout_s,
     )
-    zen, udp = lat["zenoh"], lat["udp"]
-    z, u = _stats(zen, count), _stats(udp, count)
+    got, sent = lat["recv"], lat["send"]
+    z = _stats(got["zenoh"], count, sent["cpu"]["zenoh"])
+    u = _stats(got["udp"], count, sent["cpu"]["udp"])
+    if sent["put_ns"]:  # the publisher.put call itself, on the sender [us]
+        z["put_median_us"] = round(float(np.median(sent["put_ns"])) / 1e3, 1)
     ratio = round(z["median_us"] / u["median_us"], 2) if z["median_us"] and u["median_us"] else None
     return {
         "zenoh": z,
@@ -272,23 +386,32 @@ def measure(
             "runtime": runtime,
             "zenoh_runtime": _runtime_env(runtime) or "(zenoh default)",
             "clock": "CLOCK_MONOTONIC (time.monotonic_ns) in both processes",
+            "receiver": receiver,
+            "layout": layout,
             **opts,
         },
-        "machine": {"cpus": os.cpu_count(), "processor": cpu_model(), "python": platform.python_version()},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "processor": cpu_model(),
+            "python": platform.python_version(),
+            "load_avg_1min": round(os.getloadavg()[0], 2),
+        },
     }
 
 
-def repeated(repeat: int, **settings) -> dict:
-    """``measure`` ``repeat`` times; medians/p99s are the median over runs (this machine is noisy)."""
-    runs = [measure(**settings) for _ in range(max(1, repeat))]
+def aggregate(runs: list[dict]) -> dict:
+    """Several ``measure`` results of one setting: medians/p99s are the median over runs (noisy machine)."""
     if len(runs) == 1:
         return runs[0]
     out = dict(runs[-1])
     for kind in ("zenoh", "udp"):
-        vals = {
-            k: [r[kind][k] for r in runs if r[kind][k] is not None] for k in ("median_us", "p99_us", "max_us")
+        keys = ("median_us", "p99_us", "max_us", "put_median_us", "same_cpu_fraction")
+        vals = {k: [r[kind][k] for r in runs if r[kind].get(k) is not None] for k in keys}
+        out[kind] = {
+            k: (round(float(np.median(v)), 2 if k == "same_cpu_fraction" else 1) if v else None)
+            for k, v in vals.items()
+            if v or k in keys[:3]
         }
-        out[kind] = {k: (round(float(np.median(v)), 1) if v else None) for k, v in vals.items()}
         out[kind]["received"] = sum(r[kind]["received"] for r in runs)
         out[kind]["sent"] = sum(r[kind]["sent"] for r in runs)
     z, u = out["zenoh"], out["udp"]
@@ -298,9 +421,33 @@ def repeated(repeat: int, **settings) -> dict:
     out["goal_met"] = bool(
         out["median_ratio"] is not None and out["median_ratio"] <= 2.0 and z["p99_us"] <= 1000.0
     )
-    out["runs"] = [{"zenoh": r["zenoh"], "udp": r["udp"], "median_ratio": r["median_ratio"]} for r in runs]
+    out["runs"] = [
+        {
+            "zenoh": r["zenoh"],
+            "udp": r["udp"],
+            "median_ratio": r["median_ratio"],
+            "load_avg_1min": r["machine"]["load_avg_1min"],
+        }
+        for r in runs
+    ]
     out["settings"] = {**out["settings"], "repeat": len(runs)}
     return out
+
+
+def repeated(repeat: int, **settings) -> dict:
+    """``measure`` ``repeat`` times and aggregate."""
+    return aggregate([measure(**settings) for _ in range(max(1, repeat))])
+
+
+def sweep(repeat: int, base: dict, table=None) -> list[dict]:
+    """Every row of ``table`` (default SWEEP), interleaved: run r of every row before run r+1 of any,
+    so that a slow spell of the shared machine does not land on one row only."""
+    table = SWEEP if table is None else table
+    runs: dict[str, list[dict]] = {label: [] for label, _ in table}
+    for _ in range(max(1, repeat)):
+        for label, over in table:
+            runs[label].append(measure(**{**base, **over}))
+    return [{"label": label, **aggregate(runs[label])} for label, _ in table]
 
 
 def _runtime_env(runtime: str) -> str | None:
@@ -312,16 +459,39 @@ def _runtime_env(runtime: str) -> str | None:
     return runtime
 
 
-SWEEP = [  # (label, overrides): what each Zenoh knob buys, one at a time from the defaults
-    ("defaults", {"runtime": "default", "express": False, "priority": "data", "congestion": "block"}),
+SWEEP = [  # (label, overrides): what each Zenoh knob buys, one at a time
+    (
+        "defaults (default runtime, express off, DATA, BLOCK), tcp/",
+        {"runtime": "default", "express": False, "priority": "data", "congestion": "block"},
+    ),
     ("express", {"runtime": "default", "express": True, "priority": "data", "congestion": "block"}),
     ("express+rt+drop", {"runtime": "default"}),
-    ("low-latency runtime", {}),
-    ("low-latency runtime, udp/", {"locator": "udp"}),
-    ("low-latency runtime, lowlatency transport (QoS off)", {"lowlatency": True}),
-    ("low-latency runtime, lowlatency transport, udp/", {"lowlatency": True, "locator": "udp"}),
-    ("low-latency runtime, no batching", {"batching": False}),
+    ("+ low-latency runtime (the services' publisher settings)", {}),
+    ("+ udp/ locator (the services' feature link)", {"locator": "udp"}),
+    (
+        "udp/, receiver: callback -> queue.Queue -> main thread (control host)",
+        {"locator": "udp", "receiver": "queue"},
+    ),
+    ("udp/, receiver: FifoChannel, main thread recv()", {"locator": "udp", "receiver": "fifo"}),
+    ("udp/, receiver: direct callback (network thread)", {"locator": "udp", "receiver": "direct"}),
+    ("lowlatency transport (QoS off), tcp/", {"lowlatency": True}),
+    ("lowlatency transport, tcp/, direct callback", {"lowlatency": True, "receiver": "direct"}),
+    (
+        "lowlatency transport, udp/, direct callback",
+        {"lowlatency": True, "locator": "udp", "receiver": "direct"},
+    ),
+    (
+        "lowlatency, tcp/, direct, both on one CPU",
+        {"lowlatency": True, "receiver": "direct", "layout": "same-cpu"},
+    ),
+    (
+        "lowlatency, tcp/, direct, sender and receiver on 2 CPUs",
+        {"lowlatency": True, "receiver": "direct", "layout": "split-cpu"},
+    ),
+    ("services' settings, udp/, sender and receiver on 2 CPUs", {"locator": "udp", "layout": "split-cpu"}),
 ]
+# Not in the table: batching off (transport/link/tx/queue/batching/enabled: false) stalled delivery for
+# seconds and lost 95-98 % of the frames in zenoh 1.10.2; `--no-batching` still measures it.
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -343,7 +513,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--lowlatency", action="store_true", help="Zenoh lowlatency unicast transport (turns QoS off)"
     )
-    parser.add_argument("--sweep", action="store_true", help="run each setting of the sweep table")
+    parser.add_argument(
+        "--receiver",
+        choices=RECEIVERS,
+        default="thread",
+        help="how the subscriber hands samples to Python: thread (zenoh-python's callback thread, default), "
+        "queue (that callback -> queue.Queue -> main thread), fifo (FifoChannel, main thread recv), "
+        "direct (Callback(indirect=False), on the network thread)",
+    )
+    parser.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default="free",
+        help="free (scheduler places threads), same-cpu (both processes pinned to one CPU), "
+        "split-cpu (sender and receiver pinned to different CPUs, like two hosts)",
+    )
+    parser.add_argument(
+        "--sweep", action="store_true", help="run each setting of the sweep table, interleaved"
+    )
     parser.add_argument("--repeat", type=int, default=3, help="independent runs; report the median over runs")
 
 
@@ -360,10 +547,11 @@ def run(args: argparse.Namespace) -> int:
         "congestion": args.congestion,
         "batching": args.batching,
         "lowlatency": args.lowlatency,
+        "receiver": args.receiver,
+        "layout": args.layout,
     }
     if args.sweep:
-        results = [{"label": label, **repeated(args.repeat, **{**base, **over})} for label, over in SWEEP]
-        out: dict | list = results
+        out: dict | list = sweep(args.repeat, base)
     else:
         out = repeated(args.repeat, **base)
     if args.json:
@@ -372,8 +560,10 @@ def run(args: argparse.Namespace) -> int:
         for r in out if isinstance(out, list) else [out]:
             z, u = r["zenoh"], r["udp"]
             print(
-                f"{r.get('label', 'zenoh')}: zenoh median {z['median_us']} us p99 {z['p99_us']} us | "
-                f"udp median {u['median_us']} us p99 {u['p99_us']} us | ratio {r['median_ratio']}"
+                f"{r.get('label', 'zenoh')}: zenoh median {z['median_us']} us p99 {z['p99_us']} us "
+                f"(put {z.get('put_median_us')} us, same CPU {z.get('same_cpu_fraction')}) | "
+                f"udp median {u['median_us']} us p99 {u['p99_us']} us (same CPU {u.get('same_cpu_fraction')}) | "
+                f"ratio {r['median_ratio']}"
             )
     return 0
 
