@@ -39,6 +39,7 @@ from control_host.mpc_qp import StageShift, row_keys, solve_qp
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 ALIGNED_TEST = True
+RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
@@ -175,8 +176,15 @@ class GaussNewtonSqp:
         x_blocks = [built.idx_V] + [built.idx_occ[j] for j in range(self.M)]
         self.shift_keys = StageShift(built.idx_g_stage, x_blocks, self.n_g, built.lbx.shape[0])
 
-    def _polish(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Replace every certificate by the exact optimal one for x's V (in place, returns x)."""
+    def _polish(self, x: np.ndarray, p: np.ndarray, full: bool = True) -> np.ndarray:
+        """Replace the certificates by the exact optimal ones for x's V (in place, returns x).
+
+        ``full=False`` (trial points inside the SQP, whose far pairs carry a unit nu from the last
+        polish): a pair whose bound with its current nu is already >= d_min + SCREEN_MARGIN_PX keeps
+        that nu (xi, zeta recomputed, delta = 0: a valid certificate, and the exact distance is at least
+        as large, so the pair is far either way: same delta, same screening, same iterates); only the
+        others get the candidate search. Why: with 70 pairs (M = 10) the search is ~140 us per call,
+        with the ~13 near ones ~55 us."""
         if self.M == 0:
             return x
         G = self.geo(x, p)[0]  # (2, cols)
@@ -185,14 +193,30 @@ class GaussNewtonSqp:
         if self.uniform:  # all occluders with the same point count: one batched call
             nj = self.b.occ_points[0]
             lam = G[:, self.geo_cols[1].start : self.geo_cols[-1].stop].T.reshape(M * N, nj, 2)
-            nu, xi, zeta, delta = exact_certificates(np.tile(gam, (M, 1, 1)), lam, self.d_min)
-            x[self.b.idx_occ.reshape(M * N, 5)] = np.column_stack((nu, xi, zeta, delta))
+            idx = self.b.idx_occ.reshape(M * N, 5)
+            x[idx] = self._certify(np.tile(gam, (M, 1, 1)), lam, x[idx[:, :2]], full)
             return x
         for j, nj in enumerate(self.b.occ_points):
             lam = G[:, self.geo_cols[j + 1]].T.reshape(N, nj, 2)
-            nu, xi, zeta, delta = exact_certificates(gam, lam, self.d_min)
-            x[self.b.idx_occ[j]] = np.column_stack((nu, xi, zeta, delta))
+            x[self.b.idx_occ[j]] = self._certify(gam, lam, x[self.b.idx_occ[j][:, :2]], full)
         return x
+
+    def _final(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The returned iterate: all certificates exact (dual bounds = exact distances), V unchanged."""
+        return self._polish(x, p) if self.M * self.N >= RESTRICT_MIN_PAIRS else x
+
+    def _certify(self, gam, lam, nu_old, full: bool) -> np.ndarray:
+        """(S, 5) certificates (nu0, nu1, xi, zeta, delta) of S pairs (see _polish)."""
+        S = gam.shape[0]
+        if full or S < RESTRICT_MIN_PAIRS:
+            return np.column_stack(exact_certificates(gam, lam, self.d_min))
+        lo = np.min(np.einsum("spk,sk->sp", gam, nu_old), axis=1)
+        hi = np.max(np.einsum("spk,sk->sp", lam, nu_old), axis=1)
+        out = np.column_stack((nu_old, -lo, hi, np.zeros(S)))
+        need = np.flatnonzero(lo - hi < self.d_min + SCREEN_MARGIN_PX)
+        if need.shape[0]:
+            out[need] = np.column_stack(exact_certificates(gam[need], lam[need], self.d_min))
+        return out
 
     def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho):
         """Longer steps along an accepted full QP step d while the merit keeps decreasing.
@@ -207,7 +231,7 @@ class GaussNewtonSqp:
         for factor in EXTRAPOLATION_FACTORS:
             x_try = best.copy()
             x_try[var] = np.clip(xv + factor * d, lbx, ubx)
-            self._polish(x_try, p)
+            self._polish(x_try, p, full=False)
             phi, f, viol = self._merit(x_try, p, rho)
             if not (phi < phi_best and viol <= max(viol1, 1e-9)):
                 break
@@ -355,7 +379,7 @@ class GaussNewtonSqp:
                     else:  # every row screened: the unconstrained minimiser
                         d_s, mult, new_keys = np.linalg.solve(Hs, gs_), np.zeros(0), keys
                 except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
-                    return SqpOutcome(x, it, False, f"qp_failed: {exc}", ball, keys[:0], hot)
+                    return SqpOutcome(self._final(x, p), it, False, f"qp_failed: {exc}", ball, keys[:0], hot)
                 d = d_s * s
                 if keep is self._all_rows or self._satisfies(
                     d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
@@ -376,7 +400,7 @@ class GaussNewtonSqp:
             while True:
                 x_try = x.copy()
                 x_try[var] = np.clip(xv + alpha * d, lbx, ubx)
-                self._polish(x_try, p)
+                self._polish(x_try, p, full=False)
                 phi, f_try, viol = self._merit(x_try, p, rho)
                 if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
                     break
@@ -389,7 +413,7 @@ class GaussNewtonSqp:
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
             x = x_try
             if step <= self.tol_v:
-                return SqpOutcome(x, it, True, "converged", ball, act_keys, hot)
+                return SqpOutcome(self._final(x, p), it, True, "converged", ball, act_keys, hot)
             if time.perf_counter() > deadline:
-                return SqpOutcome(x, it, False, "time_cap", ball, act_keys, hot)
-        return SqpOutcome(x, self.max_iter, False, "max_iter", ball, act_keys, hot)
+                return SqpOutcome(self._final(x, p), it, False, "time_cap", ball, act_keys, hot)
+        return SqpOutcome(self._final(x, p), self.max_iter, False, "max_iter", ball, act_keys, hot)
