@@ -39,6 +39,7 @@ from control_host.mpc_qp import StageShift, row_keys, solve_qp
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 ALIGNED_TEST = True
+ADD_CROSSED_PAIRS = True  # a rejected full step that crossed screened pairs is re-solved with them
 RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
@@ -141,6 +142,21 @@ def exact_certificates(gam: np.ndarray, lam: np.ndarray, d_min: float):
     zeta = np.where(sep, hi[rows, best], 0.0)
     delta = np.clip(d_min + xi + zeta, 0.0, d_min)
     return nu, xi, zeta, delta
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One QP step of the SQP at an iterate (see GaussNewtonSqp._qp_step)."""
+
+    d: np.ndarray  # step in the QP's variables
+    var: np.ndarray  # their indices in x
+    xv: np.ndarray  # their values at the iterate
+    lbx: np.ndarray
+    ubx: np.ndarray
+    ball_mult: np.ndarray  # (K,) multipliers of ||nu||^2 <= 1 of the QP's pairs
+    max_mult: float  # largest |multiplier| (penalty parameter of the merit)
+    active_keys: np.ndarray  # row keys active at the QP's solution
+    hot: bool  # solved by the hot-started active set
 
 
 @dataclass(frozen=True)
@@ -291,6 +307,82 @@ class GaussNewtonSqp:
         viol = np.sum(np.maximum(b.lbg - g, 0.0)) + np.sum(np.maximum(g - b.ubg, 0.0))
         return float(r @ r) + rho * viol, float(r @ r), viol
 
+    def _qp_step(self, x, p, near, ball, act_keys) -> _Step | str:
+        """Build and solve the QP at x with the (occluder, stage) pairs ``near`` (K, 2); the error text
+        if the linearised constraints are inconsistent."""
+        b, N = self.b, self.N
+        nV = 6 * N
+        var = np.concatenate([b.idx_V.ravel()] + [b.idx_occ[j, n] for j, n in near])
+        pair_rows = [self.blk_rows[j][n] for j, n in near]
+        rows = np.concatenate([self.fov_rows] + pair_rows)
+        ball_pos = self.fov_rows.shape[0] + np.cumsum([0] + [r_.shape[0] for r_ in pair_rows])[1:] - 2
+        r, Jr, gf, Jgf = self.gn(x, p)  # residuals of (19a) and their Jacobian in V only
+        r = r.ravel()
+        nf, nv = self.fov_rows.shape[0], var.shape[0]
+        gs = np.empty(rows.shape[0])
+        gs[:nf] = gf.ravel()
+        Jg_s = np.zeros((rows.shape[0], nv))
+        Jg_s[:nf, :nV] = Jgf
+        evaluated = {}
+        at = nf
+        for k, (j, n) in enumerate(near):  # only occluders with a near stage are evaluated
+            if j not in evaluated:
+                gj, Jj = self.gb[j](x, p)
+                evaluated[j] = (gj.ravel(), Jj)
+            gj, Jj = evaluated[j]
+            w = self.blk_rows[j].shape[1]
+            sl = slice(n * w, (n + 1) * w)
+            gs[at : at + w] = gj[sl]
+            Jg_s[at : at + w, :nV] = Jj[sl, :nV]
+            Jg_s[at : at + w, nV + 5 * k : nV + 5 * k + 5] = Jj[sl, nV + 5 * n : nV + 5 * n + 5]
+            at += w
+        H = np.zeros((nv, nv))
+        H[:nV, :nV] = 2.0 * Jr.T @ Jr
+        grad = np.zeros(nv)
+        grad[:nV] = 2.0 * Jr.T @ r
+        hd = np.zeros(nv)
+        for k, (j, n) in enumerate(near):
+            base = nV + 5 * k
+            hd[base : base + 2] = PROX_NU + 2.0 * ball[j, n]
+            hd[base + 2 : base + 4] = PROX_XZ
+            hd[base + 4] = 2.0 * self.p_slack  # p delta^2: Hessian 2p, gradient 2p delta
+            grad[base + 4] = 2.0 * self.p_slack * x[b.idx_occ[j, n, 4]]
+        H[np.diag_indices_from(H)] += hd
+        lbg, ubg = b.lbg[rows], b.ubg[rows]
+        lo, hi = np.isfinite(lbg), np.isfinite(ubg)
+        xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
+        blo, bhi = np.isfinite(lbx), np.isfinite(ubx)
+        keep = self._screen_rows(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf)
+        s = 1.0 / np.sqrt(np.diag(H))  # Jacobi scaling d = s * d_s
+        Hs, gs_ = H * s[:, None] * s[None, :], -grad * s
+        while True:
+            k_lo, k_hi, k_blo, k_bhi = keep
+            C = np.vstack((Jg_s[k_lo], -Jg_s[k_hi], eye_rows(nv, k_blo), -eye_rows(nv, k_bhi)))
+            c = np.concatenate(
+                (lbg[k_lo] - gs[k_lo], gs[k_hi] - ubg[k_hi], lbx[k_blo] - xv[k_blo], xv[k_bhi] - ubx[k_bhi])
+            )
+            keys = row_keys(rows, var, keep, self.n_g)
+            guess = None if act_keys is None else np.flatnonzero(np.isin(keys, act_keys))
+            hot = False
+            try:
+                if C.shape[0]:
+                    qs = solve_qp(Hs, gs_, C * s[None, :], c, guess)
+                    d_s, mult, new_keys, hot = qs.x, qs.mult, keys[qs.active], qs.hot
+                else:  # every row screened: the unconstrained minimiser
+                    d_s, mult, new_keys = np.linalg.solve(Hs, gs_), np.zeros(0), keys
+            except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
+                return f"qp_failed: {exc}"
+            d = d_s * s
+            if keep is self._all_rows or self._satisfies(d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi):
+                break
+            keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
+        # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
+        n_lo = np.count_nonzero(k_lo)
+        hi_idx = np.flatnonzero(k_hi)
+        y_hi = np.zeros(rows.shape[0])
+        y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
+        return _Step(d, var, xv, lbx, ubx, y_hi[ball_pos], float(np.max(np.abs(mult), initial=0.0)), new_keys, hot)
+
     def solve(
         self,
         x0: np.ndarray,
@@ -311,100 +403,42 @@ class GaussNewtonSqp:
         for it in range(1, self.max_iter + 1):
             # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
             bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
-            near = np.argwhere(bound < self.d_min + SCREEN_MARGIN_PX)
-            var = np.concatenate([b.idx_V.ravel()] + [b.idx_occ[j, n] for j, n in near])
-            pair_rows = [self.blk_rows[j][n] for j, n in near]
-            rows = np.concatenate([self.fov_rows] + pair_rows)
-            ball_pos = self.fov_rows.shape[0] + np.cumsum([0] + [r_.shape[0] for r_ in pair_rows])[1:] - 2
-            r, Jr, gf, Jgf = self.gn(x, p)  # residuals of (19a) and their Jacobian in V only
-            r = r.ravel()
-            nf, nv = self.fov_rows.shape[0], var.shape[0]
-            gs = np.empty(rows.shape[0])
-            gs[:nf] = gf.ravel()
-            Jg_s = np.zeros((rows.shape[0], nv))
-            Jg_s[:nf, : 6 * N] = Jgf
-            evaluated = {}
-            at = nf
-            for k, (j, n) in enumerate(near):  # only occluders with a near stage are evaluated
-                if j not in evaluated:
-                    gj, Jj = self.gb[j](x, p)
-                    evaluated[j] = (gj.ravel(), Jj)
-                gj, Jj = evaluated[j]
-                w = self.blk_rows[j].shape[1]
-                sl = slice(n * w, (n + 1) * w)
-                gs[at : at + w] = gj[sl]
-                Jg_s[at : at + w, : 6 * N] = Jj[sl, : 6 * N]
-                Jg_s[at : at + w, 6 * N + 5 * k : 6 * N + 5 * k + 5] = Jj[
-                    sl, 6 * N + 5 * n : 6 * N + 5 * n + 5
-                ]
-                at += w
-            nV = 6 * N
-            H = np.zeros((nv, nv))
-            H[:nV, :nV] = 2.0 * Jr.T @ Jr
-            grad = np.zeros(nv)
-            grad[:nV] = 2.0 * Jr.T @ r
-            hd = np.zeros(nv)
-            for k, (j, n) in enumerate(near):
-                base = nV + 5 * k
-                hd[base : base + 2] = PROX_NU + 2.0 * ball[j, n]
-                hd[base + 2 : base + 4] = PROX_XZ
-                hd[base + 4] = 2.0 * self.p_slack  # p delta^2: Hessian 2p, gradient 2p delta
-                grad[base + 4] = 2.0 * self.p_slack * x[b.idx_occ[j, n, 4]]
-            H[np.diag_indices_from(H)] += hd
-            lbg, ubg = b.lbg[rows], b.ubg[rows]
-            lo, hi = np.isfinite(lbg), np.isfinite(ubg)
-            xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
-            blo, bhi = np.isfinite(lbx), np.isfinite(ubx)
-            keep = self._screen_rows(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf)
-            s = 1.0 / np.sqrt(np.diag(H))  # Jacobi scaling d = s * d_s
-            Hs, gs_ = H * s[:, None] * s[None, :], -grad * s
+            in_qp = bound < self.d_min + SCREEN_MARGIN_PX
+            retried = not ADD_CROSSED_PAIRS
             while True:
-                k_lo, k_hi, k_blo, k_bhi = keep
-                C = np.vstack((Jg_s[k_lo], -Jg_s[k_hi], eye_rows(nv, k_blo), -eye_rows(nv, k_bhi)))
-                c = np.concatenate(
-                    (
-                        lbg[k_lo] - gs[k_lo],
-                        gs[k_hi] - ubg[k_hi],
-                        lbx[k_blo] - xv[k_blo],
-                        xv[k_bhi] - ubx[k_bhi],
-                    )
-                )
-                keys = row_keys(rows, var, keep, self.n_g)
-                guess = None if act_keys is None else np.flatnonzero(np.isin(keys, act_keys))
-                try:
-                    if C.shape[0]:
-                        qs = solve_qp(Hs, gs_, C * s[None, :], c, guess)
-                        d_s, mult, new_keys = qs.x, qs.mult, keys[qs.active]
-                        hot += qs.hot
-                    else:  # every row screened: the unconstrained minimiser
-                        d_s, mult, new_keys = np.linalg.solve(Hs, gs_), np.zeros(0), keys
-                except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
-                    return SqpOutcome(self._final(x, p), it, False, f"qp_failed: {exc}", ball, keys[:0], hot)
-                d = d_s * s
-                if keep is self._all_rows or self._satisfies(
-                    d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
-                ):
+                near = np.argwhere(in_qp)
+                st = self._qp_step(x, p, near, ball, act_keys)
+                if isinstance(st, str):
+                    return SqpOutcome(self._final(x, p), it, False, st, ball, np.zeros(0, np.intp), hot)
+                rho_try = max(rho, 1.5 * st.max_mult)
+                phi0 = f_x + rho_try * viol_x  # merit of the current iterate (its f, viol are cached)
+                x_try = x.copy()
+                x_try[st.var] = np.clip(st.xv + st.d, st.lbx, st.ubx)
+                self._polish(x_try, p, full=False)
+                phi, f_try, viol = self._merit(x_try, p, rho_try)
+                if retried or phi <= phi0 + 1e-9 * abs(phi0):
                     break
-                keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
-            act_keys = new_keys
-            rho = max(rho, 1.5 * float(np.max(np.abs(mult), initial=0.0)))
-            # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
-            n_lo = np.count_nonzero(k_lo)
-            hi_idx = np.flatnonzero(k_hi)
-            y_hi = np.zeros(rows.shape[0])
-            y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
+                # the full step was rejected: if it carried screened pairs below their margin, their
+                # constraints were missing from the QP -- solve it again with them (once) rather than
+                # backtracking along a step that ignored them
+                crossed = ~in_qp & (-x_try[b.idx_occ[:, :, 2]] - x_try[b.idx_occ[:, :, 3]] < self.d_min + SCREEN_MARGIN_PX)
+                retried = True
+                if not crossed.any():
+                    break
+                in_qp = in_qp | crossed
+            rho = rho_try
+            hot += st.hot
+            act_keys = st.active_keys
             for k, (j, n) in enumerate(near):
-                ball[j, n] = y_hi[ball_pos[k]]
-            phi0 = f_x + rho * viol_x  # merit of the current iterate (its f, viol are cached)
+                ball[j, n] = st.ball_mult[k]
+            d, var, xv, lbx, ubx = st.d, st.var, st.xv, st.lbx, st.ubx
             alpha = 1.0
-            while True:
+            while not (phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3):
+                alpha *= 0.5
                 x_try = x.copy()
                 x_try[var] = np.clip(xv + alpha * d, lbx, ubx)
                 self._polish(x_try, p, full=False)
                 phi, f_try, viol = self._merit(x_try, p, rho)
-                if phi <= phi0 + 1e-9 * abs(phi0) or alpha < 1e-3:
-                    break
-                alpha *= 0.5
             dV = d[: 6 * N]
             if alpha == 1.0 and self.extrapolate and it >= EXTRAPOLATE_FROM_ITER and self._aligned(dV, d_prev):
                 x_try, f_try, viol = self._extrapolate(x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho)
