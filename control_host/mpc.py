@@ -28,9 +28,10 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.scenario import MpcSpec
+from control_host.mpc_fn import limit_blas_threads
 from control_host.mpc_model import centred, propagate_np
 from control_host.mpc_problem import N0, Built, ProblemConfig, build_fast, build_reference, param_layout
-from control_host.mpc_sqp import GaussNewtonSqp, limit_blas_threads
+from control_host.mpc_sqp import GaussNewtonSqp
 from control_host.mpc_warm import ball_guess, initial_guess, predict_occluders, propagate_objects, shift
 
 ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -268,7 +269,13 @@ class Mpc:
         )
         same = warm and self._prev["prob"] is prob and self._prev["ids"] == ids
         x, g, f, lam_x, lam_g, status, iters, how = self._run(
-            prob, x0, lam_x0, lam_g0, par, ball_guess(self._prev, ids, N), self._prev["active"] if same else None
+            prob,
+            x0,
+            lam_x0,
+            lam_g0,
+            par,
+            ball_guess(self._prev, ids, N),
+            self._prev["active"] if same else None,
         )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)

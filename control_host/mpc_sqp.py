@@ -4,28 +4,24 @@ Why: IPOPT costs ~1.5 ms per iteration on this 2-core machine whatever the probl
 its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
 
 * The cost (19a) + p sum delta^2 is a sum of squares r(x)^T r(x): the Gauss-Newton Hessian
-  2 J_r^T J_r is positive semidefinite. The only constraint curvature kept is that of the convex
-  ball ||nu||^2 <= 1 (2 y_ball I, PSD, y_ball from the previous QP): it stops nu from sliding along
-  the tangent of the linearised ball. A tiny proximal term makes the QP strictly convex in xi, zeta.
-  Each iteration is one dense strictly convex QP solved by quadprog (Goldfarb-Idnani).
+  2 J_r^T J_r is positive semidefinite (J_r over V only; the slack residuals add 2p I). The only
+  constraint curvature kept is that of the convex ball ||nu||^2 <= 1 (2 y_ball I, y_ball from the
+  previous QP). A tiny proximal term makes the QP strictly convex in xi, zeta. Each iteration is one
+  dense strictly convex QP (control_host/mpc_qp.py: hot-started from the previous QP's active set,
+  KKT-checked, quadprog when the guess is wrong).
 * After every step the certificates are replaced by the *exact optimal* ones for the new V
-  (:func:`exact_certificates`): for two convex point sets the best dual direction nu of (18) is a
-  vertex-vertex direction or an edge normal, so the maximum of -xi-zeta over those candidates is the
-  exact distance (strong duality), and xi = -min Gamma^T nu, zeta = max Lambda^T nu, delta =
-  clip(d_min + xi + zeta, 0, d_min) satisfy (19e)-(19g) and (20) exactly. Certificates thus never
-  violate the constraints, whatever the SQP's accuracy. The step is accepted by backtracking on
-  f + rho * (FOV violation).
-* Screening (deliberately inactive constraints, not a different problem): occluder blocks whose exact
-  certificate has delta = 0 with a margin at every stage are left out of the QP (their constraints
-  are satisfied with zero multipliers, so a KKT point of the reduced problem plus these certificates
-  is a KKT point of (19)); a block enters the QP as soon as its margin drops below SCREEN_MARGIN_PX.
-* CasADi functions are called through zero-copy buffers (a plain call costs ~80 us in conversions).
+  (control_host/mpc_certificates.py), so they never violate (19e)-(19g), (20), whatever the SQP's
+  accuracy. The step is accepted by backtracking on f + rho * (FOV violation).
+* Screening (deliberately inactive constraints, not a different problem): (occluder, stage) pairs
+  whose exact bound exceeds d_min + SCREEN_MARGIN_PX are left out of the QP (their certificates are
+  feasible with delta = 0, so their multipliers are zero at a KKT point of (19)); a pair enters as
+  soon as it comes within the margin, and a rejected full step that carried left-out pairs below the
+  margin is solved again with them. Far-from-active FOV rows / twist bounds are left out too (full
+  QP re-solved if the reduced step violates one of them).
 * Worst cases (docs/benchmarks.md ## mpc): where an occluder is being passed the Gauss-Newton steps
-  shrink geometrically (linear convergence); from the 3rd iteration on an accepted full step is
-  extrapolated (2x, 4x, merit-checked), and far-from-active FOV rows / twist bounds are left out of the
-  QP (full QP re-solved if the reduced step violates one of them).
+  shrink geometrically (linear convergence); from the 3rd iteration on a full step that continues the
+  previous one is extrapolated (2x, 4x, merit-checked).
 """
-
 from __future__ import annotations
 
 import time
@@ -33,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control_host.mpc_certificates import exact_certificates
+from control_host.mpc_fn import FnBuffer
 from control_host.mpc_problem import N0, Built
 from control_host.mpc_qp import StageShift, row_keys, solve_qp
 
@@ -53,95 +51,11 @@ SCREEN_MARGIN_PX = (
 )
 
 
-def limit_blas_threads(n: int = 1) -> bool:
-    """Limit numpy's bundled OpenBLAS to n threads (what threadpoolctl does, without the dependency).
-
-    Why: the SQP multiplies many small matrices; with the default thread pool OpenBLAS's worker
-    threads fight for the 2 shared cores and a solve takes ~3x longer (measured 30 -> 11 ms CPU)."""
-    import ctypes
-    import glob
-    import os
-
-    libs = glob.glob(
-        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so")
-    )
-    for path in libs:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for sym in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads"):
-            fn = getattr(lib, sym, None)
-            if fn is not None:
-                fn(ctypes.c_int(n))
-                return True
-    return False
-
-
-class FnBuffer:
-    """Zero-copy evaluation of a CasADi Function with numpy inputs/outputs (dense outputs)."""
-
-    def __init__(self, fn, n_in: int):
-        self.buf, self.ev = fn.buffer()
-        self.out = []
-        for k in range(fn.n_out()):
-            sp = fn.sparsity_out(k)
-            o = np.zeros((sp.size2(), sp.size1()))  # CasADi is column-major: store transposed
-            self.buf.set_res(k, memoryview(o))
-            self.out.append(o)
-        self.args = [None] * n_in
-
-    def __call__(self, *args):
-        for k, a in enumerate(args):
-            a = np.ascontiguousarray(a, dtype=float)
-            self.args[k] = a  # keep alive
-            self.buf.set_arg(k, memoryview(a))
-        self.ev()
-        return [o.T for o in self.out]
-
-
 def eye_rows(n: int, mask: np.ndarray) -> np.ndarray:
     """Rows of the n x n identity selected by a boolean mask."""
     out = np.zeros((int(np.count_nonzero(mask)), n))
     out[np.arange(out.shape[0]), np.flatnonzero(mask)] = 1.0
     return out
-
-
-_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    if n not in _PAIRS:
-        _PAIRS[n] = np.triu_indices(n, 1)
-    return _PAIRS[n]
-
-
-def exact_certificates(gam: np.ndarray, lam: np.ndarray, d_min: float):
-    """Optimal certificates of (18) for S (occluder, stage) pairs. gam (S,N0,2), lam (S,Nj,2) [px].
-    Returns nu (S,2), xi (S,), zeta (S,), delta (S,) with -xi-zeta = exact distance (0 if overlapping).
-
-    Candidate directions: every vertex-vertex difference and both normals of every pair within each
-    set (this contains every edge normal of both hulls); the optimum of (18) is one of them."""
-    S = gam.shape[0]
-    diff = (gam[:, :, None, :] - lam[:, None, :, :]).reshape(S, -1, 2)
-    ig, jg = _pairs(gam.shape[1])
-    il, jl = _pairs(lam.shape[1])
-    e = np.concatenate((gam[:, jg] - gam[:, ig], lam[:, jl] - lam[:, il]), axis=1)
-    normal = np.stack((-e[..., 1], e[..., 0]), axis=-1)
-    c = np.concatenate((diff, normal, -normal), axis=1)
-    c /= np.maximum(np.sqrt(c[..., 0] ** 2 + c[..., 1] ** 2), 1e-12)[..., None]
-    lo = np.min(gam @ c.transpose(0, 2, 1), axis=1)  # (S, C): min_i gamma_i . nu
-    hi = np.max(lam @ c.transpose(0, 2, 1), axis=1)  # max_l lambda_l . nu
-    val = lo - hi
-    best = np.argmax(val, axis=1)
-    rows = np.arange(S)
-    bound = val[rows, best]
-    sep = bound > 0.0
-    nu = c[rows, best] * sep[:, None]  # overlapping: the trivial certificate nu = 0 (bound 0)
-    xi = np.where(sep, -lo[rows, best], 0.0)
-    zeta = np.where(sep, hi[rows, best], 0.0)
-    delta = np.clip(d_min + xi + zeta, 0.0, d_min)
-    return nu, xi, zeta, delta
 
 
 @dataclass(frozen=True)
@@ -373,7 +287,9 @@ class GaussNewtonSqp:
             except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
                 return f"qp_failed: {exc}"
             d = d_s * s
-            if keep is self._all_rows or self._satisfies(d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi):
+            if keep is self._all_rows or self._satisfies(
+                d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
+            ):
                 break
             keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
         # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
@@ -381,7 +297,9 @@ class GaussNewtonSqp:
         hi_idx = np.flatnonzero(k_hi)
         y_hi = np.zeros(rows.shape[0])
         y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
-        return _Step(d, var, xv, lbx, ubx, y_hi[ball_pos], float(np.max(np.abs(mult), initial=0.0)), new_keys, hot)
+        return _Step(
+            d, var, xv, lbx, ubx, y_hi[ball_pos], float(np.max(np.abs(mult), initial=0.0)), new_keys, hot
+        )
 
     def solve(
         self,
@@ -421,7 +339,9 @@ class GaussNewtonSqp:
                 # the full step was rejected: if it carried screened pairs below their margin, their
                 # constraints were missing from the QP -- solve it again with them (once) rather than
                 # backtracking along a step that ignored them
-                crossed = ~in_qp & (-x_try[b.idx_occ[:, :, 2]] - x_try[b.idx_occ[:, :, 3]] < self.d_min + SCREEN_MARGIN_PX)
+                crossed = ~in_qp & (
+                    -x_try[b.idx_occ[:, :, 2]] - x_try[b.idx_occ[:, :, 3]] < self.d_min + SCREEN_MARGIN_PX
+                )
                 retried = True
                 if not crossed.any():
                     break
@@ -440,7 +360,12 @@ class GaussNewtonSqp:
                 self._polish(x_try, p, full=False)
                 phi, f_try, viol = self._merit(x_try, p, rho)
             dV = d[: 6 * N]
-            if alpha == 1.0 and self.extrapolate and it >= EXTRAPOLATE_FROM_ITER and self._aligned(dV, d_prev):
+            if (
+                alpha == 1.0
+                and self.extrapolate
+                and it >= EXTRAPOLATE_FROM_ITER
+                and self._aligned(dV, d_prev)
+            ):
                 x_try, f_try, viol = self._extrapolate(x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho)
             d_prev = dV if alpha == 1.0 else None
             f_x, viol_x = f_try, viol
