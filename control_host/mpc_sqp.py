@@ -22,6 +22,7 @@ its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
   shrink geometrically (linear convergence); from the 3rd iteration on a full step that continues the
   previous one is extrapolated (2x, 4x, merit-checked).
 """
+
 from __future__ import annotations
 
 import time
@@ -37,13 +38,16 @@ from control_host.mpc_qp import StageShift, row_keys, solve_qp
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 ALIGNED_TEST = True
+QUAD_EXTRAPOLATION = True  # extrapolate to the merit parabola's minimiser (else EXTRAPOLATION_FACTORS)
+QUAD_T_MAX = 8.0  # longest extrapolated step [multiples of the QP step]
+QUAD_T_MIN = 1.25  # shorter minimisers are not tried (one polish + merit each)
 ADD_CROSSED_PAIRS = True  # a rejected full step that crossed screened pairs is re-solved with them
 RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
 EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps)
-EXTRAPOLATION_FACTORS = (2.0, 4.0)  # longer steps tried along an accepted full step (see _extrapolate)
+EXTRAPOLATION_FACTORS = (2.0, 4.0)  # fixed longer steps (QUAD_EXTRAPOLATION = False; see _extrapolate)
 EXTRAPOLATE_MIN_COS = 0.9  # ... only if it points the way of the previous full step (cosine) ...
 EXTRAPOLATE_MIN_RATIO = 0.3  # ... and is not much shorter than it (fast convergence: nothing to gain)
 SCREEN_MARGIN_PX = (
@@ -71,6 +75,7 @@ class _Step:
     max_mult: float  # largest |multiplier| (penalty parameter of the merit)
     active_keys: np.ndarray  # row keys active at the QP's solution
     hot: bool  # solved by the hot-started active set
+    slope: float = 0.0  # directional derivative of the cost along d (grad . d)
 
 
 @dataclass(frozen=True)
@@ -148,17 +153,17 @@ class GaussNewtonSqp:
             out[need] = np.column_stack(exact_certificates(gam[need], lam[need], self.d_min))
         return out
 
-    def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho):
+    def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho, factors=EXTRAPOLATION_FACTORS):
         """Longer steps along an accepted full QP step d while the merit keeps decreasing.
 
         Why: where an occluder is being passed the Gauss-Newton model (no curvature of the distance
         in the rotation of nu) under-predicts the step: successive full steps point the same way and
-        shrink by a factor ~0.6, i.e. linear convergence over 15-30 iterations. Trying 2x, 4x the step
-        (accepted only if the merit is lower and no constraint gets more violated) follows that valley
-        in a few iterations. The QP, the certificates and the stopping test are unchanged, so a
+        shrink by a factor ~0.6, i.e. linear convergence over 15-30 iterations. Trying longer steps
+        (see _factors; accepted only if the merit is lower and no constraint gets more violated)
+        follows that valley in a few iterations. The QP, the certificates and the stopping test are unchanged, so a
         converged point is the same KKT point of (19)."""
         best, phi_best, f_best, viol_best = x1, phi1, f1, viol1
-        for factor in EXTRAPOLATION_FACTORS:
+        for factor in factors:
             x_try = best.copy()
             x_try[var] = np.clip(xv + factor * d, lbx, ubx)
             self._polish(x_try, p, full=False)
@@ -167,6 +172,18 @@ class GaussNewtonSqp:
                 break
             best, phi_best, f_best, viol_best = x_try, phi, f, viol
         return best, f_best, viol_best
+
+    @staticmethod
+    def _factors(phi0: float, phi1: float, slope: float) -> tuple[float, ...]:
+        """Step lengths to try beyond an accepted full step: the minimiser t* of the parabola through
+        the merit at t = 0 (value phi0, slope = grad . d) and t = 1 (phi1), and 2 t*; none if t* is
+        close to 1. Why not fixed 2x, 4x: measured, t* reaches the valley's minimum in one try (M = 3
+        states 102 / 188: 19 -> 17 / 12 -> 10 iterations to convergence)."""
+        if not QUAD_EXTRAPOLATION:
+            return EXTRAPOLATION_FACTORS
+        curv = 2.0 * (phi1 - phi0 - slope)  # phi(t) ~ phi0 + slope t + curv t^2 / 2
+        t_star = QUAD_T_MAX if curv <= 0.0 else min(-slope / curv, QUAD_T_MAX)
+        return (t_star, 2.0 * t_star) if t_star > QUAD_T_MIN else ()
 
     @staticmethod
     def _aligned(d, d_prev) -> bool:
@@ -297,9 +314,8 @@ class GaussNewtonSqp:
         hi_idx = np.flatnonzero(k_hi)
         y_hi = np.zeros(rows.shape[0])
         y_hi[hi_idx] = mult[n_lo : n_lo + hi_idx.shape[0]]
-        return _Step(
-            d, var, xv, lbx, ubx, y_hi[ball_pos], float(np.max(np.abs(mult), initial=0.0)), new_keys, hot
-        )
+        max_mult = float(np.max(np.abs(mult), initial=0.0))
+        return _Step(d, var, xv, lbx, ubx, y_hi[ball_pos], max_mult, new_keys, hot, float(grad @ d))
 
     def solve(
         self,
@@ -366,7 +382,11 @@ class GaussNewtonSqp:
                 and it >= EXTRAPOLATE_FROM_ITER
                 and self._aligned(dV, d_prev)
             ):
-                x_try, f_try, viol = self._extrapolate(x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho)
+                factors = self._factors(phi0, phi, st.slope)
+                if factors:
+                    x_try, f_try, viol = self._extrapolate(
+                        x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho, factors
+                    )
             d_prev = dV if alpha == 1.0 else None
             f_x, viol_x = f_try, viol
             step = float(np.max(np.abs(x_try[b.idx_V] - x[b.idx_V]), initial=0.0))
