@@ -113,6 +113,7 @@ class Built:
     idx_lam: list | None = None  # reference: per occluder (N, N0) indices of lambda
     idx_mu: list | None = None  # reference: per occluder (N, Nj) indices of mu
     slack_penalty: float = 0.0  # p of Remark 2 (the SQP adds the slack residuals' 2p I itself)
+    cfg: ProblemConfig | None = None  # what it was built from (the SQP's merit uses the weights)
 
 
 def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -213,6 +214,7 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
         fr,
         geo,
         slack_penalty=cfg.slack_penalty,
+        cfg=cfg,
     )
 
 

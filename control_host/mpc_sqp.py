@@ -32,7 +32,7 @@ import numpy as np
 
 from control_host.mpc_certificates import exact_certificates
 from control_host.mpc_fn import FnBuffer
-from control_host.mpc_problem import N0, Built
+from control_host.mpc_problem import N0, Built, param_layout
 from control_host.mpc_qp import StageShift, row_keys, solve_qp
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
@@ -110,19 +110,27 @@ class GaussNewtonSqp:
         self.n_g = built.lbg.shape[0]
         x_blocks = [built.idx_V] + [built.idx_occ[j] for j in range(self.M)]
         self.shift_keys = StageShift(built.idx_g_stage, x_blocks, self.n_g, built.lbx.shape[0])
+        # merit from the polished points (see _merit): weights of the residuals of (19a) and Remark 2
+        cfg, N = built.cfg, self.N
+        self.w_stage = np.sqrt(np.r_[np.full(N, cfg.q), cfg.q_terminal])  # stages 0..N
+        self.sqrt_r = np.tile(np.sqrt(np.asarray(cfg.r)), N)  # vec(V) is stage-major (N, 6)
+        lay = param_layout(N, built.occ_points)
+        self.lay_tgt, self.lay_des = lay["tgt_uv"], lay["desired"]
+        self.fov_lo, self.fov_hi = built.lbg[fov], built.ubg[fov]
+        self._G = None  # the points of the last polished x (2, cols) [px]
 
     def _polish(self, x: np.ndarray, p: np.ndarray, full: bool = True) -> np.ndarray:
         """Replace the certificates by the exact optimal ones for x's V (in place, returns x).
 
-        ``full=False`` (trial points inside the SQP, whose far pairs carry a unit nu from the last
-        polish): a pair whose bound with its current nu is already >= d_min + SCREEN_MARGIN_PX keeps
-        that nu (xi, zeta recomputed, delta = 0: a valid certificate, and the exact distance is at least
+        ``full=False`` (trial points inside the SQP): a pair whose bound with its current nu (scaled
+        into the unit ball) is already >= d_min + SCREEN_MARGIN_PX keeps that nu (xi, zeta
+        recomputed, delta = 0: a valid certificate, and the exact distance is at least
         as large, so the pair is far either way: same delta, same screening, same iterates); only the
         others get the candidate search. Why: with 70 pairs (M = 10) the search is ~140 us per call,
         with the ~13 near ones ~55 us."""
+        G = self._G = self.geo(x, p)[0]  # (2, cols); _merit uses it too
         if self.M == 0:
             return x
-        G = self.geo(x, p)[0]  # (2, cols)
         N, M = self.N, self.M
         gam = G[:, self.geo_cols[0]].T.reshape(N, N0, 2)
         if self.uniform:  # all occluders with the same point count: one batched call
@@ -145,6 +153,8 @@ class GaussNewtonSqp:
         S = gam.shape[0]
         if full or S < RESTRICT_MIN_PAIRS:
             return np.column_stack(exact_certificates(gam, lam, self.d_min))
+        # a pair the last QP step moved has ||nu|| slightly off 1: scaled into the ball it stays valid
+        nu_old = nu_old / np.maximum(1.0, np.sqrt(np.sum(nu_old * nu_old, axis=1)))[:, None]
         lo = np.min(np.einsum("spk,sk->sp", gam, nu_old), axis=1)
         hi = np.max(np.einsum("spk,sk->sp", lam, nu_old), axis=1)
         out = np.column_stack((nu_old, -lo, hi, np.zeros(S)))
@@ -232,11 +242,21 @@ class GaussNewtonSqp:
         )
 
     def _merit(self, x, p, rho):
-        r, g = self.fr(x, p)
-        r, g = r.ravel(), g.ravel()
-        b = self.b
-        viol = np.sum(np.maximum(b.lbg - g, 0.0)) + np.sum(np.maximum(g - b.ubg, 0.0))
-        return float(r @ r) + rho * viol, float(r @ r), viol
+        """(f + rho viol, f, viol) at x, which must be the last polished x: f = (19a) + p sum delta^2
+        from the polished target points, viol = FOV violation (19i) [px]. The occlusion rows need no
+        check: the exact certificates satisfy them by construction (twist bounds: x is clipped).
+        Why not CasADi's full g: at M = 10 it is ~750 rows per trial point, all satisfied."""
+        b, N = self.b, self.N
+        pts = self._G[:, self.geo_cols[0]].T.reshape(N, 2 * N0)  # stages 1..N, u0 v0 u1 v1 ...
+        des = p[self.lay_des]
+        r0 = self.w_stage[0] * (p[self.lay_tgt] - des)
+        rn = self.w_stage[1:, None] * (pts - des[None, :])
+        rv = self.sqrt_r * x[: 6 * N]
+        dl = x[b.idx_occ[:, :, 4]]
+        f = float(r0 @ r0 + np.sum(rn * rn) + rv @ rv + self.p_slack * np.sum(dl * dl))
+        g = pts.ravel()
+        viol = float(np.sum(np.maximum(self.fov_lo - g, 0.0)) + np.sum(np.maximum(g - self.fov_hi, 0.0)))
+        return f + rho * viol, f, viol
 
     def _qp_step(self, x, p, near, ball, act_keys) -> _Step | str:
         """Build and solve the QP at x with the (occluder, stage) pairs ``near`` (K, 2); the error text
