@@ -16,9 +16,9 @@ wake-ups per sample, which is what a sample costs on a small VM (each wake-up 15
   ``--lowlatency`` writes from the calling thread instead;
 * Zenoh, receiver: the network thread, +1 if the Python code runs on another thread
   (``--receiver thread``: zenoh-python's default for a plain callable; ``queue``: that callback feeding
-  a queue.Queue read by the main thread, as control_host/service.py does; ``fifo``: a FifoChannel read by
-  the main thread), +0 for ``direct`` (``zenoh.handlers.Callback(..., indirect=False)``: the callback runs
-  on the network thread).
+  a queue.Queue read by the main thread, as control_host/service.py does, +2; ``fifo``: a FifoChannel
+  read by the main thread), +0 for ``direct`` (common.transport.network_thread_callback: the callback
+  runs on the network thread), +1 for ``direct-queue`` (that callback feeding the main thread's queue).
 
 ``--layout`` pins both processes: ``same-cpu`` (the receiver only runs once the sender sleeps) or
 ``split-cpu`` (every wake-up is a cross-CPU one, as between two hosts); ``free`` leaves placement to the
@@ -47,13 +47,13 @@ import time
 import numpy as np
 
 from common.bench import cpu_model
-from common.transport import LOW_LATENCY_RUNTIME, build_config, free_tcp_port
+from common.transport import LOW_LATENCY_RUNTIME, build_config, free_tcp_port, network_thread_callback
 
 RECORD_BYTES = 72  # one tag record on perception/features [B]
 KEY = "sightline/bench/transport"
 _HEAD = struct.Struct("<QQ")  # (seq, send monotonic ns): also the feature attachment layout
 _STOP_SEQ = 2**63
-RECEIVERS = ("thread", "queue", "fifo", "direct")
+RECEIVERS = ("thread", "queue", "fifo", "direct", "direct-queue")
 LAYOUTS = ("free", "same-cpu", "split-cpu")
 
 try:  # which CPU a stamp was taken on (vDSO getcpu, < 1 us): tells same-CPU from cross-CPU wake-ups
@@ -89,16 +89,6 @@ def _zenoh_config(endpoint: str, listen: bool, batching: bool, lowlatency: bool 
 
 
 # ---------------------------------------------------------------- child roles
-def _keep_thread_state() -> None:
-    """Give the calling (Zenoh network) thread a Python thread state that outlives this callback.
-
-    A ``direct`` callback runs on a thread Python does not know; without this, every call creates and
-    destroys a thread state (strace: gettid + mmap + munmap per sample). PyGILState_Ensure without a
-    matching Release keeps it until the process exits (one per network thread).
-    """
-    ctypes.pythonapi.PyGILState_Ensure()
-
-
 def _recv(
     endpoint: str,
     udp_port: int,
@@ -144,30 +134,26 @@ def _recv(
         _zenoh_config(endpoint, listen=True, batching=batching, lowlatency=lowlatency)
     ) as session:
         deadline = time.monotonic() + timeout_s
+        q: queue.Queue = queue.Queue()
+
+        def to_queue(sample) -> None:
+            q.put((sample.attachment.to_bytes(), sample.payload.to_bytes()))
+
         if receiver == "direct":
-            kept = threading.local()
-
-            def on_network_thread(sample) -> None:
-                if not getattr(kept, "done", False):
-                    _keep_thread_state()
-                    kept.done = True
-                on_sample(sample)
-
-            sub = session.declare_subscriber(KEY, zenoh.handlers.Callback(on_network_thread, indirect=False))
+            sub = session.declare_subscriber(KEY, network_thread_callback(on_sample))
+        elif receiver == "direct-queue":
+            sub = session.declare_subscriber(KEY, network_thread_callback(to_queue))
         elif receiver == "fifo":
             sub = session.declare_subscriber(KEY, zenoh.handlers.FifoChannel(256))
         elif receiver == "queue":
-            q: queue.Queue = queue.Queue()
-            sub = session.declare_subscriber(
-                KEY, lambda sample: q.put((sample.attachment.to_bytes(), sample.payload.to_bytes()))
-            )
+            sub = session.declare_subscriber(KEY, to_queue)
         else:
             sub = session.declare_subscriber(KEY, on_sample)
         print("READY", flush=True)
         if receiver == "fifo":  # the main thread blocks in recv (GIL released) until a sample is queued
             while not done["zenoh"].is_set() and time.monotonic() < deadline:
                 on_sample(sub.recv())
-        elif receiver == "queue":  # the control host's pattern: get with a timeout on the main thread
+        elif receiver in ("queue", "direct-queue"):  # the control host's pattern: get with a timeout
             while not done["zenoh"].is_set() and time.monotonic() < deadline:
                 try:
                     head, _ = q.get(timeout=0.033)
@@ -474,6 +460,10 @@ SWEEP = [  # (label, overrides): what each Zenoh knob buys, one at a time
     ),
     ("udp/, receiver: FifoChannel, main thread recv()", {"locator": "udp", "receiver": "fifo"}),
     ("udp/, receiver: direct callback (network thread)", {"locator": "udp", "receiver": "direct"}),
+    (
+        "udp/, receiver: direct callback -> queue.Queue -> main thread",
+        {"locator": "udp", "receiver": "direct-queue"},
+    ),
     ("lowlatency transport (QoS off), tcp/", {"lowlatency": True}),
     ("lowlatency transport, tcp/, direct callback", {"lowlatency": True, "receiver": "direct"}),
     (
@@ -519,7 +509,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="thread",
         help="how the subscriber hands samples to Python: thread (zenoh-python's callback thread, default), "
         "queue (that callback -> queue.Queue -> main thread), fifo (FifoChannel, main thread recv), "
-        "direct (Callback(indirect=False), on the network thread)",
+        "direct (Callback(indirect=False), on the network thread), direct-queue (direct -> queue.Queue)",
     )
     parser.add_argument(
         "--layout",

@@ -8,10 +8,12 @@ on a shared lab network we want explicit endpoints, not discovery of whoever is 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import socket
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 
 from common.errors import TransportError
 from common.keys import DEFAULT_ROBOT_ID, Keys
@@ -28,11 +30,17 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """Add the standard Zenoh flags and ``--robot-id`` to a parser."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=None, help="session mode")
-    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to")
-    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on")
+    g.add_argument(
+        "-e", "--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to"
+    )
+    g.add_argument(
+        "-l", "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on"
+    )
     g.add_argument("-c", "--config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
     g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
-    parser.add_argument("--robot-id", default=DEFAULT_ROBOT_ID, help="robot namespace: sightline/<robot-id>/...")
+    parser.add_argument(
+        "--robot-id", default=DEFAULT_ROBOT_ID, help="robot namespace: sightline/<robot-id>/..."
+    )
 
 
 def build_config(
@@ -72,7 +80,9 @@ def keys_from_args(args: argparse.Namespace) -> Keys:
     return Keys(getattr(args, "robot_id", DEFAULT_ROBOT_ID))
 
 
-def zenoh_cli_args(mode: str | None, connect: Sequence[str], listen: Sequence[str], robot_id: str) -> list[str]:
+def zenoh_cli_args(
+    mode: str | None, connect: Sequence[str], listen: Sequence[str], robot_id: str
+) -> list[str]:
     """The command-line flags that reproduce a configuration (used to spawn services)."""
     out: list[str] = []
     if mode:
@@ -88,6 +98,34 @@ def zenoh_cli_args(mode: str | None, connect: Sequence[str], listen: Sequence[st
 def set_low_latency_runtime() -> None:
     """Set ZENOH_RUNTIME for low latency unless the user set it. Call before the first zenoh.open."""
     os.environ.setdefault("ZENOH_RUNTIME", LOW_LATENCY_RUNTIME)
+
+
+def network_thread_callback(fn: Callable):
+    """A subscriber handler that runs ``fn(sample)`` on Zenoh's network thread (no extra thread hop).
+
+    zenoh-python runs a plain Python callable on a callback thread of its own: the network thread queues
+    the sample and wakes that thread, one more wake-up per sample (15-50 us on a small VM; see
+    ``sightline bench transport --receiver``). ``Callback(..., indirect=False)`` calls ``fn`` on the
+    network thread instead. Costs: that thread waits for the GIL while another Python thread holds it
+    (up to ``sys.getswitchinterval()``, 5 ms), which delays every other sample of the session; so ``fn``
+    must be short (copy the payload, hand it on) and the process must not run long GIL-holding loops.
+
+    The network thread is not a Python thread: without care each call creates and destroys a Python
+    thread state (strace: gettid, mmap, munmap per sample). On its first call on a thread the wrapper
+    takes one extra PyGILState_Ensure that is never released, so the thread state lives as long as the
+    process (one per network thread).
+    """
+    import zenoh
+
+    kept = threading.local()
+
+    def on_network_thread(sample) -> None:
+        if not getattr(kept, "done", False):
+            ctypes.pythonapi.PyGILState_Ensure()  # balanced by nothing, on purpose: see the docstring
+            kept.done = True
+        fn(sample)
+
+    return zenoh.handlers.Callback(on_network_thread, indirect=False)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:

@@ -195,3 +195,42 @@ def test_scenario_override_file_merges_and_validates(tmp_path):
     base = load_scenario("three-static")
     assert [o.id for o in sc.occluders] == [o.id for o in base.occluders]
     assert sc.control.d_min_px == base.control.d_min_px
+
+
+def test_network_thread_callback_runs_on_one_network_thread():
+    """``network_thread_callback``: every sample arrives, on one thread that is not a Python-made one."""
+    import threading
+
+    from common.transport import network_thread_callback
+
+    port = free_tcp_port()
+    seen: list[tuple[bytes, int, bool]] = []
+    with (
+        zenoh.open(build_config("peer", [], [f"tcp/127.0.0.1:{port}"])) as sub_side,
+        zenoh.open(build_config("peer", [f"tcp/127.0.0.1:{port}"], [])) as pub_side,
+    ):
+        sub_side.declare_subscriber(
+            FEATURES,
+            network_thread_callback(
+                lambda s: seen.append(
+                    (
+                        s.payload.to_bytes(),
+                        threading.get_ident(),
+                        isinstance(threading.current_thread(), threading._DummyThread),
+                    )
+                )
+            ),
+        )
+        pub = pub_side.declare_publisher(FEATURES)
+        deadline = time.monotonic() + 5.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for i in range(20):
+            pub.put(bytes([i]) * 72)
+            time.sleep(0.002)
+        deadline = time.monotonic() + 2.0
+        while len(seen) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert [p for p, _, _ in seen] == [bytes([i]) * 72 for i in range(20)]
+    assert len({t for _, t, _ in seen}) == 1 and seen[0][1] != threading.get_ident()
+    assert all(foreign for _, _, foreign in seen)  # Zenoh's own thread, with a kept thread state
