@@ -296,11 +296,14 @@ class Mpc:
                 f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})", t0, state, iters
             )
         sqp = self._sqp.get(id(prob))
-        pred_fn = sqp.pred if sqp is not None else prob.predicted  # zero-copy buffer when there is one
-        pred = np.asarray(pred_fn(x, par)[0] if sqp is not None else pred_fn(x, par)).reshape(2, N + 1, N0)
-        pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
         c = np.array([intr.cx, intr.cy])
-        pred_occ = predict_occluders(objs, preds, V, p.dt, intr) if ids else []
+        if sqp is not None:  # the problem's own model, all objects in one zero-copy call
+            pred_c, pred_occ = sqp.points(x, par)
+            pred_abs = pred_c + c
+        else:
+            pred = np.asarray(prob.predicted(x, par)).reshape(2, N + 1, N0)
+            pred_abs = np.stack((pred[0] + intr.cx, pred[1] + intr.cy), axis=-1)
+            pred_occ = predict_occluders(objs, preds, V, p.dt, intr) if ids else []
         pred_occ = {k: pred_occ[j] + c for j, k in enumerate(ids)}
         depths = {
             "target": preds[0][:N, :, 2].copy(),

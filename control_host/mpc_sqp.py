@@ -116,8 +116,23 @@ class GaussNewtonSqp:
         self.sqrt_r = np.tile(np.sqrt(np.asarray(cfg.r)), N)  # vec(V) is stage-major (N, 6)
         lay = param_layout(N, built.occ_points)
         self.lay_tgt, self.lay_des = lay["tgt_uv"], lay["desired"]
+        self.lay_occ = [lay[f"occ{j}_uv"] for j in range(self.M)]
         self.fov_lo, self.fov_hi = built.lbg[fov], built.ubg[fov]
         self._G = None  # the points of the last polished x (2, cols) [px]
+
+    def points(self, x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, list]:
+        """The problem's own predictions at x: target (N+1, N0, 2) and per occluder (N+1, Nj, 2),
+        centred [px], stage 0 the measurement (one CasADi call instead of two numpy Euler loops)."""
+        G = self.geo(x, p)[0]
+        N = self.N
+        tgt = np.concatenate((p[self.lay_tgt].reshape(1, N0, 2), G[:, self.geo_cols[0]].T.reshape(N, N0, 2)))
+        occ = [
+            np.concatenate(
+                (p[self.lay_occ[j]].reshape(1, nj, 2), G[:, self.geo_cols[j + 1]].T.reshape(N, nj, 2))
+            )
+            for j, nj in enumerate(self.b.occ_points)
+        ]
+        return tgt, occ
 
     def _polish(self, x: np.ndarray, p: np.ndarray, full: bool = True) -> np.ndarray:
         """Replace the certificates by the exact optimal ones for x's V (in place, returns x).
