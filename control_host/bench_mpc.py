@@ -19,7 +19,8 @@ JSON fields of ``ours`` besides the Table I columns: ``median_ms``, ``p99_ms``, 
 time), ``iterations_mean/max``, ``flags`` (counts), ``best_of_repeats`` (with ``--repeat R``: the same
 statistics over each state's best time of the R passes -- the solver's own cost without host stalls --
 plus ``raw_max_ms_per_pass``), ``over_goal`` (every raw solve above GOAL_MAX_MS with its state's best
-time: ``of_which_best_over`` = 0 means each of them was fast in another pass, i.e. the host stalled).
+time: ``of_which_best_over`` = 0 means each of them was fast in another pass, i.e. the host stalled),
+``qp_hot_start_hits`` ([QPs solved by the hot-started active set, all SQP QPs], control_host/mpc_qp.py).
 ``host_stall_probe`` (control_host/mpc_stall_probe.py): a fixed workload (~1 ms) timed right after every
 solve of ours, in every pass: ``median_ms``, ``p99_ms``, ``max_ms``, ``calls_gt_factor_x_median`` (calls
 > 3x the median: stalls of the host, since the workload never changes) and ``stalled_ms_total``.
