@@ -37,22 +37,20 @@ from control_host.mpc_qp import StageShift, row_keys, solve_qp
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
-ALIGNED_TEST = True
-QUAD_EXTRAPOLATION = True  # extrapolate to the merit parabola's minimiser (else EXTRAPOLATION_FACTORS)
-QUAD_T_MAX = 8.0  # longest extrapolated step [multiples of the QP step]
-QUAD_T_MIN = 1.25  # shorter minimisers are not tried (one polish + merit each)
+SCREEN_MARGIN_PX = 3.0  # a (occluder, stage) pair enters the QP when its bound is within this of d_min [px]
 ADD_CROSSED_PAIRS = True  # a rejected full step that crossed screened pairs is re-solved with them
 RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
 EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps)
-EXTRAPOLATION_FACTORS = (2.0, 4.0)  # fixed longer steps (QUAD_EXTRAPOLATION = False; see _extrapolate)
-EXTRAPOLATE_MIN_COS = 0.9  # ... only if it points the way of the previous full step (cosine) ...
+ALIGNED_TEST = True  # ... only along a step that continues the previous one (see _aligned):
+EXTRAPOLATE_MIN_COS = 0.9  # it points the way of the previous full step (cosine) ...
 EXTRAPOLATE_MIN_RATIO = 0.3  # ... and is not much shorter than it (fast convergence: nothing to gain)
-SCREEN_MARGIN_PX = (
-    3.0  # a (occluder, stage) pair enters the QP when its exact bound is within this of d_min [px]
-)
+QUAD_EXTRAPOLATION = True  # extrapolate to the merit parabola's minimiser (else EXTRAPOLATION_FACTORS)
+QUAD_T_MAX = 8.0  # longest extrapolated step [multiples of the QP step]
+QUAD_T_MIN = 1.25  # shorter minimisers are not tried (one polish + merit each)
+EXTRAPOLATION_FACTORS = (2.0, 4.0)  # fixed longer steps (QUAD_EXTRAPOLATION = False; see _extrapolate)
 
 
 def eye_rows(n: int, mask: np.ndarray) -> np.ndarray:
