@@ -219,6 +219,11 @@ def _child_main(argv: list[str]) -> int:
     cpu = spec.pop("cpu", None)
     if cpu is not None:  # before zenoh starts its threads: they inherit the affinity
         os.sched_setaffinity(0, {cpu})
+    rt_priority = spec.pop("rt_priority", 0)
+    if (
+        rt_priority
+    ):  # SCHED_FIFO, also inherited by the threads zenoh starts (a woken thread preempts CFS work)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
     fn = {"recv": _recv, "send": _send}[role]
     out = fn(**spec)
     print("RESULT " + json.dumps(out), flush=True)
@@ -313,8 +318,12 @@ def measure(
     lowlatency: bool = False,
     receiver: str = "thread",
     layout: str = "free",
+    rt_priority: int = 0,
 ) -> dict:
-    """One UDP-floor run and one Zenoh run with the given settings; latencies [us]."""
+    """One UDP-floor run and one Zenoh run with the given settings; latencies [us].
+
+    ``rt_priority`` > 0 runs both processes SCHED_FIFO at that priority (needs root or CAP_SYS_NICE).
+    """
     send_cpu, recv_cpu = _layout_cpus(layout)
     timeout_s = 30.0 + (count + warmup) * period_us * 1e-6 * 3
     udp_port = _free_udp_port()
@@ -337,6 +346,7 @@ def measure(
             "timeout_s": timeout_s,
             "receiver": receiver,
             "cpu": recv_cpu,
+            "rt_priority": rt_priority,
         },
         {
             "role": "send",
@@ -348,6 +358,7 @@ def measure(
             "tags": tags,
             "opts": opts,
             "cpu": send_cpu,
+            "rt_priority": rt_priority,
         },
         _runtime_env(runtime),
         timeout_s,
@@ -374,6 +385,7 @@ def measure(
             "clock": "CLOCK_MONOTONIC (time.monotonic_ns) in both processes",
             "receiver": receiver,
             "layout": layout,
+            "rt_priority": rt_priority,
             **opts,
         },
         "machine": {
@@ -519,6 +531,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "split-cpu (sender and receiver pinned to different CPUs, like two hosts)",
     )
     parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="run sender and receiver SCHED_FIFO at this priority (1-99; root/CAP_SYS_NICE), 0 = normal",
+    )
+    parser.add_argument(
         "--sweep", action="store_true", help="run each setting of the sweep table, interleaved"
     )
     parser.add_argument("--repeat", type=int, default=3, help="independent runs; report the median over runs")
@@ -539,6 +557,7 @@ def run(args: argparse.Namespace) -> int:
         "lowlatency": args.lowlatency,
         "receiver": args.receiver,
         "layout": args.layout,
+        "rt_priority": args.rt_priority,
     }
     if args.sweep:
         out: dict | list = sweep(args.repeat, base)
