@@ -18,8 +18,9 @@ the dual bound, which must be >= 0).
 JSON fields of ``ours`` besides the Table I columns: ``median_ms``, ``p99_ms``, ``cpu_*`` (thread CPU
 time), ``iterations_mean/max``, ``flags`` (counts), ``best_of_repeats`` (with ``--repeat R``: the same
 statistics over each state's best time of the R passes -- the solver's own cost without host stalls --
-plus ``raw_max_ms_per_pass``), ``over_goal`` (every raw solve above GOAL_MAX_MS with its state's best
-time: ``of_which_best_over`` = 0 means each of them was fast in another pass, i.e. the host stalled),
+plus ``raw_max_ms_per_pass`` and ``slowest_states``), ``over_goal`` (every raw solve above GOAL_MAX_MS
+with its state's best time: ``of_which_best_over`` = 0 means each was fast in another pass, i.e. the
+host stalled),
 ``qp_hot_start_hits`` ([QPs solved by the hot-started active set, all SQP QPs], control_host/mpc_qp.py).
 ``host_stall_probe`` (control_host/mpc_stall_probe.py): a fixed workload (~1 ms) timed right after every
 solve of ours, in every pass: ``median_ms``, ``p99_ms``, ``max_ms``, ``calls_gt_factor_x_median`` (calls
@@ -197,6 +198,15 @@ def run(args: argparse.Namespace) -> int:
             **_stats(best),
             **{f"cpu_{k}": v for k, v in _stats(np.min(np.asarray(cpu), axis=0)).items()},
             "raw_max_ms_per_pass": [float(np.max(m)) for m in ms],
+            # the solver's own worst cases: the slowest states by best time, with their iterations
+            "slowest_states": [
+                {
+                    "state": int(k),
+                    "best_ms": float(best[k]),
+                    "iterations": result["ours"]["per_state"][k]["iterations"],
+                }
+                for k in np.argsort(best)[::-1][:5]
+            ],
             "max_abs_v0_diff_between_passes": repeat_dv,
         }
     result["host_stall_probe"] = probe.summary()
