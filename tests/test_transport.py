@@ -197,8 +197,9 @@ def test_scenario_override_file_merges_and_validates(tmp_path):
     assert sc.control.d_min_px == base.control.d_min_px
 
 
-def test_network_thread_callback_runs_on_one_network_thread():
-    """``network_thread_callback``: every sample arrives, on one thread that is not a Python-made one."""
+def test_network_thread_callback_runs_on_zenohs_network_threads():
+    """``network_thread_callback``: every sample arrives, in order, on Zenoh's own threads (not Python-made
+    ones; the default runtime may use more than one rx worker, so not necessarily a single thread)."""
     import threading
 
     from common.transport import network_thread_callback
@@ -232,5 +233,5 @@ def test_network_thread_callback_runs_on_one_network_thread():
         while len(seen) < 20 and time.monotonic() < deadline:
             time.sleep(0.01)
     assert [p for p, _, _ in seen] == [bytes([i]) * 72 for i in range(20)]
-    assert len({t for _, t, _ in seen}) == 1 and seen[0][1] != threading.get_ident()
+    assert threading.get_ident() not in {t for _, t, _ in seen}
     assert all(foreign for _, _, foreign in seen)  # Zenoh's own thread, with a kept thread state
