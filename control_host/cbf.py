@@ -609,9 +609,7 @@ class CbfFilter:
             self._v_prev = v
             return CbfResult(v, {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
         ids = sorted(occ)
-        for store in (self._theta, self._support):  # forget occluders that are gone
-            for j in [j for j in store if j not in occ]:
-                del store[j]
+        self._forget_gone(occ)
         if stacked is not None and stacked.shape[1] == tgt.shape[0]:
             if allp is None:
                 allp = np.concatenate((tgt, stacked.reshape(-1, 3)))
@@ -713,6 +711,13 @@ class CbfFilter:
             psi1=psi1,
         )
 
+    def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
+        """Drop the warm starts of occluders that left the view."""
+        for store in (self._theta, self._support):
+            if not store.keys() <= occ.keys():
+                for j in [j for j in store if j not in occ]:
+                    del store[j]
+
     def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
         """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
         degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
@@ -742,10 +747,7 @@ class CbfFilter:
             return None
         allp = np.concatenate([tgt] + parts)
         m, n0 = len(ids), tgt.shape[0]
-        for store in (self._theta, self._support):  # forget occluders that are gone
-            if len(store) > m or not store.keys() <= occ.keys():
-                for j in [j for j in store if j not in occ]:
-                    del store[j]
+        self._forget_gone(occ)
         key = (m, n0, n0)
         if key not in self._kbuf:
             self._kbuf[key] = (np.empty((m, 4 + 2 * n0)), np.empty((n0 + m * n0, 15)), np.empty((m, 2, n0)))
