@@ -23,6 +23,8 @@ import math
 
 import numpy as np
 
+from common.geometry import KKT_TOL  # the plain path's acceptance of the support formulas
+
 try:  # numba is a declared dependency; the numpy path stays usable without it (and is the reference)
     from numba import njit
 except ImportError:  # pragma: no cover - exercised only where numba cannot be installed
@@ -30,7 +32,6 @@ except ImportError:  # pragma: no cover - exercised only where numba cannot be i
 
 OUT_COLS = 18
 H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1 = 0, 1, 2, 3, 4, 5, 6, 12
-KKT_TOL = 1e-9  # same acceptance as common.geometry.KKT_TOL (dimensionless support weights)
 SEARCH_MAX_POINTS = 5  # exhaustive support search up to this many points per set (31 x 31 systems)
 
 
@@ -338,6 +339,5 @@ def warm_up() -> None:
 
 
 rows = _rows
-supports = _supports
 screen = _screen
 filter_step = _filter_step
