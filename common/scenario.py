@@ -87,8 +87,12 @@ class CbfSpec:
     W: float = 0.015  # bound on feature point velocity |w| [m/s] (Theorem 3)
     delta1: float = 0.1
     delta2: float = 0.1
-    margin: float = 0.0  # Delta_j of Remark 6 [px^2/s]; 0 = derived from rate and gradients
+    margin: float = 0.0  # Delta_j of Remark 6 [px^2/s]; 0 = margin_model
     v_max: tuple[float, ...] = (0.3, 0.3, 0.3, 1.0, 1.0, 1.0)  # optional twist bound [m/s, rad/s]
+    velocity_model: str = "paper"  # "paper": scalar W (Theorem 3) | "estimated": EKF w_hat + error bound
+    margin_model: str = "bound"  # Delta_j: "bound" (proven, at the applied twist) | "heuristic" | "none"
+    w_error: float = 0.005  # estimated: bound on |w - w_hat| of every point [m/s]
+    w_sigma: float = 0.0  # estimated: + w_sigma x the EKF's velocity std of the point [-]
 
 
 @dataclass(frozen=True)
@@ -210,6 +214,12 @@ def _check(obj, path: str, source: str) -> None:
                 bad(k, "must be > 0")
         if obj.W < 0 or obj.margin < 0:
             bad("W", "W and margin must be >= 0")
+        if obj.velocity_model not in ("paper", "estimated"):
+            bad("velocity_model", f"must be paper or estimated, got {obj.velocity_model!r}")
+        if obj.margin_model not in ("bound", "heuristic", "none"):
+            bad("margin_model", f"must be bound, heuristic or none, got {obj.margin_model!r}")
+        if not (obj.w_error >= 0 and obj.w_sigma >= 0 and math.isfinite(obj.w_error + obj.w_sigma)):
+            bad("w_error", "w_error and w_sigma must be finite and >= 0")
         if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
             bad("v_max", "needs 6 positive bounds")
     elif isinstance(obj, ControlSpec):

@@ -11,9 +11,13 @@ Layout (all float64, C-contiguous; written in place, nothing allocated per call)
     sup   (M,2,N0|N)   last frame's 0/1 supports: [:,0] of alpha (target), [:,1] of beta (occluder)
     coef  (9,12)       Jbar of eq. (21) = features @ coef, features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2,
                        u_y^2, u_x, u_y, 1); columns 0-5 the u-row, 6-11 the v-row (cbf.CbfFilter._jcoef)
-    prm   (9,)         cx, cy [px], delta1, delta2, h_offset [px^2], gamma [1/s], W [m/s], margin, T [s]
+    prm   (13,)        cx, cy [px], delta1, delta2, h_offset [px^2], gamma [1/s], W [m/s], margin, T [s],
+                       fx, fy [px], margin model (0 none, 1 heuristic, 2 bound), velocity model (0 paper, 1 est.)
+    motion (P,4)       per point w_hat (3) [m/s] and its error bound W_p [m/s]
+    lim   (K,6), (K,)  polyhedral speed limits: lim_rows . V <= lim (control_host/limits.py)
     sol   (M,4+N0+N)   theta_x, theta_y [px], h_tilde [px^2], alpha (N0), beta (N), how (1 warm, 2 new, 0 not)
-    out   (M,OUT_COLS) h [px^2], psi_0 [px^2/s], Delta [px^2/s], |psi_1|, rhs, lhs, row (6), psi_1 (6):
+    out   (M,OUT_COLS) h [px^2], psi_0 [px^2/s], Delta [px^2/s], |psi_1|, rhs, lhs, row (6), psi_1 (6),
+                       robust term of psi_0 [px^2/s]:
                        the normalised row of (37) is row . V >= rhs, lhs = row . V_nom - rhs
 """
 
@@ -24,14 +28,15 @@ import math
 import numpy as np
 
 from common.geometry import KKT_TOL  # the plain path's acceptance of the support formulas
+from control_host import cbf_margin
 
 try:  # numba is a declared dependency; the numpy path stays usable without it (and is the reference)
     from numba import njit
 except ImportError:  # pragma: no cover - exercised only where numba cannot be installed
     njit = None
 
-OUT_COLS = 18
-H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1 = 0, 1, 2, 3, 4, 5, 6, 12
+OUT_COLS = 19
+H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1, ROBUST = 0, 1, 2, 3, 4, 5, 6, 12, 18
 SEARCH_MAX_POINTS = 5  # exhaustive support search up to this many points per set (31 x 31 systems)
 
 
@@ -141,9 +146,14 @@ def _supports(allp, n0, m, n, sup, have, d1, d2, sol):
     return bad
 
 
-def _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out):
-    """h (32), psi_0 / psi_1 (33), Delta (Remark 6) and the normalised row of (37) for every pair."""
-    cx, cy, h_off, gamma, w_bound, margin, period = prm[0], prm[1], prm[4], prm[5], prm[6], prm[7], prm[8]
+def _rows(allp, n0, m, n, v_nom, coef, prm, motion, sol, jac, out, pt):
+    """h (32), psi_0 / psi_1 (33), the robust term, then Delta and the normalised row of (37) at v_nom.
+
+    motion (P,4): per point (w_hat (3) [m/s], W_p [m/s]) -- the paper's model passes w_hat = 0, W_p = W.
+    prm[12] (velocity model): 0 the paper's psi_0 = gamma h - W sqrt(N0 + Nj) |dF/deta S_j| (33a);
+    1 estimated: psi_0 = gamma h - dF/deta S_j w_hat - sum_p |dF/deta_p Sbar_p| W_p (per point)."""
+    cx, cy, h_off, gamma, w_bound = prm[0], prm[1], prm[4], prm[5], prm[6]
+    estimated = prm[12] != 0.0
     p_all = allp.shape[0]
     feat = np.empty(9)
     for p in range(p_all):  # jac[p] = (Jbar u-row (6), v-row (6), Jbar V_nom (2), |Sbar|_F^2)
@@ -164,25 +174,19 @@ def _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out):
             for f in range(9):
                 acc += feat[f] * coef[f, c]
             jac[p, c] = acc
-        ju = jv = fro = 0.0
-        for c in range(6):
-            ju += jac[p, c] * v_nom[c]
-            jv += jac[p, 6 + c] * v_nom[c]
+        fro = 0.0
         for c in range(3):
             fro += jac[p, c] * jac[p, c] + jac[p, 6 + c] * jac[p, 6 + c]
-        jac[p, 12] = ju
-        jac[p, 13] = jv
         jac[p, 14] = fro
     w_robust = 2.0 * w_bound * math.sqrt(n0 + n)
-    fro_t = 0.0
-    for i in range(n0):
-        fro_t = max(fro_t, jac[i, 14])
     g = np.empty(6)
     for k in range(m):
         lo = n0 + k * n
         thx, thy = sol[k, 0], sol[k, 1]
         psi = np.zeros(6)
         q = 0.0
+        known = 0.0
+        rob = 0.0
         for j in range(n0 + n):  # Danskin weights: alpha on the target, -beta on the occluder's points
             if j < n0:
                 p, wt = j, sol[k, 3 + j]
@@ -193,18 +197,61 @@ def _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out):
             for c in range(6):  # g = theta^T Jbar_p
                 g[c] = thx * jac[p, c] + thy * jac[p, 6 + c]
                 psi[c] += wt * g[c]
-            q += wt * wt * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
+            gs2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+            q += wt * wt * gs2
+            if estimated:  # theta^T Sbar_p = g[:3]
+                known += wt * (g[0] * motion[p, 0] + g[1] * motion[p, 1] + g[2] * motion[p, 2])
+                rob += abs(wt) * math.sqrt(gs2) * motion[p, 3]
         h = sol[k, 2] - h_off  # (32)
         out[k, H] = h
-        out[k, PSI0] = gamma * h - w_robust * math.sqrt(q)  # (33a); |dF/deta S_j| = 2 sqrt(q)
+        if estimated:
+            out[k, ROBUST] = 2.0 * rob
+            out[k, PSI0] = gamma * h - 2.0 * known - 2.0 * rob
+        else:
+            out[k, ROBUST] = w_robust * math.sqrt(q)  # |dF/deta S_j| = 2 sqrt(q)
+            out[k, PSI0] = gamma * h - out[k, ROBUST]  # (33a)
         nrm2 = 0.0
         for c in range(6):
             psi[c] *= 2.0  # (33b)
             out[k, PSI1 + c] = psi[c]
             nrm2 += psi[c] * psi[c]
+        nrm = math.sqrt(nrm2)
+        sc = nrm if nrm > 1e-12 else 1.0
+        for c in range(6):
+            out[k, ROW + c] = psi[c] / sc
+        out[k, NORM] = nrm
+    _margins(allp, n0, m, n, v_nom, prm, motion, sol, jac, out, pt)
+
+
+def _margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
+    """Delta_j for the held twist v (6,) and the rows' rhs / lhs (row . v - rhs) at v.
+
+    prm[11] (margin model): 0 none; 1 the old heuristic T (2 gamma |theta| s + 2 s^2); 2 the proven bound
+    of control_host/cbf_margin.py (docs/cbf-sampled-data.md). prm[7] > 0: that fixed margin instead.
+    Returns False if the bound could not be evaluated (then Delta = inf: no twist is certified)."""
+    cx, cy, d1, d2, gamma, w_bound, margin, period = prm[0], prm[1], prm[2], prm[3], prm[5], prm[6], prm[7], prm[8]
+    fx, fy, model = prm[9], prm[10], prm[11]
+    ok = True
+    if margin <= 0.0 and model == 1.0:
+        for p in range(allp.shape[0]):
+            ju = jv = 0.0
+            for c in range(6):
+                ju += jac[p, c] * v[c]
+                jv += jac[p, 6 + c] * v[c]
+            jac[p, 12] = ju
+            jac[p, 13] = jv
+    if margin <= 0.0 and model == 2.0:
+        ok = _point_hold(allp, v, motion, fx, fy, cx, cy, period, pt)
+    fro_t = 0.0
+    for i in range(n0):
+        fro_t = max(fro_t, jac[i, 14])
+    for k in range(m):
+        lo = n0 + k * n
         if margin > 0.0:
             delta = margin
-        else:  # Remark 6: s_j bounds the relative image speed of the pair [px/s]
+        elif model == 2.0:
+            delta = max(0.0, _pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period) - out[k, ROBUST])
+        elif model == 1.0:  # the heuristic: s_j bounds the relative image speed of the pair [px/s]
             rel = 0.0
             fro_o = 0.0
             for l in range(n):
@@ -213,18 +260,19 @@ def _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out):
                 for i in range(n0):
                     rel = max(rel, math.hypot(jac[pl, 12] - jac[i, 12], jac[pl, 13] - jac[i, 13]))
             s = rel + w_bound * (math.sqrt(fro_o) + math.sqrt(fro_t))
-            delta = 2.0 * period * s * (gamma * math.hypot(thx, thy) + s)
+            delta = 2.0 * period * s * (gamma * math.hypot(sol[k, 0], sol[k, 1]) + s)
+        else:
+            delta = 0.0
         out[k, DELTA] = delta
-        nrm = math.sqrt(nrm2)
+        nrm = out[k, NORM]
         sc = nrm if nrm > 1e-12 else 1.0
         rhs = (delta - out[k, PSI0]) / sc
         lhs = -rhs
         for c in range(6):
-            out[k, ROW + c] = psi[c] / sc
-            lhs += out[k, ROW + c] * v_nom[c]
-        out[k, NORM] = nrm
+            lhs += out[k, ROW + c] * v[c]
         out[k, RHS] = rhs
         out[k, LHS] = lhs
+    return ok
 
 
 def _valid(allp, v_nom, max_twist):
@@ -242,10 +290,21 @@ def _valid(allp, v_nom, max_twist):
     return True
 
 
-def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
+def _in_limits(v, lim_rows, lim, tol):
+    """lim_rows . v <= lim + tol for every limit row (the polyhedral speed limits, control_host/limits.py)."""
+    for r in range(lim_rows.shape[0]):
+        acc = 0.0
+        for c in range(6):
+            acc += lim_rows[r, c] * v[c]
+        if acc > lim[r] + tol:
+            return False
+    return True
+
+
+def _screen(m, v_nom, out, lim_rows, lim, closed_form, feas_tol, vout):
     """The cases of (37) that need no QP. Returns (status, k):
-    0: V_nom keeps every row and bound (vout = V_nom, exact); 1: only row k is violated and its projection
-    keeps the others and the bounds (vout = that projection: (37)'s KKT point with one active row);
+    0: V_nom keeps every row and limit (vout = V_nom, exact); 1: only row k is violated and its projection
+    keeps the others and the limits (vout = that projection: (37)'s KKT point with one active row);
     2: a QP is needed; -1: a non-finite row (degenerate geometry)."""
     total = 0.0
     k = 0
@@ -258,9 +317,8 @@ def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
             n_viol += 1
     if not math.isfinite(total):
         return -1, k
-    for c in range(6):
-        if abs(v_nom[c]) > bounds[c]:
-            return 2, k
+    if not _in_limits(v_nom, lim_rows, lim, 0.0):
+        return 2, k
     if n_viol == 0:
         for c in range(6):
             vout[c] = v_nom[c]
@@ -270,8 +328,8 @@ def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
     lhs_min = out[k, LHS]
     for c in range(6):
         vout[c] = v_nom[c] - lhs_min * out[k, ROW + c]
-        if abs(vout[c]) > bounds[c]:
-            return 2, k
+    if not _in_limits(vout, lim_rows, lim, 0.0):
+        return 2, k
     for j in range(m):
         acc = -out[j, RHS]
         for c in range(6):
@@ -281,7 +339,7 @@ def _screen(m, v_nom, out, bounds, closed_form, feas_tol, vout):
     return 1, k
 
 
-def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, bounds, flags, sol, jac, out, vout):
+def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, motion, lim_rows, lim, flags, sol, jac, out, pt, vout):
     """One call for the usual frame: validate, check warm supports, rows, screen.
     flags = (max_twist, closed_form (0/1), feas_tol, have_supports (0/1)).
     Returns (code, k): code -3 bad input, -2 a pair not solved here (sol[k, -1] == 0: re-solve it, then
@@ -291,8 +349,17 @@ def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, bounds, flags, sol, jac,
     # sup is read (warm) and written (new supports of re-solved pairs, sol[k, -1] == 2)
     if _supports(allp, n0, m, n, sup, flags[3] != 0.0, prm[2], prm[3], sol) != 0:
         return -2, 0
-    _rows(allp, n0, m, n, v_nom, coef, prm, sol, jac, out)
-    return _screen(m, v_nom, out, bounds, flags[1] != 0.0, flags[2], vout)
+    _rows(allp, n0, m, n, v_nom, coef, prm, motion, sol, jac, out, pt)
+    return _screen(m, v_nom, out, lim_rows, lim, flags[1] != 0.0, flags[2], vout)
+
+
+_point_hold = cbf_margin.point_hold
+_pair_drop = cbf_margin.pair_drop
+
+
+def _pair_solve(allp, n0, m, n, sup, sol):
+    """Relaxed distance (23) of every pair by the support check / exhaustive search; True if all solved."""
+    return _supports(allp, n0, m, n, sup, True, 0.1, 0.1, sol) == 0
 
 
 def _compile(fn):
@@ -305,6 +372,10 @@ def _compile(fn):
 
 
 if njit is not None:
+    _point_hold = _compile(_point_hold)
+    _pair_drop = _compile(_pair_drop)
+    _in_limits = _compile(_in_limits)
+    _margins = _compile(_margins)
     _pair = _compile(_pair)
     _search = _compile(_search)
     _supports = _compile(_supports)
@@ -312,6 +383,7 @@ if njit is not None:
     _valid = _compile(_valid)
     _screen = _compile(_screen)
     _filter_step = _compile(_filter_step)
+    _pair_solve = _compile(_pair_solve)
 
 AVAILABLE = njit is not None
 _warm = False
@@ -327,17 +399,24 @@ def warm_up() -> None:
     sup = np.ones((1, 2, 2))
     v = np.zeros(6)
     coef = np.zeros((9, 12))
-    prm = np.array([0.0, 0.0, 0.1, 0.1, 400.2, 5.0, 0.0, 0.0, 1.0 / 30.0])
-    bounds = np.full(6, np.inf)
+    prm = np.array([0.0, 0.0, 0.1, 0.1, 400.2, 5.0, 0.0, 0.0, 1.0 / 30.0, 900.0, 900.0, 2.0, 0.0])
+    motion = np.zeros((4, 4))
+    lim_rows, lim = np.zeros((1, 6)), np.ones(1)
     sol, jac, out, vout = np.empty((1, 8)), np.empty((4, 15)), np.empty((1, OUT_COLS)), np.empty(6)
-    _filter_step(
-        allp, 2, 1, 2, sup, v, coef, prm, bounds, np.array([1e3, 1.0, 1e-9, 1.0]), sol, jac, out, vout
-    )
-    _rows(allp, 2, 1, 2, v, coef, prm, sol, jac, out)
-    _screen(1, v, out, bounds, True, 1e-9, vout)
+    pt = np.empty((4, cbf_margin.PT_COLS))
+    flags = np.array([1e3, 1.0, 1e-9, 1.0])
+    _filter_step(allp, 2, 1, 2, sup, v, coef, prm, motion, lim_rows, lim, flags, sol, jac, out, pt, vout)
+    _rows(allp, 2, 1, 2, v, coef, prm, motion, sol, jac, out, pt)
+    _margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
+    _screen(1, v, out, lim_rows, lim, True, 1e-9, vout)
+    _pair_solve(allp, 2, 1, 2, sup, sol)
     _warm = True
 
 
 rows = _rows
+supports = _supports
+margins = _margins
+in_limits = _in_limits
+pair_solve = _pair_solve
 screen = _screen
 filter_step = _filter_step

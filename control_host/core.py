@@ -13,7 +13,9 @@ Per frame (30 Hz), in this order:
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
   6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
-  7. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
+  7. final guard: any non-finite value, or a twist outside the robot's limits -> zero twist + flag. The
+     CBF-QP keeps the limits as rows of (37), so the twist sent is the twist it certified; nothing but a
+     stop changes it after the filter.
 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
@@ -41,6 +43,7 @@ CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 _USES_MPC = {"hierarchical", "mpc"}
 _USES_CBF = {"hierarchical", "ibvs-cbf"}
 ZERO6 = np.zeros(6)
+ROBOT_LIMIT_FRACTION = 0.98  # commands stay strictly inside the robot's norm limits (it rejects beyond)
 
 
 @dataclass(frozen=True)
@@ -65,8 +68,15 @@ def build_cbf(scenario: Scenario):
     """CbfFilter (37) from the scenario's CBF spec and d_min."""
     from control_host.cbf import CbfFilter, CbfParams
 
-    ctl = scenario.control
-    params = CbfParams.from_spec(ctl.cbf, ctl.d_min_px, sample_period_s=1.0 / scenario.camera.rate_hz)
+    ctl, robot = scenario.control, scenario.robot
+    params = CbfParams.from_spec(
+        ctl.cbf,
+        ctl.d_min_px,
+        sample_period_s=1.0 / scenario.camera.rate_hz,
+        # the robot's limits as rows of (37), strictly inside what the robot accepts
+        linear_max=ROBOT_LIMIT_FRACTION * robot.max_linear_speed,
+        angular_max=ROBOT_LIMIT_FRACTION * robot.max_angular_speed,
+    )
     return CbfFilter(params, scenario.intrinsics)
 
 
@@ -212,7 +222,7 @@ class ControlCore:
             else:
                 self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True), threaded=False)
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
-        self._robot_limits = (0.98 * lin, 0.98 * ang)  # stay strictly inside what the robot accepts
+        self._robot_limits = (ROBOT_LIMIT_FRACTION * lin, ROBOT_LIMIT_FRACTION * ang)
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
         self._last_capture_ns: int | None = None
         self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
@@ -299,6 +309,7 @@ class ControlCore:
         target_w = np.asarray(target.w, dtype=float)
 
         occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        w_std: dict[int, np.ndarray | None] = {self.target_id: target.w_std}
         for j in self.occluder_ids:
             tr = self.tracker.get(j)
             if tr is None or (j not in meas and tr.age_s > self.est.occluder_keep_s):
@@ -306,6 +317,7 @@ class ControlCore:
             if j not in meas:
                 flags.append(f"occluder_predicted:{j}")
             occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
+            w_std[j] = tr.w_std
 
         # Late frame (realtime): predict what is used to "now" with the twist being applied (eq. 5).
         lag_s = (now_ns - capture_ns) * 1e-9
@@ -329,7 +341,15 @@ class ControlCore:
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
-            res = self.cbf.filter(v_nom, target_eta, {j: eta for j, (eta, _w) in occluders.items()})
+            from control_host.cbf import PointMotion
+
+            res = self.cbf.filter(
+                v_nom,
+                target_eta,
+                {j: eta for j, (eta, _w) in occluders.items()},
+                target_motion=PointMotion(target_w, w_std[self.target_id]),
+                occluder_motion={j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items()},
+            )
             if self.controller in _USES_CBF:  # timing of the filter only where it is in the loop
                 cbf_ms = 1e3 * float(res.solve_time_s)
             diag["h"] = {str(j): float(h) for j, h in res.h.items()}
@@ -404,7 +424,9 @@ class ControlCore:
         if not np.all(np.isfinite(command)):
             command = ZERO6.copy()
             flags.append("nonfinite_output")
-        command = self._into_robot_limits(command, flags)
+        if not self._within_robot_limits(command):
+            command = ZERO6.copy()  # only a stop may change the command after the filter
+            flags.append("robot_limit_stop")
         self._last_twist = command.copy()
         v_nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
         v_cbf = np.where(np.isfinite(v_cbf), v_cbf, 0.0)
@@ -421,10 +443,6 @@ class ControlCore:
         diag.setdefault("active", [])
         return ControlOutput(twist=command, flags=tuple(flags), diag=diag, publish=True)
 
-    def _into_robot_limits(self, twist: np.ndarray, flags: list[str]) -> np.ndarray:
+    def _within_robot_limits(self, twist: np.ndarray) -> bool:
         lin_max, ang_max = self._robot_limits
-        lin, ang = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
-        ratio = max(lin / lin_max, ang / ang_max, 1.0)
-        if ratio > 1.0:
-            flags.append("robot_limit_scaled")
-        return twist / ratio
+        return bool(np.linalg.norm(twist[:3]) <= lin_max and np.linalg.norm(twist[3:]) <= ang_max)

@@ -205,6 +205,7 @@ class TrackedTag:
     w: np.ndarray  # (N,3) estimated point velocities [m/s]
     last_seen_s: float  # time of the last measurement [s]
     age_s: float  # tracker time - last_seen_s [s]
+    w_std: np.ndarray | None = None  # (N,) sqrt of the largest eigenvalue of each point's w covariance [m/s]
 
 
 class TagTracker:
@@ -271,4 +272,5 @@ class TagTracker:
             w=np.stack([f.w for f in track]),
             last_seen_s=seen,
             age_s=max(0.0, self.t_s - seen),
+            w_std=np.sqrt(np.maximum(np.linalg.eigvalsh(np.stack([f.kf.P[3:, 3:] for f in track]))[:, -1], 0.0)),
         )

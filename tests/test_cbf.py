@@ -67,7 +67,7 @@ def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy
     assert res.psi0[3] == pytest.approx(psi0, rel=1e-6, abs=1e-6)
     np.testing.assert_allclose(res.psi1[3], psi1, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(psi1).max()))
     assert not res.nonfinite
-    if not res.infeasible:
+    if all(res.certified.values()):
         _, psi0b, psi1b = reference_psi(params, target, occ + [300.0, 0.0, 0.0], v_nom)
         assert psi0b + psi1b @ res.v_cbf - params.margin >= -1e-6 * max(1.0, np.linalg.norm(psi1b))
         lhs = psi0 + psi1 @ res.v_cbf - params.margin
