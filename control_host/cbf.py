@@ -355,7 +355,8 @@ class CbfFilter:
             self._distances(allp, tgt, n0, m, n, part, key, sol)
             groups.append((allp, n0, m, n, motion, sol, jac.copy() if len(parts) > 1 else jac, out, pt.copy() if len(parts) > 1 else pt))
         for allp, n0_, m, n, motion, sol, jac, out, pt in groups:
-            K.rows(allp, n0_, m, n, v_nom, self._jcoef, self._kprm, motion, sol, jac, out, pt)
+            K.rows(allp, n0_, m, n, self._jcoef, self._kprm, motion, sol, jac, out)
+            K.margins(allp, n0_, m, n, v_nom, self._kprm, motion, sol, jac, out, pt)
         frame = _Frame(ids, groups)
         allout = frame.out()
         code, k = K.screen(len(ids), v_nom, allout, self._lim_rows, self._lim, self.params.closed_form,
@@ -414,6 +415,24 @@ class CbfFilter:
             outs.append(o)
         return outs[0] if len(outs) == 1 else np.vstack(outs)
 
+    def _linearised(self, frame: _Frame, out: np.ndarray, at: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Rows psi_0 + psi_1 V >= Delta(v) + dDelta/dV (V - v), normalised (kernel layout of out)."""
+        K = cbf_kernel
+        step = 1e-5  # [m/s, rad/s]
+        d0 = at[:, K.DELTA]
+        grad = np.empty((d0.shape[0], 6))
+        for i in range(6):
+            e = v.copy()
+            e[i] += step
+            grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+        work = out.copy()
+        row = out[:, K.PSI1 : K.PSI1 + 6] - grad
+        nrm = np.linalg.norm(row, axis=1)
+        sc = np.where(nrm > 1e-12, nrm, 1.0)
+        work[:, K.ROW : K.ROW + 6] = row / sc[:, None]
+        work[:, K.RHS] = (d0 - grad @ v - out[:, K.PSI0]) / sc
+        return work
+
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
         K = cbf_kernel
@@ -445,18 +464,14 @@ class CbfFilter:
         # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
         at = out
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
-            rows = out[:, K.ROW : K.ROW + 6]
-            rhs_used = out[:, K.RHS].copy()
             for _ in range(CERT_ROUNDS):
                 at = self._margins_at(frame, v)
-                short = rows @ v - at[:, K.RHS] < -CERT_TOL
+                short = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL
                 short[relaxed] = False
                 if not short.any():
                     break
-                rhs_used = np.maximum(rhs_used, at[:, K.RHS])
-                work = out.copy()
-                work[:, K.RHS] = rhs_used
-                v2, infeasible, relaxed = self._solve_qp(work, v_nom, flags)
+                # Delta_j grows with the twist: linearise it at v (sequential convex step) and re-solve
+                v2, infeasible, relaxed = self._solve_qp(self._linearised(frame, out, at, v), v_nom, flags)
                 if v2 is None:
                     break
                 v = v2

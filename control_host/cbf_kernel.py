@@ -146,8 +146,9 @@ def _supports(allp, n0, m, n, sup, have, d1, d2, sol):
     return bad
 
 
-def _rows(allp, n0, m, n, v_nom, coef, prm, motion, sol, jac, out, pt):
-    """h (32), psi_0 / psi_1 (33), the robust term, then Delta and the normalised row of (37) at v_nom.
+def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
+    """h (32), psi_0 / psi_1 (33), the robust term and the normalised row of (37) (then _margins: Delta_j,
+    rhs, lhs at a twist).
 
     motion (P,4): per point (w_hat (3) [m/s], W_p [m/s]) -- the paper's model passes w_hat = 0, W_p = W.
     prm[12] (velocity model): 0 the paper's psi_0 = gamma h - W sqrt(N0 + Nj) |dF/deta S_j| (33a);
@@ -220,7 +221,6 @@ def _rows(allp, n0, m, n, v_nom, coef, prm, motion, sol, jac, out, pt):
         for c in range(6):
             out[k, ROW + c] = psi[c] / sc
         out[k, NORM] = nrm
-    _margins(allp, n0, m, n, v_nom, prm, motion, sol, jac, out, pt)
 
 
 def _margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
@@ -339,20 +339,6 @@ def _screen(m, v_nom, out, lim_rows, lim, closed_form, feas_tol, vout):
     return 1, k
 
 
-def _filter_step(allp, n0, m, n, sup, v_nom, coef, prm, motion, lim_rows, lim, flags, sol, jac, out, pt, vout):
-    """One call for the usual frame: validate, check warm supports, rows, screen.
-    flags = (max_twist, closed_form (0/1), feas_tol, have_supports (0/1)).
-    Returns (code, k): code -3 bad input, -2 a pair not solved here (sol[k, -1] == 0: re-solve it, then
-    rows and screen), else _screen's status. Pairs with sol[k, -1] == 2 have new supports in sup[k]."""
-    if not _valid(allp, v_nom, flags[0]):
-        return -3, 0
-    # sup is read (warm) and written (new supports of re-solved pairs, sol[k, -1] == 2)
-    if _supports(allp, n0, m, n, sup, flags[3] != 0.0, prm[2], prm[3], sol) != 0:
-        return -2, 0
-    _rows(allp, n0, m, n, v_nom, coef, prm, motion, sol, jac, out, pt)
-    return _screen(m, v_nom, out, lim_rows, lim, flags[1] != 0.0, flags[2], vout)
-
-
 _point_hold = cbf_margin.point_hold
 _pair_drop = cbf_margin.pair_drop
 
@@ -362,9 +348,13 @@ def _pair_solve(allp, n0, m, n, sup, sol):
     return _supports(allp, n0, m, n, sup, True, 0.1, 0.1, sol) == 0
 
 
-def _compile(fn):
+def _compile(fn, cache=True):
     """njit with numba's on-disk cache; without it where no cache directory is writable (a read-only
-    install without NUMBA_CACHE_DIR): then each process compiles once, ~3 s, in warm_up())."""
+    install without NUMBA_CACHE_DIR): then each process compiles once, ~3 s, in warm_up()).
+    cache=False for functions that call into another module (control_host/cbf_margin.py): numba's cache
+    does not notice when a callee in another file changes, so those are compiled per process."""
+    if not cache:
+        return njit(fn)
     try:
         return njit(cache=True)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
@@ -372,17 +362,14 @@ def _compile(fn):
 
 
 if njit is not None:
-    _point_hold = _compile(_point_hold)
-    _pair_drop = _compile(_pair_drop)
     _in_limits = _compile(_in_limits)
-    _margins = _compile(_margins)
+    _margins = _compile(_margins, cache=False)
     _pair = _compile(_pair)
     _search = _compile(_search)
     _supports = _compile(_supports)
     _rows = _compile(_rows)
     _valid = _compile(_valid)
     _screen = _compile(_screen)
-    _filter_step = _compile(_filter_step)
     _pair_solve = _compile(_pair_solve)
 
 AVAILABLE = njit is not None
@@ -405,8 +392,9 @@ def warm_up() -> None:
     sol, jac, out, vout = np.empty((1, 8)), np.empty((4, 15)), np.empty((1, OUT_COLS)), np.empty(6)
     pt = np.empty((4, cbf_margin.PT_COLS))
     flags = np.array([1e3, 1.0, 1e-9, 1.0])
-    _filter_step(allp, 2, 1, 2, sup, v, coef, prm, motion, lim_rows, lim, flags, sol, jac, out, pt, vout)
-    _rows(allp, 2, 1, 2, v, coef, prm, motion, sol, jac, out, pt)
+    _supports(allp, 2, 1, 2, sup, True, 0.1, 0.1, sol)
+    _valid(allp, v, flags[0])
+    _rows(allp, 2, 1, 2, coef, prm, motion, sol, jac, out)
     _margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
     _screen(1, v, out, lim_rows, lim, True, 1e-9, vout)
     _pair_solve(allp, 2, 1, 2, sup, sol)
@@ -419,4 +407,3 @@ margins = _margins
 in_limits = _in_limits
 pair_solve = _pair_solve
 screen = _screen
-filter_step = _filter_step

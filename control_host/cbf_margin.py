@@ -7,16 +7,15 @@ satisfies |w_p(t) - w_hat_p| <= W_p (w_hat_p = 0, W_p = W: the paper's model):
 
     c(t) >= psi_0 + psi_1 V + R_k - Drop_j        =>     Delta_j = max(0, Drop_j - R_k)     [px^2/s]
 
-(R_k: the robust term already inside psi_0). Drop_j = 2 gamma sqrt(h~) s T + 2 (sqrt(h~) + s T)(e_0 + e_j)
-+ 2 s T r + 2 rho_theta r + K_switch (steps (i)-(v) of the doc). Per point (point_hold):
+(R_k: the robust term already inside psi_0; Drop_j: pair_drop, steps (i)-(v) of the doc). Per point:
 
     a_p = Jbar_p (V - (w_hat_p, 0))          the known image velocity at t_k [px/s]
     e_p = A_p T + B_p                         bound on |eta_dot_p(t) - a_p| over the hold [px/s]
     B_p = W_p |Sbar_p|_2,  A_p = |d/dt a_p|   (image acceleration of the point under the held twist)
 
 both over a region of the image and depth the point provably cannot leave during T (bootstrapped: the
-speed bound on the region times T fits inside it). Written as plain loops over float arrays so numba
-compiles the same code for the kernel (control_host/cbf_kernel.py); called as Python by the plain path.
+speed bound on the region times T fits inside it). Plain loops over float arrays, compiled by numba when
+it is installed (the kernel, control_host/cbf_kernel.py, calls them; so does the plain path).
 """
 
 from __future__ import annotations
@@ -87,9 +86,31 @@ def point_hold(allp, v, motion, fx, fy, cx, cy, period, pt):
     return ok
 
 
+def extreme_mix(allp, pt, lo, n, nx, ny, ref, gap, sign):
+    """Over convex weights on points lo..lo+n with sum(weight x gap_i) <= gap (gap_i = sign (ref - n.eta_i)
+    >= 0): the (min, max) of sum(weight x q_i), q_i = n . a_i. A basic optimum mixes at most one point
+    beyond the gap with the near ones, hence the closed form."""
+    qlo = math.inf
+    qhi = -math.inf
+    for i in range(lo, lo + n):
+        if sign * (nx * allp[i, 0] + ny * allp[i, 1] - ref) <= gap:
+            q = nx * pt[i, 0] + ny * pt[i, 1]
+            qlo = min(qlo, q)
+            qhi = max(qhi, q)
+    low, high = qlo, qhi
+    for i in range(lo, lo + n):
+        g = sign * (nx * allp[i, 0] + ny * allp[i, 1] - ref)
+        if g > gap:
+            q = nx * pt[i, 0] + ny * pt[i, 1]
+            low = min(low, qlo - gap / g * max(qlo - q, 0.0))
+            high = max(high, qhi + gap / g * max(q - qhi, 0.0))
+    return low, high
+
+
 def pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period):
     """Drop_j of pair k (target = allp[:n0], occluder = allp[lo:lo+n]) from its relaxed solution
-    sol[k] = (theta_x, theta_y, h_tilde, alpha (n0), beta (n), ...) and the point bounds pt [px^2/s]."""
+    sol[k] = (theta_x, theta_y, h_tilde, alpha (n0), beta (n), ...) and the point bounds pt [px^2/s]:
+    c(t) >= gamma h_k + hdot_k - Drop_j over the hold, hdot_k = dF/deta (a) the known rate at t_k."""
     thx, thy, ht = sol[k, 0], sol[k, 1], sol[k, 2]
     rt = math.sqrt(max(ht, 0.0))  # sqrt(h_tilde) >= |theta| [px]
     rel = 0.0  # r: max relative known image speed of a (target, occluder) pair [px/s]
@@ -102,60 +123,55 @@ def pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period):
             rel = max(rel, math.hypot(pt[lo + l, 0] - pt[i, 0], pt[lo + l, 1] - pt[i, 1]))
     if not (math.isfinite(e0) and math.isfinite(ej)):
         return math.inf
-    s = rel + e0 + ej  # bound on every pair's relative speed during the hold [px/s]
+    e = e0 + ej
+    s = rel + e  # bound on every pair's relative speed during the hold [px/s]
     st = s * period
-    eps = 4.0 * st * rt + 4.0 * st * st  # near-minimiser tolerance of step (v) [px^2]
-    dd = d1 + d2
-    rho = math.sqrt(dd + eps) + math.sqrt(dd)  # |theta_a - theta_k| for near minimisers [px]
-    drop = 2.0 * gamma * rt * st + 2.0 * (rt + st) * (e0 + ej) + 2.0 * st * rel
+    eps = 4.0 * st * rt + 4.0 * st * st  # (v): f_a(eta_k) <= h_tilde + eps for every weight optimal in the hold
+    reach = math.sqrt(max(ht, 0.0) + eps)  # |theta_a(eta_k)| of those weights is below this [px]
+    # (ii) the unknown part of the velocities and (iii) the motion of theta_a during the hold
+    d_rate = 2.0 * (rt + st) * e + 2.0 * period * e * rel
     nth = math.hypot(thx, thy)
-    if nth == 0.0:
-        return drop + 2.0 * rho * rel
+    if nth == 0.0:  # no direction: bound theta_a . u_a by reach x rel
+        d_rate += 2.0 * reach * rel
+        return d_rate + gamma * period * d_rate
     nx, ny = thx / nth, thy / nth
-    rel_n = rel_t = 0.0  # normal / tangential parts of the pairs' known relative velocities [px/s]
+    m0 = math.inf
+    mj = -math.inf
+    for i in range(n0):
+        m0 = min(m0, nx * allp[i, 0] + ny * allp[i, 1])
+    for l in range(n):
+        mj = max(mj, nx * allp[lo + l, 0] + ny * allp[lo + l, 1])
+    dn = m0 - mj  # D_n: n . theta_a >= D_n for every weight a [px]
+    gap = max(reach - dn, 0.0)  # G: the weighted gaps of those weights sum to at most this [px]
+    lo0, hi0 = extreme_mix(allp, pt, 0, n0, nx, ny, m0, gap, 1.0)
+    loj, hij = extreme_mix(allp, pt, lo, n, nx, ny, mj, gap, -1.0)
+    y_lo, y_hi = lo0 - hij, hi0 - loj  # n . u_a over those weights [px/s]
+    yk = 0.0  # n . u at t_k (the solution's weights)
+    for i in range(n0):
+        yk += sol[k, 3 + i] * (nx * pt[i, 0] + ny * pt[i, 1])
+    for l in range(n):
+        yk -= sol[k, 3 + n0 + l] * (nx * pt[lo + l, 0] + ny * pt[lo + l, 1])
+    hdot_k = 2.0 * nth * yk  # the known part of hdot at t_k [px^2/s]
+    # (iv)+(v) normal part: 2 (n . theta_a)(n . u_a) with n . theta_a in [D_n, reach]
+    prod = min(dn * y_lo, dn * y_hi, reach * y_lo, reach * y_hi)
+    d_rate += max(hdot_k - 2.0 * prod, 0.0)
+    # tangential part: |n_perp . theta_a| <= sqrt(reach^2 - D_n^2), |n_perp . u_a| <= max over the pairs
+    rel_t = 0.0
     for l in range(n):
         for i in range(n0):
-            dx, dy = pt[lo + l, 0] - pt[i, 0], pt[lo + l, 1] - pt[i, 1]
-            rel_n = max(rel_n, abs(nx * dx + ny * dy))
+            dx, dy = pt[i, 0] - pt[lo + l, 0], pt[i, 1] - pt[lo + l, 1]
             rel_t = max(rel_t, abs(ny * dx - nx * dy))
-    if True:  # support switch (v): weights that can become optimal during the hold
-        m0 = math.inf
-        mj = -math.inf
-        for i in range(n0):
-            m0 = min(m0, nx * allp[i, 0] + ny * allp[i, 1])
-        for l in range(n):
-            mj = max(mj, nx * allp[lo + l, 0] + ny * allp[lo + l, 1])
-        reach = math.sqrt(max(ht, 0.0) + eps)  # |theta_a| of every near minimiser is below this [px]
-        gap = max(reach - (m0 - mj), 0.0)  # G: sum of weighted gaps allowed [px]
-        # (iv): theta_a - theta_k has normal part in [D_n - |theta_k|, reach - |theta_k|] (plus the
-        # relaxation's sqrt(d1 + d2) either side) and tangential part <= rho
-        dn = max(reach - nth, nth - (m0 - mj)) + math.sqrt(dd)
-        drop += 2.0 * (min(rho, dn) * rel_n + rho * rel_t)
-        qk = 0.0  # n . (sum alpha a) at t_k
-        qmin = math.inf
-        for i in range(n0):
-            q = nx * pt[i, 0] + ny * pt[i, 1]
-            qk += sol[k, 3 + i] * q
-            if nx * allp[i, 0] + ny * allp[i, 1] - m0 <= gap:
-                qmin = min(qmin, q)
-        low = qmin
-        for i in range(n0):
-            g = nx * allp[i, 0] + ny * allp[i, 1] - m0
-            if g > gap:
-                q = nx * pt[i, 0] + ny * pt[i, 1]
-                low = min(low, qmin - gap / g * max(qmin - q, 0.0))
-        qj = 0.0
-        qmax = -math.inf
-        for l in range(n):
-            q = nx * pt[lo + l, 0] + ny * pt[lo + l, 1]
-            qj += sol[k, 3 + n0 + l] * q
-            if mj - (nx * allp[lo + l, 0] + ny * allp[lo + l, 1]) <= gap:
-                qmax = max(qmax, q)
-        high = qmax
-        for l in range(n):
-            g = mj - (nx * allp[lo + l, 0] + ny * allp[lo + l, 1])
-            if g > gap:
-                q = nx * pt[lo + l, 0] + ny * pt[lo + l, 1]
-                high = max(high, qmax + gap / g * max(q - qmax, 0.0))
-        drop += 2.0 * nth * (max(qk - low, 0.0) + max(high - qj, 0.0))
-    return drop
+    tmax = math.sqrt(max(reach * reach - max(dn, 0.0) ** 2, 0.0))
+    d_rate += 2.0 * tmax * rel_t
+    # (i): h(t) >= h_k + tau min hdot, min hdot >= hdot_k - d_rate
+    return d_rate + gamma * period * max(d_rate - hdot_k, 0.0)
+
+
+try:  # compiled like control_host/cbf_kernel.py (not cached: the kernel's callers are compiled per process)
+    from numba import njit
+except ImportError:  # pragma: no cover - plain Python where numba cannot be installed
+    njit = None
+if njit is not None:
+    extreme_mix = njit(extreme_mix)
+    point_hold = njit(point_hold)
+    pair_drop = njit(pair_drop)

@@ -15,7 +15,7 @@ from common.camera import CameraIntrinsics, image_interaction_matrix, image_poin
 from common.errors import InvalidArgumentError
 from common.geometry import polygon_distance, relaxed_distance_kkt
 from common.scenario import CbfSpec
-from control_host.cbf import CbfFilter, CbfParams
+from control_host.cbf import CbfFilter, CbfParams, PointMotion
 
 INTR = CameraIntrinsics(fx=910.4, fy=905.0, cx=648.3, cy=362.5)
 SQ = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -209,7 +209,7 @@ def test_params_from_spec_and_validation():
 # ----------------------------------------------------------------------------- closed loop on (22)
 
 
-def _simulate(filtered: bool, seconds: float = 4.0, noise_px: float | None = None):
+def _simulate(filtered: bool, seconds: float = 4.0, noise_px: float | None = None, **model):
     """Target tag at 0.6 m, occluder tag at 0.4 m moving left at 2 cm/s; the nominal camera twist also
     slides the (closer) occluder left into the target. Exact point kinematics at 1 kHz; V held between
     filter calls at 30 Hz. noise_px: the filter sees EKF estimates (control_host.estimation.TagTracker)
@@ -217,7 +217,7 @@ def _simulate(filtered: bool, seconds: float = 4.0, noise_px: float | None = Non
     Returns the exact polygon distance [px] at every millisecond."""
     from control_host.estimation import TagTracker
 
-    params = CbfParams(d_min=20.0, gamma=20.0, W=0.021, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
+    params = CbfParams(d_min=20.0, gamma=20.0, W=0.021, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0), **model)
     f = CbfFilter(params, INTR)
     tracker = TagTracker(INTR, target_id=0)
     rng = np.random.default_rng(3)
@@ -242,8 +242,12 @@ def _simulate(filtered: bool, seconds: float = 4.0, noise_px: float | None = Non
                     meas = e.copy()
                     meas[:, :2] += rng.normal(0.0, noise_px, size=(4, 2))
                     tracker.update(tid, meas, t_s)
-                eta_t, eta_o = tracker.get(0).eta_bar, tracker.get(1).eta_bar
-            res = f.filter(v_nom, eta_t, {1: eta_o})
+                tt, to = tracker.get(0), tracker.get(1)
+                eta_t, eta_o = tt.eta_bar, to.eta_bar
+                motion = PointMotion(tt.w, tt.w_std), {1: PointMotion(to.w, to.w_std)}
+            else:
+                motion = PointMotion(np.zeros((4, 3))), {1: PointMotion(np.tile(w_occ, (4, 1)))}
+            res = f.filter(v_nom, eta_t, {1: eta_o}, *motion)
             flags.update(res.flags)
             v = res.v_cbf
         lin, ang = v[:3], v[3:]
