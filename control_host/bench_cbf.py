@@ -42,6 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episode", type=int, default=250, help="frames per episode (warm-start runs)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--margin-model",
+        choices=("bound", "heuristic"),
+        default="bound",
+        help="Delta_j of ours: the proven bound (shipped) or the old heuristic the reference also uses "
+        "(then both must give the same twist)",
+    )
 
 
 # ----------------------------------------------------------------------------- states
@@ -224,10 +231,10 @@ def run(args: argparse.Namespace) -> int:
     if args.occluders < 1 or args.states < 1:
         raise SystemExit("--occluders and --states must be >= 1")
     intr = CameraIntrinsics()
-    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
+    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0), margin_model=args.margin_model)
     states = make_states(args.occluders, args.states, args.episode, args.seed)
     ours = CbfFilter(params, intr)
-    ref = ReferenceFilter(params, intr)
+    ref = ReferenceFilter(params, intr)  # always the paper-literal filter with the heuristic Delta
     # OSQP's C code prints "Polishing not needed ..." on stdout; keep the JSON clean (fd-level redirect)
     sys.stdout.flush()
     saved_fd = os.dup(1)
@@ -239,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
         ref.filter(v, tgt, occ)
     ours = CbfFilter(params, intr)
     t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
-    qp_used = osqp_used = infeasible = 0
+    qp_used = osqp_used = infeasible = relaxed = uncertified = 0
     for k, (v, tgt, occ) in enumerate(states):
         if k % args.episode == 0:  # a new episode: new occluders, cold start for both
             ours._theta.clear()
@@ -259,7 +266,9 @@ def run(args: argparse.Namespace) -> int:
         qp_used += int(not np.array_equal(res.v_cbf, v))
         osqp_used += int(not np.array_equal(res.v_cbf, v) and "closed_form" not in res.flags)
         infeasible += int(res.infeasible)
-        if not res.infeasible and v_ref is not None and np.all(np.isfinite(v_ref)):
+        relaxed += int("relaxed" in res.flags and not res.infeasible)
+        uncertified += int("uncertified" in res.flags)
+        if not res.infeasible and "relaxed" not in res.flags and v_ref is not None and np.all(np.isfinite(v_ref)):
             dv.append(float(np.max(np.abs(res.v_cbf - v_ref))))
     sys.stdout.flush()
     os.dup2(saved_fd, 1)
@@ -276,7 +285,10 @@ def run(args: argparse.Namespace) -> int:
         **mine,
         "qp_fraction": round(qp_used / len(states), 3),
         "osqp_fraction": round(osqp_used / len(states), 3),
-        "infeasible_fraction": round(infeasible / len(states), 4),
+        "margin_model": args.margin_model,
+        "infeasible_fraction": round(infeasible / len(states), 4),  # no row could be kept
+        "relaxed_fraction": round(relaxed / len(states), 4),  # incompatible: least urgent rows relaxed
+        "uncertified_fraction": round(uncertified / len(states), 4),
         "reference": {
             **reference,
             "impl": "OSQP per distance QP (23) + KKT system (29) + OSQP for (37), same process",

@@ -462,7 +462,7 @@ class CbfFilter:
             if v is None:
                 return self._zero(("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True)))
         # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
-        at = out
+        at = used = out  # used: the rows of the last solve (what "active" refers to)
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
             for _ in range(CERT_ROUNDS):
                 at = self._margins_at(frame, v)
@@ -471,10 +471,11 @@ class CbfFilter:
                 if not short.any():
                     break
                 # Delta_j grows with the twist: linearise it at v (sequential convex step) and re-solve
-                v2, infeasible, relaxed = self._solve_qp(self._linearised(frame, out, at, v), v_nom, flags)
+                work = self._linearised(frame, out, at, v)
+                v2, infeasible, relaxed = self._solve_qp(work, v_nom, flags)
                 if v2 is None:
                     break
-                v = v2
+                v, used = v2, work
                 flags.append("margin_resolve")
             else:
                 at = self._margins_at(frame, v)
@@ -487,7 +488,8 @@ class CbfFilter:
             flags.append("relaxed")
         if infeasible:
             flags.append("infeasible")
-        active = dict(zip(ids, (resid <= 1e-7).tolist(), strict=True)) if code != 0 else dict.fromkeys(ids, False)
+        tight = used[:, K.ROW : K.ROW + 6] @ v - used[:, K.RHS] <= 1e-7
+        active = dict(zip(ids, tight.tolist(), strict=True)) if code != 0 else dict.fromkeys(ids, False)
         if True in active.values():
             flags.append("active")
         if code == 2 and bool((self._lim_rows @ v >= self._lim - 1e-9).any()):

@@ -29,14 +29,13 @@ import numpy as np
 
 from common.geometry import KKT_TOL  # the plain path's acceptance of the support formulas
 from control_host import cbf_margin
+from control_host.cbf_margin import DELTA, LHS, NORM, OUT_COLS, PSI0, PSI1, RHS, ROBUST, ROW, H  # noqa: F401
 
 try:  # numba is a declared dependency; the numpy path stays usable without it (and is the reference)
     from numba import njit
 except ImportError:  # pragma: no cover - exercised only where numba cannot be installed
     njit = None
 
-OUT_COLS = 19
-H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1, ROBUST = 0, 1, 2, 3, 4, 5, 6, 12, 18
 SEARCH_MAX_POINTS = 5  # exhaustive support search up to this many points per set (31 x 31 systems)
 
 
@@ -223,58 +222,6 @@ def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
         out[k, NORM] = nrm
 
 
-def _margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
-    """Delta_j for the held twist v (6,) and the rows' rhs / lhs (row . v - rhs) at v.
-
-    prm[11] (margin model): 0 none; 1 the old heuristic T (2 gamma |theta| s + 2 s^2); 2 the proven bound
-    of control_host/cbf_margin.py (docs/cbf-sampled-data.md). prm[7] > 0: that fixed margin instead.
-    Returns False if the bound could not be evaluated (then Delta = inf: no twist is certified)."""
-    cx, cy, d1, d2, gamma, w_bound, margin, period = prm[0], prm[1], prm[2], prm[3], prm[5], prm[6], prm[7], prm[8]
-    fx, fy, model = prm[9], prm[10], prm[11]
-    ok = True
-    if margin <= 0.0 and model == 1.0:
-        for p in range(allp.shape[0]):
-            ju = jv = 0.0
-            for c in range(6):
-                ju += jac[p, c] * v[c]
-                jv += jac[p, 6 + c] * v[c]
-            jac[p, 12] = ju
-            jac[p, 13] = jv
-    if margin <= 0.0 and model == 2.0:
-        ok = _point_hold(allp, v, motion, fx, fy, cx, cy, period, pt)
-    fro_t = 0.0
-    for i in range(n0):
-        fro_t = max(fro_t, jac[i, 14])
-    for k in range(m):
-        lo = n0 + k * n
-        if margin > 0.0:
-            delta = margin
-        elif model == 2.0:
-            delta = max(0.0, _pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period) - out[k, ROBUST])
-        elif model == 1.0:  # the heuristic: s_j bounds the relative image speed of the pair [px/s]
-            rel = 0.0
-            fro_o = 0.0
-            for l in range(n):
-                pl = lo + l
-                fro_o = max(fro_o, jac[pl, 14])
-                for i in range(n0):
-                    rel = max(rel, math.hypot(jac[pl, 12] - jac[i, 12], jac[pl, 13] - jac[i, 13]))
-            s = rel + w_bound * (math.sqrt(fro_o) + math.sqrt(fro_t))
-            delta = 2.0 * period * s * (gamma * math.hypot(sol[k, 0], sol[k, 1]) + s)
-        else:
-            delta = 0.0
-        out[k, DELTA] = delta
-        nrm = out[k, NORM]
-        sc = nrm if nrm > 1e-12 else 1.0
-        rhs = (delta - out[k, PSI0]) / sc
-        lhs = -rhs
-        for c in range(6):
-            lhs += out[k, ROW + c] * v[c]
-        out[k, RHS] = rhs
-        out[k, LHS] = lhs
-    return ok
-
-
 def _valid(allp, v_nom, max_twist):
     """Every number finite, every depth > 0, sum |V_nom| <= max_twist (what CbfFilter.filter checks)."""
     total = 0.0
@@ -339,22 +286,16 @@ def _screen(m, v_nom, out, lim_rows, lim, closed_form, feas_tol, vout):
     return 1, k
 
 
-_point_hold = cbf_margin.point_hold
-_pair_drop = cbf_margin.pair_drop
-
-
 def _pair_solve(allp, n0, m, n, sup, sol):
     """Relaxed distance (23) of every pair by the support check / exhaustive search; True if all solved."""
     return _supports(allp, n0, m, n, sup, True, 0.1, 0.1, sol) == 0
 
 
-def _compile(fn, cache=True):
+def _compile(fn):
     """njit with numba's on-disk cache; without it where no cache directory is writable (a read-only
     install without NUMBA_CACHE_DIR): then each process compiles once, ~3 s, in warm_up()).
-    cache=False for functions that call into another module (control_host/cbf_margin.py): numba's cache
-    does not notice when a callee in another file changes, so those are compiled per process."""
-    if not cache:
-        return njit(fn)
+    numba's cache does not notice a change of a callee in another file: compiled functions here call
+    only functions of this file (the margins live wholly in control_host/cbf_margin.py)."""
     try:
         return njit(cache=True)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
@@ -363,7 +304,6 @@ def _compile(fn, cache=True):
 
 if njit is not None:
     _in_limits = _compile(_in_limits)
-    _margins = _compile(_margins, cache=False)
     _pair = _compile(_pair)
     _search = _compile(_search)
     _supports = _compile(_supports)
@@ -395,7 +335,7 @@ def warm_up() -> None:
     _supports(allp, 2, 1, 2, sup, True, 0.1, 0.1, sol)
     _valid(allp, v, flags[0])
     _rows(allp, 2, 1, 2, coef, prm, motion, sol, jac, out)
-    _margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
+    cbf_margin.margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
     _screen(1, v, out, lim_rows, lim, True, 1e-9, vout)
     _pair_solve(allp, 2, 1, 2, sup, sol)
     _warm = True
@@ -403,7 +343,7 @@ def warm_up() -> None:
 
 rows = _rows
 supports = _supports
-margins = _margins
+margins = cbf_margin.margins
 in_limits = _in_limits
 pair_solve = _pair_solve
 screen = _screen

@@ -23,6 +23,10 @@ from __future__ import annotations
 import math
 
 PT_COLS = 3  # point_hold output per point: a_u, a_v [px/s], e [px/s]
+# the kernel's per-pair output row (control_host/cbf_kernel.py): h [px^2], psi_0 [px^2/s], Delta [px^2/s],
+# |psi_1|, rhs, lhs, normalised row (6), psi_1 (6), robust term of psi_0 [px^2/s]
+OUT_COLS = 19
+H, PSI0, DELTA, NORM, RHS, LHS, ROW, PSI1, ROBUST = 0, 1, 2, 3, 4, 5, 6, 12, 18
 BOOTSTRAP_ITERS = 12
 
 
@@ -167,11 +171,73 @@ def pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period):
     return d_rate + gamma * period * max(d_rate - hdot_k, 0.0)
 
 
-try:  # compiled like control_host/cbf_kernel.py (not cached: the kernel's callers are compiled per process)
+def margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
+    """Delta_j for the held twist v (6,) and the rows' rhs / lhs (row . v - rhs) at v.
+
+    prm[11] (margin model): 0 none; 1 the old heuristic T (2 gamma |theta| s + 2 s^2); 2 the proven bound
+    of control_host/cbf_margin.py (docs/cbf-sampled-data.md). prm[7] > 0: that fixed margin instead.
+    Returns False if the bound could not be evaluated (then Delta = inf: no twist is certified)."""
+    cx, cy, d1, d2, gamma, w_bound, margin, period = prm[0], prm[1], prm[2], prm[3], prm[5], prm[6], prm[7], prm[8]
+    fx, fy, model = prm[9], prm[10], prm[11]
+    ok = True
+    if margin <= 0.0 and model == 1.0:
+        for p in range(allp.shape[0]):
+            ju = jv = 0.0
+            for c in range(6):
+                ju += jac[p, c] * v[c]
+                jv += jac[p, 6 + c] * v[c]
+            jac[p, 12] = ju
+            jac[p, 13] = jv
+    if margin <= 0.0 and model == 2.0:
+        ok = point_hold(allp, v, motion, fx, fy, cx, cy, period, pt)
+    fro_t = 0.0
+    for i in range(n0):
+        fro_t = max(fro_t, jac[i, 14])
+    for k in range(m):
+        lo = n0 + k * n
+        if margin > 0.0:
+            delta = margin
+        elif model == 2.0:
+            delta = max(0.0, pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period) - out[k, ROBUST])
+        elif model == 1.0:  # the heuristic: s_j bounds the relative image speed of the pair [px/s]
+            rel = 0.0
+            fro_o = 0.0
+            for l in range(n):
+                pl = lo + l
+                fro_o = max(fro_o, jac[pl, 14])
+                for i in range(n0):
+                    rel = max(rel, math.hypot(jac[pl, 12] - jac[i, 12], jac[pl, 13] - jac[i, 13]))
+            s = rel + w_bound * (math.sqrt(fro_o) + math.sqrt(fro_t))
+            delta = 2.0 * period * s * (gamma * math.hypot(sol[k, 0], sol[k, 1]) + s)
+        else:
+            delta = 0.0
+        out[k, DELTA] = delta
+        nrm = out[k, NORM]
+        sc = nrm if nrm > 1e-12 else 1.0
+        rhs = (delta - out[k, PSI0]) / sc
+        lhs = -rhs
+        for c in range(6):
+            lhs += out[k, ROW + c] * v[c]
+        out[k, RHS] = rhs
+        out[k, LHS] = lhs
+    return ok
+
+
+try:  # compiled like control_host/cbf_kernel.py (cached: every compiled callee is in this file)
     from numba import njit
 except ImportError:  # pragma: no cover - plain Python where numba cannot be installed
     njit = None
+
+
+def _compile(fn):
+    try:
+        return njit(cache=True)(fn)
+    except RuntimeError:  # no writable cache directory
+        return njit(fn)
+
+
 if njit is not None:
-    extreme_mix = njit(extreme_mix)
-    point_hold = njit(point_hold)
-    pair_drop = njit(pair_drop)
+    extreme_mix = _compile(extreme_mix)
+    point_hold = _compile(point_hold)
+    pair_drop = _compile(pair_drop)
+    margins = _compile(margins)
