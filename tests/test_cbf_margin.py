@@ -14,7 +14,13 @@ import math
 
 import numpy as np
 
-from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
+from common.camera import (
+    CameraIntrinsics,
+    image_interaction_matrix,
+    image_point_velocity_matrix,
+    interaction_matrix,
+    point_velocity_matrix,
+)
 from control_host import cbf_kernel, cbf_margin
 
 INTR = CameraIntrinsics()
@@ -69,12 +75,13 @@ def _relaxed(allp, sup):
     return sol
 
 
-def _rates(allp, V, w):
-    J = image_interaction_matrix(allp, INTR)
-    S = np.zeros((allp.shape[0], 3, 3))
-    from common.camera import interaction_matrix, point_velocity_matrix
-
-    return interaction_matrix(allp, INTR) @ V - np.einsum("nij,nj->ni", point_velocity_matrix(allp, INTR), w), J, S
+def _rates(x, V, w):
+    """Eq. (5) for every point of every case: x (G,P,3), V (G,6), w (G,P,3) -> (G,P,3) [px/s, m/s]."""
+    G, P = x.shape[:2]
+    flat = x.reshape(-1, 3)
+    J = interaction_matrix(flat, INTR).reshape(G, P, 3, 6)
+    S = point_velocity_matrix(flat, INTR).reshape(G, P, 3, 3)
+    return np.einsum("gpij,gj->gpi", J, V) - np.einsum("gpij,gpj->gpi", S, w)
 
 
 def sampled_certificate(allp, V, w_hat, W_p, estimated, sol):
@@ -110,52 +117,58 @@ def margins(allp, V, w_hat, W_p, sol, robust):
     return bound, heuristic
 
 
-def worst_hold(allp, V, w_hat, W_p, rng, substeps=60):
-    """min over the hold of c(t) = hdot + gamma h, true dynamics integrated by RK4 (w re-drawn 6 times)."""
-    from common.camera import feature_rates
-
+def worst_hold(cases, rng, substeps=60):
+    """min over the hold of c(t) = hdot + gamma h per case: the true point dynamics (5) integrated by RK4
+    on `substeps` steps of the hold, all cases at once; the objects' velocities are re-drawn 6 times
+    anywhere on the sphere |w - w_hat| = W_p (their bound)."""
+    x = np.array([c[0] for c in cases])
+    V = np.array([c[1] for c in cases])
+    w_hat = np.array([c[2] for c in cases])
+    W_p = np.array([c[3] for c in cases])
+    G = len(cases)
     dt = T / substeps
-    x = allp.copy()
-    sup = np.ones((1, 2, 4))
-    worst = math.inf
+    sups = [np.ones((1, 2, 4)) for _ in range(G)]
+    worst = np.full(G, math.inf)
     w = None
     for k in range(substeps + 1):
-        if k % (substeps // 6) == 0:  # the objects' velocities change anywhere inside their bound
-            d = rng.normal(size=(8, 3))
-            w = w_hat + W_p[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
-        sol = _relaxed(x, sup)
-        rates = feature_rates(x, V, w, INTR)
-        sig = np.r_[sol[0, 3:7], -sol[0, 7:11]]
-        hdot = 2.0 * float(sol[0, :2] @ (sig @ rates[:, :2]))
-        worst = min(worst, hdot + GAMMA * (sol[0, 2] - H_OFF))
+        if k % (substeps // 6) == 0:
+            d = rng.normal(size=(G, 8, 3))
+            w = w_hat + W_p[:, :, None] * d / np.linalg.norm(d, axis=2, keepdims=True)
+        rates = _rates(x, V, w)
+        for g in range(G):
+            sol = _relaxed(x[g], sups[g])
+            sig = np.r_[sol[0, 3:7], -sol[0, 7:11]]
+            hdot = 2.0 * float(sol[0, :2] @ (sig @ rates[g, :, :2]))
+            worst[g] = min(worst[g], hdot + GAMMA * (sol[0, 2] - H_OFF))
         if k == substeps:
             break
-        k1 = rates
-        k2 = feature_rates(x + 0.5 * dt * k1, V, w, INTR)
-        k3 = feature_rates(x + 0.5 * dt * k2, V, w, INTR)
-        k4 = feature_rates(x + dt * k3, V, w, INTR)
-        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k2 = _rates(x + 0.5 * dt * rates, V, w)
+        k3 = _rates(x + 0.5 * dt * k2, V, w)
+        k4 = _rates(x + dt * k3, V, w)
+        x = x + dt / 6.0 * (rates + 2 * k2 + 2 * k3 + k4)
     return worst
 
 
 def run_property(n_cases, seed):
+    """(cert, Delta bound, Delta heuristic, min c over the hold, paper model) per case."""
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n_cases):
-        allp, V, w_hat, W_p, est = random_case(rng)
+    cases = [random_case(rng) for _ in range(n_cases)]
+    rows = []
+    for allp, V, w_hat, W_p, est in cases:
         sol = _relaxed(allp, np.ones((1, 2, 4)))
         cert, robust = sampled_certificate(allp, V, w_hat, W_p, est, sol)
         bound, heur = margins(allp, V, w_hat, W_p, sol, robust)
-        worst = worst_hold(allp, V, w_hat, W_p, rng)
-        out.append((cert, bound, heur, worst, cert - worst + robust * 0.0))
-    return np.array(out)
+        rows.append((cert, bound, heur, 0.0, float(not est)))
+    out = np.array(rows)
+    out[:, 3] = worst_hold(cases, rng)
+    return out
 
 
 def test_margin_bound_has_no_counterexample_and_the_heuristic_has_some():
     res = run_property(2500, seed=15)
-    cert, bound, heur, worst = res[:, 0], res[:, 1], res[:, 2], res[:, 3]
+    cert, bound, heur, worst, paper = res[:, 0], res[:, 1], res[:, 2], res[:, 3], res[:, 4] > 0
     tol = 1e-6 * np.maximum(1.0, np.abs(cert))
     # the claim: c(t) >= psi_0 + psi_1 V - Delta over the whole hold (so psi_0 + psi_1 V >= Delta => c >= 0)
     assert np.all(worst >= cert - bound - tol), np.flatnonzero(worst < cert - bound - tol)[:10]
     # the same check with the heuristic margin and the paper's scalar W does fail: it is not a bound
-    assert np.sum(worst < cert - heur - tol) > 0
+    assert np.sum((worst < cert - heur - tol) & paper) > 0

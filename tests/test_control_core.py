@@ -156,3 +156,41 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
     assert b.publish and not np.allclose(a.twist, b.twist)
     # first order: the prediction moves the features by the image velocity of the last command
     assert np.linalg.norm(a.twist - b.twist) < 0.2 * np.linalg.norm(a.twist)
+
+
+def test_the_sent_twist_is_the_twist_the_cbf_certified():
+    """Every CBF row the filter kept (slack 0) holds at the twist actually sent, and the sent twist is the
+    filter's output: the robot's speed limits are rows of the QP, nothing rescales the command after it
+    (the old post-QP rescale into the limits broke active rows whenever it fired). Tight robot limits
+    (2 cm/s, 0.1 rad/s) make the limits bind while occluders are near."""
+    sc = load_scenario("three-static")
+    sc = sc.replace(robot=dataclasses.replace(sc.robot, max_linear_speed=0.02, max_angular_speed=0.1))
+    sim = Simulation(sc)
+    pipe = EdgePipeline.from_scenario(sc, "synthetic")
+    core = ControlCore(sc, "ibvs-cbf")
+    results = []
+    filt = core.cbf.filter
+
+    def keep(*a, **k):
+        results.append(filt(*a, **k))
+        return results[-1]
+
+    core.cbf.filter = keep
+    checked = bound = 0
+    for _ in range(150):
+        fr = pipe.process(sim.world_message())
+        out = core.on_frame(list(fr.records), fr.capture_ns, fr.capture_ns)
+        res = results[-1] if results else None
+        if res is not None and not res.nonfinite and "target_lost" not in out.flags:
+            np.testing.assert_array_equal(out.twist, res.v_cbf)  # nothing but a stop changes it
+            for j, p1 in res.psi1.items():
+                if res.slack.get(j, 0.0) == 0.0:  # a kept row of (37)
+                    lhs = res.psi0[j] + float(p1 @ out.twist) - res.margin[j]
+                    assert lhs >= -1e-6 * max(1.0, float(np.linalg.norm(p1))), (j, lhs)
+                    checked += 1
+            bound += "cbf_bounded" in out.flags
+        assert np.linalg.norm(out.twist[:3]) <= 0.02 and np.linalg.norm(out.twist[3:]) <= 0.1
+        sim.set_command(out.twist)
+        sim.camera_period_step()
+    core.close()
+    assert checked > 100 and bound > 0  # rows were checked while the limits bound the QP
