@@ -268,7 +268,12 @@ def run(args: argparse.Namespace) -> int:
         infeasible += int(res.infeasible)
         relaxed += int("relaxed" in res.flags and not res.infeasible)
         uncertified += int("uncertified" in res.flags)
-        if not res.infeasible and "relaxed" not in res.flags and v_ref is not None and np.all(np.isfinite(v_ref)):
+        if (
+            not res.infeasible
+            and "relaxed" not in res.flags
+            and v_ref is not None
+            and np.all(np.isfinite(v_ref))
+        ):
             dv.append(float(np.max(np.abs(res.v_cbf - v_ref))))
     sys.stdout.flush()
     os.dup2(saved_fd, 1)

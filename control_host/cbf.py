@@ -79,6 +79,7 @@ PAIR_LOOP_MAX = 4  # up to this many occluders the per-pair plain-float path is 
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
 CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
+MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
 VELOCITY_MODELS = ("paper", "estimated")
 MARGIN_MODELS = ("bound", "heuristic", "none")
 
@@ -111,9 +112,13 @@ class CbfParams:
             if not (math.isfinite(x) and x >= 0.0):
                 raise InvalidArgumentError(name, f"must be finite and >= 0, got {x!r}")
         if self.velocity_model not in VELOCITY_MODELS:
-            raise InvalidArgumentError("velocity_model", f"must be one of {VELOCITY_MODELS}, got {self.velocity_model!r}")
+            raise InvalidArgumentError(
+                "velocity_model", f"must be one of {VELOCITY_MODELS}, got {self.velocity_model!r}"
+            )
         if self.margin_model not in MARGIN_MODELS:
-            raise InvalidArgumentError("margin_model", f"must be one of {MARGIN_MODELS}, got {self.margin_model!r}")
+            raise InvalidArgumentError(
+                "margin_model", f"must be one of {MARGIN_MODELS}, got {self.margin_model!r}"
+            )
         for name in ("linear_max", "angular_max"):
             x = getattr(self, name)
             if x is not None and not (math.isfinite(x) and x > 0.0):
@@ -262,7 +267,9 @@ class CbfFilter:
                                float(VELOCITY_MODELS.index(p.velocity_model))])  # fmt: skip
         self._kbuf: dict[tuple[int, int, int], tuple] = {}
         self._ksup: dict[tuple[int, int, int], list] = {}  # support arrays last copied into the buffer
-        self._kflags = [np.array([MAX_ABS_TWIST, float(p.closed_form), FEAS_TOL, have]) for have in (0.0, 1.0)]
+        self._kflags = [
+            np.array([MAX_ABS_TWIST, float(p.closed_form), FEAS_TOL, have]) for have in (0.0, 1.0)
+        ]
         self.use_kernel = cbf_kernel.AVAILABLE  # False: distances from common.geometry, rows uncompiled too
         cbf_kernel.warm_up()  # compile / load the kernels now, not in the first control period
 
@@ -283,7 +290,11 @@ class CbfFilter:
         if motion is None:
             return out
         w = np.asarray(motion.w_hat, dtype=float)
-        if w.shape != (n_pts, 3) or not np.all(np.isfinite(w)) or float(np.abs(w).max(initial=0.0)) > MAX_ABS_TWIST:
+        if (
+            w.shape != (n_pts, 3)
+            or not np.all(np.isfinite(w))
+            or float(np.abs(w).max(initial=0.0)) > MAX_ABS_TWIST
+        ):
             raise InvalidArgumentError(name, f"w_hat must be finite ({n_pts},3) [m/s], got shape {w.shape}")
         out[:, :3] = w
         if motion.w_std is not None and p.w_sigma > 0.0:
@@ -353,7 +364,19 @@ class CbfFilter:
             sol = sol.copy() if len(parts) > 1 else sol
             out = np.empty((m, K.OUT_COLS))
             self._distances(allp, tgt, n0, m, n, part, key, sol)
-            groups.append((allp, n0, m, n, motion, sol, jac.copy() if len(parts) > 1 else jac, out, pt.copy() if len(parts) > 1 else pt))
+            groups.append(
+                (
+                    allp,
+                    n0,
+                    m,
+                    n,
+                    motion,
+                    sol,
+                    jac.copy() if len(parts) > 1 else jac,
+                    out,
+                    pt.copy() if len(parts) > 1 else pt,
+                )
+            )
         for allp, n0_, m, n, motion, sol, jac, out, pt in groups:
             K.rows(allp, n0_, m, n, self._jcoef, self._kprm, motion, sol, jac, out)
             K.margins(allp, n0_, m, n, v_nom, self._kprm, motion, sol, jac, out, pt)
@@ -430,7 +453,9 @@ class CbfFilter:
         nrm = np.linalg.norm(row, axis=1)
         sc = np.where(nrm > 1e-12, nrm, 1.0)
         work[:, K.ROW : K.ROW + 6] = row / sc[:, None]
-        work[:, K.RHS] = (d0 - grad @ v - out[:, K.PSI0]) / sc
+        # backoff: Delta is convex-like in V, so its tangent lies below it and a solution exactly on the
+        # tangent would fall short of Delta(V) by the curvature; aim MARGIN_BACKOFF above it
+        work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
         return work
 
     # -- the QP ---------------------------------------------------------------------------------------
@@ -460,22 +485,32 @@ class CbfFilter:
         else:
             v, infeasible, relaxed = self._solve_qp(out, v_nom, flags)
             if v is None:
-                return self._zero(("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True)))
+                return self._zero(
+                    ("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True))
+                )
         # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
-        at = used = out  # used: the rows of the last solve (what "active" refers to)
+        at = out
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
+            cut_rows, cut_rhs = [out[:, K.ROW : K.ROW + 6]], [out[:, K.RHS]]
             for _ in range(CERT_ROUNDS):
                 at = self._margins_at(frame, v)
                 short = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL
                 short[relaxed] = False
                 if not short.any():
                     break
-                # Delta_j grows with the twist: linearise it at v (sequential convex step) and re-solve
+                # Delta_j depends on the twist: add the rows linearised at v (cutting planes, kept across
+                # rounds so the iterate cannot return where it fell short) and re-solve exactly
                 work = self._linearised(frame, out, at, v)
-                v2, infeasible, relaxed = self._solve_qp(work, v_nom, flags)
+                cut_rows.append(work[short, K.ROW : K.ROW + 6])
+                cut_rhs.append(work[short, K.RHS])
+                keep = np.ones(out.shape[0], dtype=bool)
+                keep[relaxed] = False
+                rows_all = np.vstack([cut_rows[0][keep]] + cut_rows[1:])
+                rhs_all = np.concatenate([cut_rhs[0][keep]] + cut_rhs[1:])
+                v2 = self._exact_qp(rows_all, rhs_all, v_nom)
                 if v2 is None:
                     break
-                v, used = v2, work
+                v = v2
                 flags.append("margin_resolve")
             else:
                 at = self._margins_at(frame, v)
@@ -488,7 +523,7 @@ class CbfFilter:
             flags.append("relaxed")
         if infeasible:
             flags.append("infeasible")
-        tight = used[:, K.ROW : K.ROW + 6] @ v - used[:, K.RHS] <= 1e-7
+        tight = (out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-7) | (resid <= 1e-4)
         active = dict(zip(ids, tight.tolist(), strict=True)) if code != 0 else dict.fromkeys(ids, False)
         if True in active.values():
             flags.append("active")
@@ -520,7 +555,9 @@ class CbfFilter:
         res = self._qp(rows_n.shape[0]).solve(rows_n, rhs_n, v_nom, self._v_prev)
         if res.info.status_val in (1, 2):  # solved / solved inaccurate
             v = np.asarray(res.x[:6], dtype=float)
-            if float((rows_n @ v - rhs_n).min()) >= -CERT_TOL * 0.1 and K.in_limits(v, self._lim_rows, self._lim, 1e-12):
+            if float((rows_n @ v - rhs_n).min()) >= -CERT_TOL * 0.1 and K.in_limits(
+                v, self._lim_rows, self._lim, 1e-12
+            ):
                 return v, False, []
         v = self._exact_qp(rows_n, rhs_n, v_nom)  # OSQP unsure (or infeasible): settle it exactly
         if v is not None:

@@ -61,8 +61,20 @@ def point_hold(allp, v, motion, fx, fy, cx, cy, period, pt):
             if zl <= 0.0:
                 break
             izl = 1.0 / zl
-            au = fx * av1 * izl + xx * av3 * izl + xx * yy * ao1 / fy + (fx + xx * xx / fx) * ao2 + fx / fy * yy * ao3
-            avv = fy * av2 * izl + yy * av3 * izl + (fy + yy * yy / fy) * ao1 + xx * yy * ao2 / fx + fy / fx * xx * ao3
+            au = (
+                fx * av1 * izl
+                + xx * av3 * izl
+                + xx * yy * ao1 / fy
+                + (fx + xx * xx / fx) * ao2
+                + fx / fy * yy * ao3
+            )
+            avv = (
+                fy * av2 * izl
+                + yy * av3 * izl
+                + (fy + yy * yy / fy) * ao1
+                + xx * yy * ao2 / fx
+                + fy / fx * xx * ao3
+            )
             sa, sc = fx * fx + xx * xx, fy * fy + yy * yy  # Sbar Sbar^T z^2 = [[sa, sb], [sb, sc]]
             bb = wb * math.sqrt(0.5 * (sa + sc) + math.hypot(0.5 * (sa - sc), xx * yy)) * izl  # |Sbar|_2 W_p
             sx = au + bb  # |u_dot| on the region [px/s]
@@ -130,7 +142,9 @@ def pair_drop(allp, n0, lo, n, pt, sol, k, d1, d2, gamma, period):
     e = e0 + ej
     s = rel + e  # bound on every pair's relative speed during the hold [px/s]
     st = s * period
-    eps = 4.0 * st * rt + 4.0 * st * st  # (v): f_a(eta_k) <= h_tilde + eps for every weight optimal in the hold
+    eps = (
+        4.0 * st * rt + 4.0 * st * st
+    )  # (v): f_a(eta_k) <= h_tilde + eps for every weight optimal in the hold
     reach = math.sqrt(max(ht, 0.0) + eps)  # |theta_a(eta_k)| of those weights is below this [px]
     # (ii) the unknown part of the velocities and (iii) the motion of theta_a during the hold
     d_rate = 2.0 * (rt + st) * e + 2.0 * period * e * rel
@@ -177,7 +191,16 @@ def margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
     prm[11] (margin model): 0 none; 1 the old heuristic T (2 gamma |theta| s + 2 s^2); 2 the proven bound
     of control_host/cbf_margin.py (docs/cbf-sampled-data.md). prm[7] > 0: that fixed margin instead.
     Returns False if the bound could not be evaluated (then Delta = inf: no twist is certified)."""
-    cx, cy, d1, d2, gamma, w_bound, margin, period = prm[0], prm[1], prm[2], prm[3], prm[5], prm[6], prm[7], prm[8]
+    cx, cy, d1, d2, gamma, w_bound, margin, period = (
+        prm[0],
+        prm[1],
+        prm[2],
+        prm[3],
+        prm[5],
+        prm[6],
+        prm[7],
+        prm[8],
+    )
     fx, fy, model = prm[9], prm[10], prm[11]
     ok = True
     if margin <= 0.0 and model == 1.0:

@@ -446,4 +446,6 @@ class ControlCore:
     def _within_robot_limits(self, twist: np.ndarray) -> bool:
         lin_max, ang_max = self._robot_limits
         slack = 1.0 + 1e-9  # a QP solution on a vertex of the limit polytope lies on the ball (rounding)
-        return bool(np.linalg.norm(twist[:3]) <= lin_max * slack and np.linalg.norm(twist[3:]) <= ang_max * slack)
+        return bool(
+            np.linalg.norm(twist[:3]) <= lin_max * slack and np.linalg.norm(twist[3:]) <= ang_max * slack
+        )

@@ -272,5 +272,7 @@ class TagTracker:
             w=np.stack([f.w for f in track]),
             last_seen_s=seen,
             age_s=max(0.0, self.t_s - seen),
-            w_std=np.sqrt(np.maximum(np.linalg.eigvalsh(np.stack([f.kf.P[3:, 3:] for f in track]))[:, -1], 0.0)),
+            w_std=np.sqrt(
+                np.maximum(np.linalg.eigvalsh(np.stack([f.kf.P[3:, 3:] for f in track]))[:, -1], 0.0)
+            ),
         )

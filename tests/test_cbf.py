@@ -285,7 +285,17 @@ def test_bench_cbf_reports_json_and_agrees_with_the_literal_reference(capfd):
     assert (
         bench_cbf.run(
             parser.parse_args(
-                ["--occluders", "2", "--states", "120", "--episode", "60", "--json", "--margin-model", "heuristic"]
+                [
+                    "--occluders",
+                    "2",
+                    "--states",
+                    "120",
+                    "--episode",
+                    "60",
+                    "--json",
+                    "--margin-model",
+                    "heuristic",
+                ]
             )
         )
         == 0

@@ -48,7 +48,9 @@ def random_case(rng):
     occ, _ = _quad(rng, np.zeros(2), half)
     if rng.random() < 0.4:  # parallel edges: the support switches fastest
         c, s = math.cos(ang), math.sin(ang)
-        occ = (np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half) @ np.array([[c, s], [-s, c]])
+        occ = (np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half) @ np.array(
+            [[c, s], [-s, c]]
+        )
         direction = ang + rng.integers(4) * np.pi / 2 + rng.normal(0, 0.02)
     u = np.array([math.cos(direction), math.sin(direction)])
     # push the occluder out along u until the polygons are ~gap apart
@@ -57,7 +59,12 @@ def random_case(rng):
     proj = (tgt @ u).max() - (occ @ u).min()
     occ = occ + (proj + gap) * u
     zt, zo = rng.uniform(0.5, 1.0), rng.uniform(0.3, 0.8)
-    allp = np.vstack((np.column_stack((tgt, zt + rng.normal(0, 0.01, 4))), np.column_stack((occ, zo + rng.normal(0, 0.01, 4)))))
+    allp = np.vstack(
+        (
+            np.column_stack((tgt, zt + rng.normal(0, 0.01, 4))),
+            np.column_stack((occ, zo + rng.normal(0, 0.01, 4))),
+        )
+    )
     V = np.r_[rng.uniform(-0.3, 0.3, 3), rng.uniform(-1.0, 1.0, 3)] * rng.choice([0.0, 0.1, 0.5, 1.0])
     model = rng.integers(2)
     w_hat = np.zeros((8, 3))
