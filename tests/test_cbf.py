@@ -382,3 +382,46 @@ def test_compiled_path_rejects_bad_input_like_the_general_path(where):
     a, b = fast.filter(v, target, occ), plain.filter(v, target, occ)
     assert a.nonfinite and a.flags == b.flags  # the same named reason, e.g. bad_occluders[2]
     np.testing.assert_array_equal(a.v_cbf, np.zeros(6))
+
+
+# ----------------------------------------------------------------------------- issue 15
+
+
+def test_incompatible_rows_keep_the_most_urgent_exactly_and_relax_the_other():
+    """Occluders on both sides of the target, both inside d_min: evading one means moving toward the other
+    within the speed limits. The nearer one (smaller h, more urgent) is kept exactly and certified; only
+    the other is relaxed."""
+    f = CbfFilter(CbfParams(d_min=20.0, margin=1.0, v_max=(0.3,) * 6), INTR)
+    occ = {1: tag((640 - 50 - 15 - 30, 360), 30, 0.4), 2: tag((640 + 50 + 18 + 30, 360), 30, 0.4)}
+    res = f.filter(np.zeros(6), tag((640, 360), 50, 0.5), occ)
+    assert res.h[1] < res.h[2] < 0.0
+    assert "relaxed" in res.flags and not res.infeasible
+    assert res.certified == {1: True, 2: False} and res.slack[1] == 0.0 and res.slack[2] > 0.1
+    assert res.psi0[1] + res.psi1[1] @ res.v_cbf - res.margin[1] >= -1e-6 * np.linalg.norm(res.psi1[1])
+    assert np.all(np.abs(res.v_cbf) <= 0.3 + 1e-9)
+
+
+def test_estimated_model_uses_w_hat_and_per_point_error_bounds():
+    """psi_0 = gamma h - dF/deta S w_hat - sum_p |dF/deta_p Sbar_p| W_p against a literal construction."""
+    from control_host.cbf import PointMotion
+
+    rng = np.random.default_rng(4)
+    target, occ = tag((600.0, 380.0), 50.0, 0.7), tag((760.0, 300.0), 35.0, 0.45)
+    w0, w1 = rng.uniform(-0.03, 0.03, (4, 3)), rng.uniform(-0.03, 0.03, (4, 3))
+    s0, s1 = rng.uniform(0, 0.01, 4), rng.uniform(0, 0.01, 4)
+    params = CbfParams(d_min=20.0, velocity_model="estimated", w_error=0.004, w_sigma=2.0)
+    res = CbfFilter(params, INTR).filter(
+        np.zeros(6), target, {1: occ}, PointMotion(w0, s0), {1: PointMotion(w1, s1)}
+    )
+    r = relaxed_distance_kkt(target[:, :2], occ[:, :2], params.delta1, params.delta2)
+    grad = np.vstack((r.grad_target, r.grad_occluder))  # (8,2)
+    S = image_point_velocity_matrix(np.vstack((target, occ)), INTR)  # (8,2,3)
+    gS = np.einsum("pk,pkc->pc", grad, S)
+    W_p = 0.004 + 2.0 * np.r_[s0, s1]
+    h = r.value - params.h_offset
+    psi0 = (
+        params.gamma * h - float(np.sum(gS * np.vstack((w0, w1)))) - float(np.linalg.norm(gS, axis=1) @ W_p)
+    )
+    assert res.psi0[1] == pytest.approx(psi0, rel=1e-7, abs=1e-6)
+    paper = CbfFilter(CbfParams(d_min=20.0), INTR).filter(np.zeros(6), target, {1: occ})
+    assert paper.psi0[1] < res.psi0[1]  # the scalar W over sqrt(N) stacked points costs more here
