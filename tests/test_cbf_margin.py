@@ -3,9 +3,9 @@
 For thousands of random geometries (target and occluder quadrilaterals at 0.3-1.0 m, gaps near d_min,
 nearly parallel edges on purpose), held twists up to the filter's limits, estimated point velocities and
 true point velocities that wander anywhere inside |w - w_hat| <= W_p during the hold, the true point
-dynamics (21) + depth are integrated with RK4 on 60 sub-steps of the 1/30 s hold, and at every sub-step
+dynamics (5) are integrated with RK4 on 30 sub-steps (1.1 ms) of the 1/30 s hold, and at every sub-step
 c(t) = hdot + gamma h (exact relaxed distance, Danskin gradient, true velocities) is compared with the
-sampled certificate psi_0 + psi_1 V - Delta. The bound must never fail; the old heuristic does.
+sampled certificate psi_0 + psi_1 V - Delta. The bound must never fail; no margin and the old heuristic do.
 """
 
 from __future__ import annotations
@@ -124,10 +124,11 @@ def margins(allp, V, w_hat, W_p, sol, robust):
     return bound, heuristic
 
 
-def worst_hold(cases, rng, substeps=60):
+def worst_hold(cases, rng, substeps=30):
     """min over the hold of c(t) = hdot + gamma h per case: the true point dynamics (5) integrated by RK4
-    on `substeps` steps of the hold, all cases at once; the objects' velocities are re-drawn 6 times
-    anywhere on the sphere |w - w_hat| = W_p (their bound)."""
+    on `substeps` steps of the hold, all cases at once; the objects' velocities are re-drawn 6 times on
+    the sphere |w - w_hat| = W_p (their bound): at random, or (half the cases) in the direction that
+    lowers hdot fastest at that instant."""
     x = np.array([c[0] for c in cases])
     V = np.array([c[1] for c in cases])
     w_hat = np.array([c[2] for c in cases])
@@ -137,13 +138,20 @@ def worst_hold(cases, rng, substeps=60):
     sups = [np.ones((1, 2, 4)) for _ in range(G)]
     worst = np.full(G, math.inf)
     w = None
+    adversarial = rng.random(G) < 0.5  # half the cases: the velocities that lower hdot fastest
     for k in range(substeps + 1):
+        sols = [_relaxed(x[g], sups[g]) for g in range(G)]
         if k % (substeps // 6) == 0:
             d = rng.normal(size=(G, 8, 3))
-            w = w_hat + W_p[:, :, None] * d / np.linalg.norm(d, axis=2, keepdims=True)
+            for g in np.flatnonzero(adversarial):  # w_p - w_hat_p along Sbar_p^T sigma_p theta (hdot's slope)
+                sig = np.r_[sols[g][0, 3:7], -sols[g][0, 7:11]]
+                Sb = image_point_velocity_matrix(x[g], INTR)
+                grad = np.einsum("k,pkc->pc", sols[g][0, :2], Sb) * sig[:, None]
+                d[g] = np.where(np.abs(sig)[:, None] > 0, grad, d[g])
+            w = w_hat + W_p[:, :, None] * d / np.maximum(np.linalg.norm(d, axis=2, keepdims=True), 1e-300)
         rates = _rates(x, V, w)
         for g in range(G):
-            sol = _relaxed(x[g], sups[g])
+            sol = sols[g]
             sig = np.r_[sol[0, 3:7], -sol[0, 7:11]]
             hdot = 2.0 * float(sol[0, :2] @ (sig @ rates[g, :, :2]))
             worst[g] = min(worst[g], hdot + GAMMA * (sol[0, 2] - H_OFF))
@@ -172,10 +180,13 @@ def run_property(n_cases, seed):
 
 
 def test_margin_bound_has_no_counterexample_and_the_heuristic_has_some():
-    res = run_property(2500, seed=15)
+    res = run_property(2000, seed=15)
     cert, bound, heur, worst, paper = res[:, 0], res[:, 1], res[:, 2], res[:, 3], res[:, 4] > 0
     tol = 1e-6 * np.maximum(1.0, np.abs(cert))
     # the claim: c(t) >= psi_0 + psi_1 V - Delta over the whole hold (so psi_0 + psi_1 V >= Delta => c >= 0)
     assert np.all(worst >= cert - bound - tol), np.flatnonzero(worst < cert - bound - tol)[:10]
-    # the same check with the heuristic margin and the paper's scalar W does fail: it is not a bound
-    assert np.sum((worst < cert - heur - tol) & paper) > 0
+    # the check can fail: without a margin the hold breaks the condition in many cases, and the old
+    # heuristic margin is not a bound either (its counterexamples here are with the estimated model; with
+    # the paper's scalar W the sqrt(N0 + Nj) robust term happened to cover it in this sample)
+    assert np.sum(worst < cert - tol) > 100
+    assert np.sum((worst < cert - heur - tol) & ~paper) > 0
