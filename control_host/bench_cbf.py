@@ -300,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
         },
         "speedup": round(reference["median_us"] / mine["median_us"], 2),
         "speedup_cpu": round(reference["cpu_median_us"] / max(mine["cpu_median_us"], 1e-9), 2),
+        # same rows only with --margin-model heuristic (the reference has no bound): else None
         "max_abs_dv_vs_reference": float(np.max(dv)) if dv else None,
         "median_abs_dv_vs_reference": float(statistics.median(dv)) if dv else None,
         "machine": {

@@ -255,6 +255,7 @@ class CbfFilter:
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
         self._v_prev = np.zeros(6)
+        self._paper_motions: dict[int, np.ndarray] = {}
         fx, fy = intrinsics.fx, intrinsics.fy
         C = np.zeros((9, 12))  # rows: features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2, u_y^2, u_x, u_y, 1)
         C[0, 0], C[1, 2], C[3, 3], C[4, 4], C[8, 4], C[7, 5] = -fx, 1.0, 1.0 / fy, -1.0 / fx, -fx, fx / fy
@@ -279,6 +280,14 @@ class CbfFilter:
         return self._qps[n_cons]
 
     # -- input ----------------------------------------------------------------------------------------
+    def _paper_motion(self, n_pts: int) -> np.ndarray:
+        if n_pts not in self._paper_motions:
+            m = np.zeros((n_pts, 4))
+            m[:, 3] = self.params.W
+            m.flags.writeable = False
+            self._paper_motions[n_pts] = m
+        return self._paper_motions[n_pts]
+
     def _motion(self, n_pts: int, motion: PointMotion | None, name: str) -> np.ndarray:
         """(n_pts, 4) per point (w_hat [m/s], W_p [m/s]) for the kernel."""
         p = self.params
@@ -323,14 +332,26 @@ class CbfFilter:
             if not (math.isfinite(total) and total <= MAX_ABS_TWIST):
                 raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
             tgt = np.asarray(target, dtype=float)
-            _check_points(tgt, "target")
             occ = {int(k): np.asarray(v, dtype=float) for k, v in dict(occluders).items()}
             ids = sorted(occ)
-            for j in ids:
-                _check_points(occ[j], f"occluders[{j}]")
-            om = dict(occluder_motion or {})
-            mt = self._motion(tgt.shape[0], target_motion, "target_motion")
-            mo = {j: self._motion(occ[j].shape[0], om.get(j), f"occluder_motion[{j}]") for j in ids}
+            parts = [tgt] + [occ[j] for j in ids]
+            try:  # the usual case, checked in one pass; on failure name the offending argument
+                allp = np.concatenate(parts)
+                good = allp.ndim == 2 and allp.shape[1] == 3 and all(a.ndim == 2 and a.shape[0] for a in parts)
+                good = good and math.isfinite(float(np.abs(allp).sum())) and float(allp[:, 2].min()) > 0.0
+            except ValueError:
+                good = False
+            if not good:
+                _check_points(tgt, "target")
+                for j in ids:
+                    _check_points(occ[j], f"occluders[{j}]")
+            if self.params.velocity_model == "paper":  # w_hat = 0, W_p = W: one array for all points
+                mt = self._paper_motion(tgt.shape[0])
+                mo = {j: self._paper_motion(occ[j].shape[0]) for j in ids}
+            else:
+                om = dict(occluder_motion or {})
+                mt = self._motion(tgt.shape[0], target_motion, "target_motion")
+                mo = {j: self._motion(occ[j].shape[0], om.get(j), f"occluder_motion[{j}]") for j in ids}
         except (InvalidArgumentError, ValueError, TypeError) as exc:
             reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
             return self._zero(("nonfinite", f"bad_{reason}"), t0)
