@@ -61,6 +61,15 @@ class Keys:
     def perception_diag(self) -> str:  # msgpack, ~1 Hz
         return f"{self.prefix}/perception/diag"
 
+    # sightline record / replay
+    @property
+    def record_trigger(self) -> str:  # any payload: a black-box recorder (--snapshot) writes its buffer
+        return f"{self.prefix}/record/trigger"
+
+    @property
+    def replay_control(self) -> str:  # queryable of a running replay: ?cmd=pause|resume|step|status
+        return f"{self.prefix}/replay/control"
+
     def liveliness(self, service: str) -> str:
         """Liveliness token key of a service (``robot``, ``perception``, ``control``, ``recorder``)."""
         return f"{self.prefix}/alive/{service}"

@@ -58,6 +58,8 @@ class ControlNode:
         self.frames_missed = 0  # gaps in the edge's frame_seq (or Zenoh miss notifications)
         self.superseded = 0  # realtime: frames skipped because a newer one was already waiting
         self.commands = 0
+        self.dropped: dict[str, int] = {}  # frames the core dropped, by reason (stale_frame, out_of_order)
+        self._drop_warned = 0.0  # monotonic time of the last drop warning [s]
         self._last_frame_seq: int | None = None
         self._last_capture_ns: int | None = None
         self._last_frame_wall = time.monotonic()
@@ -137,11 +139,30 @@ class ControlNode:
         _frame_seq, capture_ns, records = decoded
         now_ns = capture_ns if self.clock == "lockstep" else time.time_ns()
         out = self.core.on_frame(records, capture_ns, now_ns)
+        if not out.publish:
+            self._count_drop(out.flags, (now_ns - capture_ns) * 1e-9)
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
             self._send(out.twist, now_ns, capture_ns, list(out.flags))
         self._publish_diag(out.diag)
+
+    def _count_drop(self, flags: tuple[str, ...], age_s: float) -> None:
+        """Count a dropped frame and warn while it happens (the first, then at most once a second)."""
+        reason = flags[0] if flags else "dropped"
+        n = self.dropped[reason] = self.dropped.get(reason, 0) + 1
+        now = time.monotonic()
+        if n > 1 and now - self._drop_warned < 1.0:
+            return
+        self._drop_warned = now
+        hint = ""
+        if reason == "stale_frame":
+            hint = (
+                f" (frame age {age_s:.3f} s > estimator.stale_frame_s {self.core.est.stale_frame_s:g} s; "
+                f"clock {self.clock}: a replay with recorded stamps needs --clock lockstep, "
+                "or replay without --keep-stamps)"
+            )
+        log.warning("dropped %d feature frame(s) as %s so far, %d answered%s", n, reason, self.commands, hint)
 
     def _count_gap(self, frame_seq: int) -> None:
         if self._last_frame_seq is not None and frame_seq > self._last_frame_seq + 1:
@@ -178,6 +199,7 @@ class ControlNode:
             "missed": self.frames_missed,
             "superseded": self.superseded,
             "zenoh_missed": self.zenoh_missed,
+            **{f"dropped_{k}": v for k, v in self.dropped.items()},
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
         }
         self.diag_pub.put(protocol.pack(body))
@@ -210,11 +232,12 @@ def run(args: argparse.Namespace) -> int:
         node.close()
         session.close()
         log.warning(
-            "control done: frames %d, commands %d, missed %d, superseded %d, rejected %s",
+            "control done: frames %d, commands %d, missed %d, superseded %d, dropped %s, rejected %s",
             node.frames_in,
             node.commands,
             node.frames_missed,
             node.superseded,
+            node.dropped,
             dict(node.decoder.rejected),
         )
     return 0

@@ -1,60 +1,159 @@
-"""``sightline replay FILE``: publish a recording back onto Zenoh with its original timing.
+"""``sightline replay FILE [FILE ...]``: publish recordings back onto Zenoh as a live stream.
 
-Sample k is published at ``t0 + (log_k - log_0) / rate`` (wall clock), with its recorded payload and
-attachment. ``--rate 0`` publishes as fast as possible; every publisher is RELIABLE with BLOCK
-congestion control so that a fast replay waits for the network instead of dropping samples.
+Timeline: the samples of every file are merged in time order and sample k is published at
+``t0 + (t_k - t_0) / rate`` (wall clock). ``t`` is the sender's stamp (``publish_time``: sim time in a
+lockstep bag) for lockstep bags and the receive time (``log_time``) for realtime bags (``--timeline
+auto``, the default; ``log`` / ``stamp`` force one). A sample without a stamp of its own takes the
+time of the sample before it. ``--rate 0`` publishes as fast as possible; every publisher is RELIABLE
+with BLOCK congestion control so that a fast replay waits for the network instead of dropping samples.
+
+Stamps: by default every stamp a consumer checks (feature capture times in payload and attachment,
+``stamp_ns``, ``frame_stamp_ns``) is re-timed onto the replay's wall clock by one offset
+(:mod:`common.recording.retime`), so ``sightline control --clock realtime`` accepts the frames;
+``--keep-stamps`` publishes the recorded bytes unchanged (what a lockstep consumer wants).
+
+Control: ``--start-paused``; pause/resume/step from the terminal keys or the Zenoh queryable
+``sightline/<robot_id>/replay/control`` (:mod:`common.recording.replay_control`); on resume or step
+the stamps are re-anchored so that the next sample is "now" again. ``--remap-robot-id [OLD=]NEW``
+publishes ``sightline/OLD/...`` as ``sightline/NEW/...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from common.errors import InvalidArgumentError
-from common.recording.bag import BagReader
-from common.recording.keymatch import key_matches
+from common.keys import ROOT, Keys
+from common.recording.bag import BagMessage, BagReader
+from common.recording.replay_control import KeyboardControl, QueryableControl, ReplayControl, ReplayProgress
+from common.recording.retime import Retimer
 from common.transport import add_zenoh_args, config_from_args
+
+TIMELINES = ("auto", "log", "stamp")
 
 
 @dataclass
 class ReplayStats:
-    published: dict[str, int] = field(default_factory=dict)  # samples per key
-    passes: int = 0  # completed passes over the bag (--loop)
+    published: dict[str, int] = field(default_factory=dict)  # samples per (published) key
+    passes: int = 0  # completed passes over the window (--loop)
     max_late_s: float = 0.0  # worst lateness of a publish behind its schedule [s]
+    paused_s: float = 0.0  # time spent paused [s]
     wall_s: float = 0.0
 
 
+def parse_remap(spec: str | None) -> tuple[str | None, str] | None:
+    """``NEW`` (any robot id -> NEW) or ``OLD=NEW`` -> (OLD or None, NEW). Raises InvalidArgumentError."""
+    if not spec:
+        return None
+    old, sep, new = spec.rpartition("=") if "=" in spec else ("", "", spec)
+    try:
+        Keys(new)
+        if sep:
+            Keys(old)
+    except InvalidArgumentError:
+        raise InvalidArgumentError(
+            "--remap-robot-id", f"expected [OLD=]NEW robot ids, got {spec!r}"
+        ) from None
+    return (old or None, new)
+
+
+def remap_key(key: str, remap: tuple[str | None, str] | None) -> str:
+    """``sightline/<id>/rest`` -> ``sightline/<new>/rest`` if ``id`` matches the remap's OLD (or any)."""
+    if remap is None:
+        return key
+    parts = key.split("/", 2)
+    if len(parts) < 2 or parts[0] != ROOT or (remap[0] is not None and parts[1] != remap[0]):
+        return key
+    parts[1] = remap[1]
+    return "/".join(parts)
+
+
+def _timeline_of(readers: Sequence[BagReader], timeline: str) -> str:
+    if timeline not in TIMELINES:
+        raise InvalidArgumentError("timeline", f"expected one of {', '.join(TIMELINES)}, got {timeline!r}")
+    if timeline != "auto":
+        return timeline
+    from common.recording.summary import clock_of
+
+    return "stamp" if all(clock_of(r) == "lockstep" for r in readers) else "log"
+
+
+def _timed(reader: BagReader, keys: Sequence[str] | None, timeline: str) -> list[tuple[int, BagMessage]]:
+    """(timeline time [ns], message) of one bag in file order (see the module doc)."""
+    out: list[tuple[int, BagMessage]] = []
+    last: int | None = None
+    pending: list[int] = []  # indices of stampless samples before the first stamped one
+    for m in reader.messages(keys):
+        if timeline == "log":
+            t = m.log_time_ns
+        elif m.publish_time_ns != m.log_time_ns:  # the sample carries a stamp of its own
+            t = last = m.publish_time_ns
+            for j in pending:
+                out[j] = (t, out[j][1])
+            pending.clear()
+        elif last is not None:
+            t = last
+        else:
+            pending.append(len(out))
+            t = m.log_time_ns
+        out.append((t, m))
+    return out
+
+
 class Replayer:
-    """Publishes the samples of ``reader`` (optionally filtered) on ``session``.
+    """Publishes the samples of one or more bags (optionally filtered) on ``session``.
 
     rate: time scale (1 = recorded speed, 2 = twice as fast, 0 = as fast as possible) [-].
-    start_s / duration_s: window relative to the first recorded sample of the selected keys [s].
+    start_s / duration_s: window relative to the first selected sample, on the timeline [s].
+    retime: re-time the stamps onto the wall clock (False = publish the recorded bytes).
     """
 
     def __init__(
         self,
         session,
-        reader: BagReader,
+        readers: BagReader | Sequence[BagReader],
         rate: float = 1.0,
         start_s: float = 0.0,
         duration_s: float | None = None,
         keys: Sequence[str] | None = None,
         loop: bool = False,
+        retime: bool = True,
+        timeline: str = "auto",
+        remap_robot_id: str | None = None,
+        control: ReplayControl | None = None,
+        on_publish: Callable[[], None] | None = None,
     ):
         if not rate >= 0:
             raise InvalidArgumentError("rate", f"must be >= 0, got {rate}")
         if start_s < 0 or (duration_s is not None and duration_s <= 0):
             raise InvalidArgumentError("start/duration", "start must be >= 0 and duration > 0")
-        self.session, self.reader, self.rate, self.loop = session, reader, float(rate), loop
+        self.readers = [readers] if isinstance(readers, BagReader) else list(readers)
+        if not self.readers:
+            raise InvalidArgumentError("readers", "needs at least one bag")
+        self.session, self.rate, self.loop = session, float(rate), loop
         self.keys = list(keys) if keys else None
-        first = next(iter(reader.messages(self.keys)), None)
-        t_first = reader.start_ns if first is None else first.log_time_ns
-        self.start_ns = t_first + int(start_s * 1e9)
-        self.end_ns = None if duration_s is None else self.start_ns + int(duration_s * 1e9)
+        self.timeline = _timeline_of(self.readers, timeline)
+        self.remap = parse_remap(remap_robot_id)
+        self.retimer = Retimer(self.rate) if retime else None
+        self.control = control or ReplayControl()
+        self.on_publish = on_publish
+        items: list[tuple[int, BagMessage]] = []
+        for r in self.readers:  # decoded before the clock starts: a chunk mid-replay costs ms
+            items.extend(_timed(r, self.keys, self.timeline))
+        items.sort(key=lambda it: it[0])  # stable: file order among equal times, bags in given order
+        t_first = items[0][0] if items else 0
+        start_ns = t_first + int(start_s * 1e9)
+        end_ns = None if duration_s is None else start_ns + int(duration_s * 1e9)
+        self.window = [it for it in items if it[0] >= start_ns and (end_ns is None or it[0] < end_ns)]
+        # the stamp clock minus the timeline clock (0 on the stamp timeline; ~ -latency on log)
+        stamped = next((it for it in self.window if it[1].publish_time_ns != it[1].log_time_ns), None)
+        self._stamp_minus_t = 0 if stamped is None else stamped[1].publish_time_ns - stamped[0]
         self._pubs: dict = {}
         self.stats = ReplayStats()
 
@@ -71,9 +170,8 @@ class Replayer:
 
     def declare(self) -> None:
         """Declare the publishers up front (so subscribers can match before the first sample)."""
-        for k in self.reader.keys:
-            if self.keys is None or any(key_matches(g, k) for g in self.keys):
-                self._publisher(k)
+        for k in sorted({m.key for _, m in self.window}):
+            self._publisher(remap_key(k, self.remap))
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Wait until some publisher has a matching subscriber (or the timeout) [s]."""
@@ -86,11 +184,11 @@ class Replayer:
         return False
 
     def run(self, stop: threading.Event | None = None) -> ReplayStats:
-        stop = stop or threading.Event()
+        if stop is not None:
+            self.control.stop_event = stop
         t_start = time.monotonic()
-        while not stop.is_set():
-            self._one_pass(stop)
-            if stop.is_set():
+        while not self.control.stopped:
+            if not self._one_pass():
                 break
             self.stats.passes += 1
             if not self.loop:
@@ -98,32 +196,65 @@ class Replayer:
         self.stats.wall_s = time.monotonic() - t_start
         return self.stats
 
-    def _one_pass(self, stop: threading.Event) -> None:
-        # read (and decompress) the window before the clock starts: decoding a chunk mid-replay takes
-        # several ms, which would show up as timing error (bags here are small; ~100 B per sample)
-        window = list(self.reader.messages(self.keys, self.start_ns, self.end_ns))
-        t0 = time.monotonic()
-        log0 = None
-        pub_count = self.stats.published
-        for m in window:
-            if stop.is_set():
-                return
-            if log0 is None:
-                log0 = m.log_time_ns
-            if self.rate > 0:
-                due = t0 + (m.log_time_ns - log0) * 1e-9 / self.rate
-                wait = due - time.monotonic()
-                if wait > 0:
-                    if stop.wait(wait):
-                        return
+    def _anchor(self, t_ns: int) -> tuple[float, int]:
+        """The schedule (and the stamps) restart here: timeline time ``t_ns`` is now."""
+        mono = time.monotonic()
+        if self.retimer is not None:
+            self.retimer.reanchor(time.time_ns(), t_ns + self._stamp_minus_t)
+        return mono, t_ns
+
+    def _one_pass(self) -> bool:
+        """One pass over the window; False if stopped before its end."""
+        ctl, window = self.control, self.window
+        t_first = window[0][0] if window else 0
+        ctl.progress = ReplayProgress(0, len(window), 0.0)
+        anchor: tuple[float, int] | None = None
+        i = 0
+        while i < len(window):
+            if ctl.stopped:
+                return False
+            t, m = window[i]
+            if ctl.paused:
+                if ctl.take_step():
+                    self._anchor(t)
+                    self._publish(m, t, t_first)
+                    i += 1
                 else:
+                    p0 = time.monotonic()
+                    ctl.wait(0.1)
+                    self.stats.paused_s += time.monotonic() - p0
+                anchor = None  # resume re-anchors: the stamps say "now" again
+                continue
+            fresh = anchor is None
+            if fresh:
+                anchor = self._anchor(t)
+            if self.rate > 0:
+                wait = anchor[0] + (t - anchor[1]) * 1e-9 / self.rate - time.monotonic()
+                if wait > 0:
+                    if ctl.wait(wait):
+                        continue  # a command or stop: look again before publishing
+                elif not fresh:
                     self.stats.max_late_s = max(self.stats.max_late_s, -wait)
-            pub = self._publisher(m.key)
-            if m.attachment is not None:
-                pub.put(m.payload, attachment=m.attachment)
-            else:
-                pub.put(m.payload)
-            pub_count[m.key] = pub_count.get(m.key, 0) + 1
+            self._publish(m, t, t_first)
+            i += 1
+        return True
+
+    def _publish(self, m: BagMessage, t: int, t_first: int) -> None:
+        key = remap_key(m.key, self.remap)
+        payload, att = m.payload, m.attachment
+        if self.retimer is not None:
+            payload, att = self.retimer.apply(m.key, m.encoding, payload, att)
+        pub = self._publisher(key)
+        if att is not None:
+            pub.put(payload, attachment=att)
+        else:
+            pub.put(payload)
+        self.stats.published[key] = self.stats.published.get(key, 0) + 1
+        prog = self.control.progress
+        prog.published += 1
+        prog.position_s = (t - t_first) * 1e-9
+        if self.on_publish is not None:
+            self.on_publish()
 
     def close(self) -> None:
         for p in self._pubs.values():
@@ -132,7 +263,7 @@ class Replayer:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", help="recording (.mcap)")
+    parser.add_argument("files", nargs="+", metavar="FILE", help="recording(s) (.mcap), merged in time order")
     parser.add_argument(
         "--rate", type=float, default=1.0, help="time scale; 0 = as fast as possible, lossless"
     )
@@ -147,6 +278,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keys", nargs="+", default=None, metavar="GLOB", help="only these key expressions")
     parser.add_argument("--loop", action="store_true", help="replay again and again until interrupted")
     parser.add_argument(
+        "--keep-stamps",
+        action="store_true",
+        help="publish the recorded stamps unchanged (default: re-timed to now, as a live stream)",
+    )
+    parser.add_argument(
+        "--timeline",
+        choices=TIMELINES,
+        default="auto",
+        help="schedule by the senders' stamps (stamp) or receive times (log); auto: stamp for lockstep bags",
+    )
+    parser.add_argument("--start-paused", action="store_true", help="wait for resume/step before publishing")
+    parser.add_argument(
+        "--remap-robot-id",
+        default=None,
+        metavar="[OLD=]NEW",
+        help="publish sightline/OLD/... as sightline/NEW/...",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
         "--wait-subscribers",
         type=float,
         default=1.0,
@@ -158,25 +308,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
+    from tqdm import tqdm
 
-    reader = BagReader(args.file)
+    readers = [BagReader(f) for f in args.files]
     stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    control = ReplayControl(args.start_paused, stop)
+
+    def _on_signal(*_):
+        stop.set()
+        control.wake()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    remap = parse_remap(args.remap_robot_id)
+    robot_id = remap[1] if remap else args.robot_id
+    control_key = Keys(robot_id).replay_control
     session = zenoh.open(config_from_args(args))
+    keyboard = KeyboardControl(control)
+    queryable = None
+    bar = None
     try:
-        rp = Replayer(session, reader, args.rate, args.start, args.duration, args.keys, args.loop)
+        rp = Replayer(
+            session,
+            readers,
+            args.rate,
+            args.start,
+            args.duration,
+            args.keys,
+            args.loop,
+            retime=not args.keep_stamps,
+            timeline=args.timeline,
+            remap_robot_id=args.remap_robot_id,
+            control=control,
+        )
+        bar = tqdm(
+            total=None if args.loop else len(rp.window),
+            unit="msg",
+            desc="replay",
+            disable=True if args.no_progress else None,  # None: only on a terminal
+            file=sys.stderr,
+        )
+        rp.on_publish = lambda: bar.update(1)
+        queryable = QueryableControl(session, control_key, control)
+        keyboard.start()
+        if args.start_paused:
+            print(f"paused: press space, or `get {control_key}?cmd=resume`", file=sys.stderr, flush=True)
         rp.wait_for_subscribers(args.wait_subscribers)
-        stats = rp.run(stop)
+        stats = rp.run()
         time.sleep(0.2)  # let the last samples leave before the session closes
         rp.close()
     finally:
+        if bar is not None:
+            bar.close()
+        keyboard.close()
+        if queryable is not None:
+            queryable.close()
         session.close()
-        reader.close()
+        for r in readers:
+            r.close()
         for s, h in old.items():
             signal.signal(s, h)
     total = sum(stats.published.values())
     print(
         f"replayed {total} samples on {len(stats.published)} keys in {stats.wall_s:.2f} s "
-        f"({stats.passes} pass(es), max lateness {stats.max_late_s * 1e3:.1f} ms)"
+        f"({stats.passes} pass(es), {rp.timeline} timeline, stamps {'kept' if args.keep_stamps else 're-timed'}, "
+        f"max lateness {stats.max_late_s * 1e3:.1f} ms)"
     )
     return 0
