@@ -17,18 +17,30 @@ from common.errors import SightlineError
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("common.demo", "install-free main job: three-static, hierarchical, rendered, recorded, reported"),
-    "run": ("common.launch", "run a scenario with robot, perception and control as separate processes over Zenoh"),
-    "experiments": ("common.experiments", "the paper's four scenarios x four controllers, figures and tables"),
+    "demo": (
+        "common.demo",
+        "install-free main job: three-static, hierarchical, rendered, recorded, reported",
+    ),
+    "run": (
+        "common.launch",
+        "run a scenario with robot, perception and control as separate processes over Zenoh",
+    ),
+    "experiments": (
+        "common.experiments",
+        "the paper's four scenarios x four controllers, figures and tables",
+    ),
     "scenarios": ("common.scenario", "list the shipped scenarios (or validate a scenario file)"),
     "robot": ("robot_sim.service", "the MuJoCo FR3 robot service"),
-    "perception": ("perception_edge.service", "the perception edge: render/detect or synthetic, publish features"),
+    "perception": (
+        "perception_edge.service",
+        "the perception edge: render/detect or synthetic, publish features",
+    ),
     "control": ("control_host.service", "the control host: EKF, MPC (10 Hz), CBF-QP (30 Hz)"),
     "record": ("common.recording.record", "record Zenoh samples into MCAP"),
     "replay": ("common.recording.replay", "publish a recording back onto Zenoh"),
     "rerun": ("control_host.rerun", "feed a recording's feature frames through a fresh control core offline"),
     "report": ("common.recording.report", "summary, figures and video from a recording"),
-    "bag": ("common.recording.bagtool", "bag utilities (recover, info)"),
+    "bag": ("common.recording.bagtool", "bag utilities (info, recover, diff, filter, merge)"),
     "bags": ("common.recording.shipped", "regenerate the small recordings shipped in bags/"),
     "router": ("common.router", "a Zenoh router (a session in router mode)"),
     "certs": ("common.certs", "create a development CA and per-role TLS certificates"),
@@ -81,6 +93,20 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `sightline bag info F | head`: the reader left; stop quietly
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a shell tool killed by the pipe reports
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush does not raise again."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no real stdout (captured in tests): nothing to flush
+        pass
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""``sightline bag info FILE`` and ``sightline bag recover FILE [-o OUT]``.
+"""``sightline bag info|recover|diff|filter|merge``.
+
+``diff`` is :mod:`common.recording.bagdiff`, ``filter`` and ``merge`` are :mod:`common.recording.bagedit`.
 
 Recovery reads an unfinished file (recorder killed, disk full) sequentially with MCAP's
 ``StreamReader`` over the chunks already flushed, stops at the first truncated or corrupt record
@@ -132,9 +134,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("recover", help="rewrite an unfinished (killed) recording into a valid bag")
     p.add_argument("file")
     p.add_argument("-o", "--output", default=None, help="output (default: FILE.recovered.mcap)")
+    p = sub.add_parser(
+        "diff", help="per-key counts and largest field differences of two bags; exit 0 = equal"
+    )
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--keys", nargs="+", default=None, metavar="GLOB", help="only these key expressions")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.0,
+        metavar="X",
+        help="largest |a-b| that counts as equal [field unit]",
+    )
+    p.add_argument(
+        "--ignore",
+        nargs="+",
+        default=[],
+        metavar="GLOB",
+        help="also ignore these field paths (e.g. 'stamp_ns')",
+    )
+    p.add_argument(
+        "--no-default-ignore", action="store_true", help="compare session, solve times and wall stamps too"
+    )
+    p.add_argument(
+        "--verbose", "-V", action="store_true", help="list every numeric field, not only differing ones"
+    )
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p = sub.add_parser("filter", help="copy some keys and/or a time window into a new bag")
+    p.add_argument("file")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--keys", nargs="+", default=None, metavar="GLOB", help="only these key expressions")
+    p.add_argument("--start", type=float, default=None, metavar="S", help="from S s after the first message")
+    p.add_argument("--end", type=float, default=None, metavar="S", help="up to S s after the first message")
+    p = sub.add_parser("merge", help="merge several bags into one, in time order")
+    p.add_argument("files", nargs="+")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--keys", nargs="+", default=None, metavar="GLOB", help="only these key expressions")
+
+
+def _print_counts(out, counts: dict[str, int]) -> None:
+    print(f"wrote {out}: {sum(counts.values())} samples on {len(counts)} keys")
+    for k, n in sorted(counts.items()):
+        print(f"  {n:8d}  {k}")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.action == "diff":
+        from common.recording.bagdiff import diff_bags, format_diff
+
+        d = diff_bags(args.a, args.b, args.keys, args.tolerance, args.ignore, not args.no_default_ignore)
+        print(json.dumps(d.as_dict(), indent=2) if args.json else format_diff(d, args.verbose))
+        return 0 if d.equal else 1
+    if args.action == "filter":
+        from common.recording.bagedit import filter_bag
+
+        _print_counts(args.output, filter_bag(args.file, args.output, args.keys, args.start, args.end))
+        return 0
+    if args.action == "merge":
+        from common.recording.bagedit import merge_bags
+
+        _print_counts(args.output, merge_bags(args.files, args.output, args.keys))
+        return 0
     if args.action == "recover":
         src = Path(args.file)
         out = Path(args.output) if args.output else src.with_suffix(".recovered.mcap")

@@ -4,6 +4,9 @@ The Zenoh callback only copies the sample (key, payload, attachment, timestamp, 
 queue; one writer thread drains it into a :class:`BagWriter` and flushes the chunk at least every
 ``flush_interval_s`` even when no sample arrives, so a SIGKILL loses at most about that much.
 SIGTERM/SIGINT (and ``--duration``) finish the file properly with the per-key counts.
+
+``--split-size`` / ``--split-duration`` write numbered files and ``--snapshot S`` keeps only the last S
+seconds in memory until a trigger (see :mod:`common.recording.sink`); SIGUSR1 triggers a snapshot.
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ from pathlib import Path
 
 from common.errors import InvalidArgumentError
 from common.recording.bag import BagWriter
+from common.recording.keymatch import key_matches
+from common.recording.sink import SnapshotSink, SplitWriter
+from common.recording.triggers import TRIGGER_KINDS, TriggerDetector
 from common.transport import add_zenoh_args, config_from_args, keys_from_args
 
 DEFAULT_KEYS = ("sightline/**",)
@@ -47,6 +53,7 @@ class Recorder:
         writer: BagWriter,
         key_exprs: Sequence[str] = DEFAULT_KEYS,
         liveliness_key: str | None = None,
+        trigger_key: str | None = None,
     ):
         if not key_exprs:
             raise InvalidArgumentError("key_exprs", "needs at least one key expression")
@@ -54,6 +61,9 @@ class Recorder:
         self.writer = writer
         self.key_exprs = tuple(key_exprs)
         self.liveliness_key = liveliness_key
+        # a snapshot trigger key the key expressions do not cover gets its own subscriber
+        if trigger_key and not any(key_matches(ke, trigger_key) for ke in self.key_exprs):
+            self.key_exprs += (trigger_key,)
         self.received = 0
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._subs: list = []
@@ -129,6 +139,38 @@ def _parse_meta(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def _make_writer(args: argparse.Namespace, out: Path, meta: dict, scenario):
+    """The sink of the flags: a BagWriter, numbered split files, or the black box."""
+    split = args.split_size is not None or args.split_duration is not None
+    if split and args.snapshot is not None:
+        raise InvalidArgumentError("--snapshot", "cannot be combined with --split-size/--split-duration")
+    fox = not args.no_foxglove
+    if args.snapshot is not None:
+        kinds = tuple(k.strip() for k in args.snapshot_on.split(",") if k.strip())
+        bad = [k for k in kinds if k not in TRIGGER_KINDS]
+        if bad or not kinds:
+            raise InvalidArgumentError(
+                "--snapshot-on", f"expected some of {','.join(TRIGGER_KINDS)}, got {bad}"
+            )
+        d_min = scenario.control.d_min_px if scenario is not None else None
+        meta = {**meta, "snapshot_s": str(args.snapshot), "snapshot_on": ",".join(kinds)}
+        detector = TriggerDetector(d_min, kinds)
+        return SnapshotSink(out, args.snapshot, meta, scenario, detector, args.flush_interval, fox)
+    if split:
+        return SplitWriter(
+            out, meta, scenario, args.split_size, args.split_duration, args.flush_interval, fox
+        )
+    return BagWriter(out, meta, scenario, flush_interval_s=args.flush_interval, foxglove_channels=fox)
+
+
+def _describe(writer, out: Path) -> str:
+    if isinstance(writer, SnapshotSink):
+        return f"{out.stem}_snapshot_NNN{out.suffix} (last {writer.window_ns * 1e-9:g} s on a trigger)"
+    if isinstance(writer, SplitWriter):
+        return f"{out.stem}_NNN{out.suffix} (split)"
+    return str(out)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "-o",
@@ -153,6 +195,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-foxglove", action="store_true", help="do not add the derived /foxglove/* JSON channels"
     )
+    g = parser.add_argument_group("splitting and black box")
+    g.add_argument("--split-size", type=float, default=None, metavar="MB", help="new numbered file every MB")
+    g.add_argument(
+        "--split-duration", type=float, default=None, metavar="S", help="new numbered file every S seconds"
+    )
+    g.add_argument(
+        "--snapshot",
+        type=float,
+        default=None,
+        metavar="S",
+        help="black box: keep the last S seconds in memory, write them out on a trigger",
+    )
+    g.add_argument(
+        "--snapshot-on",
+        default=",".join(TRIGGER_KINDS),
+        metavar="KINDS",
+        help=f"comma-separated snapshot triggers out of {','.join(TRIGGER_KINDS)} (default: all)",
+    )
     add_zenoh_args(parser)
 
 
@@ -175,9 +235,7 @@ def run(args: argparse.Namespace) -> int:
     if scenario is not None:
         meta["scenario"] = scenario.name
     meta.update(_parse_meta(args.meta))
-    writer = BagWriter(
-        out, meta, scenario, flush_interval_s=args.flush_interval, foxglove_channels=not args.no_foxglove
-    )
+    writer = _make_writer(args, out, meta, scenario)
     stop = threading.Event()
     reason = {"value": "duration"}
 
@@ -185,11 +243,17 @@ def run(args: argparse.Namespace) -> int:
         reason["value"] = signal.Signals(signum).name
         stop.set()
 
+    def _on_usr1(_signum, _frame):
+        if isinstance(writer, SnapshotSink):
+            writer.trigger("SIGUSR1")
+
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    old[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, _on_usr1)
     session = zenoh.open(config_from_args(args))
     try:
-        rec = Recorder(session, writer, args.keys, keys.liveliness("recorder")).start()
-        print(f"recording {', '.join(args.keys)} -> {out}", flush=True)
+        trigger_key = keys.record_trigger if isinstance(writer, SnapshotSink) else None
+        rec = Recorder(session, writer, args.keys, keys.liveliness("recorder"), trigger_key).start()
+        print(f"recording {', '.join(rec.key_exprs)} -> {_describe(writer, out)}", flush=True)
         stop.wait(args.duration)
         counts = rec.stop(reason["value"])
     finally:
@@ -197,7 +261,19 @@ def run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     total = sum(counts.values())
-    print(f"wrote {out}: {total} samples on {len(counts)} keys ({reason['value']})")
+    if isinstance(writer, SnapshotSink):
+        print(
+            f"received {total} samples on {len(counts)} keys ({reason['value']}); {len(writer.files)} snapshot(s)"
+        )
+        for snap in writer.snapshots:
+            n = sum(snap["counts"].values())
+            print(
+                f"  {snap['file']}: {n} samples, trigger {snap['reason']} {snap['key']} {snap['detail']}".rstrip()
+            )
+        print(f"  {sum(writer.discarded.values())} samples outside every snapshot (discarded)")
+    else:
+        files = getattr(writer, "files", [out])
+        print(f"wrote {' '.join(map(str, files))}: {total} samples on {len(counts)} keys ({reason['value']})")
     for k, n in sorted(counts.items()):
         print(f"  {n:8d}  {k}")
     if rec.error is not None:

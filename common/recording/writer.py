@@ -140,6 +140,12 @@ class BagWriter:
                     )
         self.maybe_flush()
 
+    @property
+    def bytes_written(self) -> int:
+        """Bytes in the file so far (flushed chunks; the chunk in progress is not counted) [B]."""
+        with self._lock:
+            return self._file.tell() if not self._closed else self.path.stat().st_size
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         with self._lock:
             self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
