@@ -73,7 +73,7 @@ def _read(path: Path) -> dict[str, list]:
 
 @pytest.mark.parametrize("how", ["duration", "size"])
 def test_split_files_are_complete_bags_holding_every_sample(tmp_path, how):
-    kw = {"split_duration_s": 0.4} if how == "duration" else {"split_size_mb": 0.03}
+    kw = {"split_duration_s": 0.4} if how == "duration" else {"split_size_mb": 0.01}
     sink = SplitWriter(tmp_path / "run.mcap", {"scenario": "unit", "robot_id": "sink"}, **kw)
     sent, counts = _record(sink, lambda i, put: None, 1.5)
     assert counts == {k: len(v) for k, v in sent.items()}
@@ -92,7 +92,7 @@ def test_split_files_are_complete_bags_holding_every_sample(tmp_path, how):
     if how == "size":
         sizes = [p.stat().st_size for p in sink.files]
         print(f"split sizes [B]: {sizes}")
-        assert all(s < 0.03e6 * 2 for s in sizes)
+        assert all(0.01e6 <= s < 0.01e6 + 6000 for s in sizes[:-1])  # + one 4 KiB chunk + the summary
 
 
 def test_snapshot_keeps_the_window_before_each_trigger(tmp_path):
@@ -111,7 +111,7 @@ def test_snapshot_keeps_the_window_before_each_trigger(tmp_path):
     assert counts == {k: len(v) for k, v in sent.items()}
     reasons = [s["reason"] for s in sink.snapshots]
     assert reasons == ["watchdog_trip", "record_trigger", "SIGUSR1"], reasons
-    written: dict[str, int] = {}
+    covered: dict[str, set] = {}  # indices (into what was sent) found in some snapshot
     for snap, path in zip(sink.snapshots, sink.files, strict=True):
         got = _read(path)
         with BagReader(path) as r:
@@ -121,19 +121,20 @@ def test_snapshot_keeps_the_window_before_each_trigger(tmp_path):
         first = min(v[0][2] for v in got.values())
         last = max(v[-1][2] for v in got.values())
         assert first >= trig - window_s * 1e9 and last <= trig + 0.3e9
+        # the whole window before the trigger: the recording ran > window_s before each of them
+        assert (trig - first) * 1e-9 >= window_s - 0.05 or snap["reason"] == "SIGUSR1"
         for key, items in got.items():  # a contiguous run of what was sent
             payloads = [(p, a) for p, a, _ in items]
             start = sent[key].index(payloads[0])
             assert sent[key][start : start + len(payloads)] == payloads
-            written[key] = written.get(key, 0) + len(items)
-    # the watchdog snapshot holds the full window before the trip (its buffer was full)
+            covered.setdefault(key, set()).update(range(start, start + len(payloads)))
     wd = _read(sink.files[0])
     span = (wd[K_EVENTS][-1][2] - wd[K_TRUTH][0][2]) * 1e-9
     assert window_s - 0.05 <= span <= window_s + 1e-3
     assert wd[K_EVENTS][-1][0] == sent[K_EVENTS][0][0]
-    # every received sample is in a snapshot or counted as discarded
+    # every received sample is in some snapshot or counted as discarded
     for key, items in sent.items():
-        assert written.get(key, 0) + sink.discarded.get(key, 0) == len(items), key
+        assert len(covered.get(key, ())) + sink.discarded.get(key, 0) == len(items), key
 
 
 def test_trigger_detector_fires_on_rising_edges():
@@ -173,19 +174,24 @@ def test_realtime_run_with_a_forced_watchdog_trip_leaves_the_3s_before_it(tmp_pa
     )
     snaps = sorted(tmp_path.glob("bb_snapshot_*.mcap"))
     assert snaps, (summary.get("ended_by"), summary.get("services"))
-    with BagReader(snaps[0]) as r:
+    # the forced trip is the last (a loaded machine may trip the 0.1 s watchdog earlier too)
+    print(f"{len(snaps)} snapshot(s); ended by {summary.get('ended_by')}")
+    with BagReader(snaps[-1]) as r:
         md = r.metadata[SNAPSHOT_METADATA]
         events = [msgpack.unpackb(m.payload) for m in r.messages(["**/robot/events"])]
         truth = list(r.messages(["**/robot/truth"]))
+        cmds = list(r.messages(["**/control/cmd"]))
         keys = r.keys
     assert md["reason"] == "watchdog_trip" and events[-1]["event"] == "watchdog_trip"
     trip_ns = int(md["trigger_log_time_ns"])
-    span_s = (trip_ns - truth[0].log_time_ns) * 1e-9
+    span_s = (trip_ns - int(md["first_log_time_ns"])) * 1e-9  # the oldest sample of any key
+    truth_s = (trip_ns - truth[0].log_time_ns) * 1e-9
     print(
-        f"snapshot {snaps[0].name}: {span_s:.3f} s before the trip, {len(truth)} truth samples, keys {keys}"
+        f"snapshot {snaps[-1].name}: {span_s:.3f} s before the trip (truth {truth_s:.3f} s), {len(truth)} truth samples, keys {keys}"
     )
-    assert 2.9 <= span_s <= 3.0 + 1e-3
+    assert 2.9 <= span_s <= 3.0 + 1e-3 and 2.8 <= truth_s <= span_s
     assert truth[-1].log_time_ns <= trip_ns
+    assert trip_ns - cmds[-1].log_time_ns >= 0.09e9  # the commands had stopped: the control was killed
     # truth arrives at >= 500 Hz of sim time; realtime sim under load runs somewhat slower than wall time
     assert len(truth) >= 0.5 * 500 * 3.0
     assert any(k.endswith("/control/cmd") for k in keys) and any(

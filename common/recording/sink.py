@@ -8,12 +8,13 @@ A sink has the :class:`~common.recording.writer.BagWriter` interface the recorde
   ``<stem>_001.mcap``, ... each a complete bag (header metadata with ``split_index``, scenario, counts);
   a file is closed before the sample that would take it past the duration (log time since its first
   sample) or after the flushed file size reached the limit (so a file may exceed it by up to one chunk,
-  at most ``size / 4`` or one flush interval of data).
+  at most ``size / 8`` uncompressed or one flush interval of data, plus the summary).
 - :class:`SnapshotSink` (``--snapshot S``): keeps the last S seconds (receive time) in memory and writes
   them to ``<stem>_snapshot_000.mcap``, ... when a :class:`~common.recording.triggers.TriggerDetector`
-  fires on a sample or ``trigger()`` is called (SIGUSR1); the buffer is then emptied. Every received
-  sample ends in a snapshot or is counted in ``discarded`` (aged out of the window, or still buffered at
-  close), per key.
+  fires on a sample or ``trigger()`` is called (SIGUSR1). Every snapshot holds the whole window before
+  its trigger, so two triggers closer than S give overlapping files (a robot whose watchdog trips twice
+  in a second still gets the 3 s before the second trip). Every received sample ends in at least one
+  snapshot or is counted in ``discarded`` (aged out unsaved, or unsaved in the buffer at close), per key.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ class SplitWriter:
     def _open(self) -> BagWriter:
         path = numbered(self.base, "", len(self.files))
         md = {**self.metadata, "split_index": str(len(self.files))}
-        chunk = 1 << 20 if self.max_bytes is None else max(16 << 10, min(1 << 20, self.max_bytes // 4))
+        chunk = 1 << 20 if self.max_bytes is None else max(4 << 10, min(1 << 20, self.max_bytes // 8))
         w = BagWriter(path, md, self.scenario, self.flush_interval_s, chunk, self.foxglove_channels)
         self.files.append(path)
         self._first_log = None
@@ -145,16 +146,19 @@ class SnapshotSink:
             self._requested.append(Trigger(reason, "", time.time_ns(), detail))
 
     def write(self, key, payload, log_time_ns, publish_time_ns=None, attachment=None) -> None:
-        payload = bytes(payload)
-        self._buf.append((key, payload, log_time_ns, publish_time_ns, attachment))
+        # [key, payload, log, publish, attachment, saved in a snapshot]
+        self._buf.append([key, bytes(payload), log_time_ns, publish_time_ns, attachment, False])
         self.counts[key] = self.counts.get(key, 0) + 1
         horizon = log_time_ns - self.window_ns
         while self._buf and self._buf[0][2] < horizon:
-            old = self._buf.popleft()[0]
-            self.discarded[old] = self.discarded.get(old, 0) + 1
+            self._forget(self._buf.popleft())
         fired = self.detector.check(key, payload, log_time_ns)
         if fired is not None:
             self._dump(fired)
+
+    def _forget(self, item: list) -> None:
+        if not item[5]:
+            self.discarded[item[0]] = self.discarded.get(item[0], 0) + 1
 
     def maybe_flush(self) -> None:
         with self._lock:
@@ -170,9 +174,11 @@ class SnapshotSink:
         w = BagWriter(
             path, md, self.scenario, self.flush_interval_s, foxglove_channels=self.foxglove_channels
         )
-        items, self._buf = self._buf, deque()
-        for key, payload, log_ns, pub_ns, att in items:
+        items = list(self._buf)
+        for item in items:
+            key, payload, log_ns, pub_ns, att, _ = item
             w.write(key, payload, log_ns, pub_ns, att)
+            item[5] = True
         info = {
             "reason": trig.reason,
             "key": trig.key,
@@ -189,7 +195,6 @@ class SnapshotSink:
 
     def close(self, end: Mapping[str, str] | None = None) -> dict[str, int]:
         self.maybe_flush()
-        for key, *_ in self._buf:
-            self.discarded[key] = self.discarded.get(key, 0) + 1
-        self._buf.clear()
+        while self._buf:
+            self._forget(self._buf.popleft())
         return dict(self.counts)
