@@ -179,7 +179,7 @@ def test_replay_reproduces_samples_and_timing(recorded, rate):
     try:
         sub = _receive(sub_s, f"{PREFIX}/**", got)
         with BagReader(path) as r:
-            rp = Replayer(rp_s, r, rate=rate)
+            rp = Replayer(rp_s, r, rate=rate, retime=False, timeline="log")
             assert rp.wait_for_subscribers(5.0)
             time.sleep(0.2)
             stats = rp.run()
@@ -463,6 +463,9 @@ def test_replay_cli_and_loop(recorded, capsys):
             ep,
             "--wait-subscribers",
             "5",
+            "--keep-stamps",
+            "--timeline",
+            "log",
         ]
         assert cli.main(args) == 0
         assert [p for _, _, p, _ in got] == [p for p, _ in sent[K_CMD]]
@@ -470,7 +473,9 @@ def test_replay_cli_and_loop(recorded, capsys):
         got.clear()
         rp_s = _open(connect=[ep])
         with BagReader(path) as r:
-            rp = Replayer(rp_s, r, rate=0, duration_s=0.25, keys=[K_CMD], loop=True)
+            rp = Replayer(
+                rp_s, r, rate=0, duration_s=0.25, keys=[K_CMD], loop=True, retime=False, timeline="log"
+            )
             assert rp.wait_for_subscribers(5.0)
             per_pass = len(list(r.messages([K_CMD], r.start_ns, r.start_ns + 250_000_000)))
             stop = threading.Event()

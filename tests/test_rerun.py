@@ -109,7 +109,9 @@ def test_replay_into_a_live_control_service_answers_as_the_offline_rerun(reader,
             r.ok is not None for r in session.liveliness().get(keys.liveliness("control"), timeout=0.5)
         ):
             assert proc.poll() is None, proc.stderr.read().decode()
-        rp = Replayer(session, reader, rate=0, duration_s=WINDOW_S, keys=[keys.perception_features])
+        rp = Replayer(
+            session, reader, rate=0, duration_s=WINDOW_S, keys=[keys.perception_features], retime=False
+        )
         assert rp.wait_for_subscribers(10.0)
         stats = rp.run()
         n = stats.published[keys.perception_features]
