@@ -12,7 +12,8 @@ of A is compared with the i-th of B (samples pair by order on their key). Compar
 The bags are equal (exit 0) when every count matches, every numeric difference is <= ``tolerance``
 (absolute, in the field's unit) and nothing else differs; else exit 1. Fields that no algorithm
 produces (``session``: random per start; solve and detection times; wall clock send times) are
-ignored by default (:data:`DEFAULT_IGNORED`); ``--ignore GLOB`` adds paths.
+ignored by default (:data:`DEFAULT_IGNORED`, matched against the path and its last component);
+``--ignore GLOB`` adds paths (``[`` is literal: ``twist[1]``, ``twist[*]``, ``tag*.capture_time_ns``).
 """
 
 from __future__ import annotations
@@ -144,7 +145,7 @@ class BagDiff:
 def _compare(kd: KeyDiff, i: int, ma: BagMessage, mb: BagMessage, ignored: Sequence[str]) -> None:
     la, lb = dict(leaves(ma)), dict(leaves(mb))
     for path in la.keys() | lb.keys():
-        if any(fnmatch.fnmatchcase(path, g) for g in ignored):
+        if _ignored(path, ignored):
             continue
         va, vb = la.get(path, _MISSING), lb.get(path, _MISSING)
         if _is_number(va) and _is_number(vb):
@@ -163,6 +164,17 @@ def _compare(kd: KeyDiff, i: int, ma: BagMessage, mb: BagMessage, ignored: Seque
         elif va != vb:
             kd.mismatches[path] = kd.mismatches.get(path, 0) + 1
             kd.first_mismatch.setdefault(path, (i, va, vb))
+
+
+def _ignored(path: str, globs: Sequence[str]) -> bool:
+    """``path`` or its last component (``counters.mpc_ms`` -> ``mpc_ms``) matches a glob; ``[`` is
+    literal (``twist[1]``, ``twist[*]``)."""
+    leaf = path.rsplit(".", 1)[-1]
+    for g in globs:
+        pat = g.replace("[", "[[]")
+        if fnmatch.fnmatchcase(path, pat) or fnmatch.fnmatchcase(leaf, pat):
+            return True
+    return False
 
 
 class _Missing:
