@@ -227,8 +227,16 @@ def format_diff(d: BagDiff, verbose: bool = False) -> str:
         for path, v in sorted(k.max_abs.items()):
             if verbose or not (v <= d.tolerance):
                 lines.append(f"           max |a-b| {v:.6g}  {path}")
+        absent: dict[tuple[str, str], int] = {}  # (prefix, side) -> samples: a tag seen in one bag only
         for path, n in sorted(k.mismatches.items()):
             i, a, b = k.first_mismatch[path]
+            if a is _MISSING or b is _MISSING:
+                side = "B only" if a is _MISSING else "A only"
+                prefix = path.split(".", 1)[0]
+                absent[(prefix, side)] = max(absent.get((prefix, side), 0), n)
+                continue
             lines.append(f"           {n} unequal  {path} (first at #{i}: {a!r} vs {b!r})")
+        for (prefix, side), n in sorted(absent.items()):
+            lines.append(f"           {n} samples with {prefix}* in {side}")
     lines.append("bags are equal" if d.equal else "bags differ")
     return "\n".join(lines)

@@ -151,9 +151,12 @@ class Replayer:
         start_ns = t_first + int(start_s * 1e9)
         end_ns = None if duration_s is None else start_ns + int(duration_s * 1e9)
         self.window = [it for it in items if it[0] >= start_ns and (end_ns is None or it[0] < end_ns)]
-        # the stamp clock minus the timeline clock (0 on the stamp timeline; ~ -latency on log)
-        stamped = next((it for it in self.window if it[1].publish_time_ns != it[1].log_time_ns), None)
-        self._stamp_minus_t = 0 if stamped is None else stamped[1].publish_time_ns - stamped[0]
+        # the stamp clock minus the timeline clock: 0 on the stamp timeline, ~ -latency on the log
+        # timeline of a realtime bag (median: a stamp 0 = "none yet" must not set it)
+        d = sorted(
+            m.publish_time_ns - t for t, m in self.window if m.publish_time_ns not in (0, m.log_time_ns)
+        )
+        self._stamp_minus_t = d[len(d) // 2] if d else 0
         self._pubs: dict = {}
         self.stats = ReplayStats()
 
