@@ -214,3 +214,43 @@ def test_bag_info_into_a_closed_pipe_exits_quietly():
     proc.stdout.close()  # the reader (`head`) is gone before the first line
     err = proc.stderr.read().decode()
     assert proc.wait(30) == 141 and "Traceback" not in err and err == ""
+
+
+def test_terminal_keys_pause_step_and_stop():
+    """The keyboard front end on a real pseudo-terminal: space pauses, s steps, space resumes, q stops."""
+    import pty
+    import termios
+
+    from common.recording.replay_control import KeyboardControl
+
+    master, slave = pty.openpty()
+    stream = os.fdopen(slave, "rb", buffering=0)
+    before = termios.tcgetattr(slave)
+    ctl = ReplayControl()
+    kb = KeyboardControl(ctl, stream)
+
+    def until(cond):  # cond may consume what it checks (take_step): stop at its first True
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            if cond():
+                return True
+            time.sleep(0.01)
+        return False
+
+    try:
+        assert kb.start()
+        assert termios.tcgetattr(slave)[3] != before[3]  # cbreak: no line buffering, no echo
+        os.write(master, b" ")
+        assert until(lambda: ctl.paused)
+        os.write(master, b"s")
+        assert until(lambda: ctl.take_step())
+        os.write(master, b" ")
+        assert until(lambda: not ctl.paused)
+        os.write(master, b"q")
+        assert until(lambda: ctl.stopped)
+    finally:
+        kb.close()
+        assert termios.tcgetattr(slave)[3] == before[3]  # the terminal is restored
+        stream.close()
+        os.close(master)
+    assert KeyboardControl(ReplayControl(), open(os.devnull, "rb")).start() is False  # not a terminal
