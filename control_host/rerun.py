@@ -102,9 +102,12 @@ def rerun_bag(
     duration_s: float | None = None,
     progress: bool = False,
     return_commands: bool = False,
+    output: str | Path | None = None,
 ) -> dict:
     """Rerun the bag's feature frames through a fresh ControlCore; returns the comparison summary
-    (plus ``commands`` {frame_stamp_ns: twist (6,)} of the rerun if ``return_commands``)."""
+    (plus ``commands`` {frame_stamp_ns: twist (6,)} of the rerun if ``return_commands``). ``output``:
+    also write the new commands, as the control service would have sent them, to a bag there (for
+    ``sightline bag diff``)."""
     from tqdm import tqdm
 
     from common.features_wire import FrameDecoder
@@ -121,6 +124,7 @@ def rerun_bag(
     core = ControlCore(sc, controller, mpc_threaded=False)
     decoder = FrameDecoder(known_ids=set(core.sizes))
     new: dict[int, np.ndarray] = {}
+    sent: list[tuple[int, dict]] = []  # (receive time of the frame [ns], control/cmd message)
     skipped = dropped = 0
     first_cap = last_cap = None
     t0 = time.perf_counter()
@@ -141,6 +145,9 @@ def rerun_bag(
             out = core.on_frame(records, cap, now)
             if out.publish:
                 new[cap] = np.asarray(out.twist, dtype=float)
+                msg = {"session": 0, "seq": len(sent) + 1, "stamp_ns": int(now), "frame_stamp_ns": int(cap)}
+                msg.update(twist=[float(v) for v in out.twist], controller=controller, flags=list(out.flags))
+                sent.append((m.log_time_ns, msg))
             else:
                 dropped += 1
     finally:
@@ -180,7 +187,26 @@ def rerun_bag(
     }
     if return_commands:
         out["commands"] = new
+    if output is not None:
+        out["output"] = str(_write_commands(reader, output, sc, controller, sets, sent))
     return out
+
+
+def _write_commands(reader: BagReader, output, scenario, controller: str, sets, sent) -> Path:
+    """The rerun's commands as a bag: the recorded header (+ ``derived_by``), the scenario rerun."""
+    from common import protocol
+    from common.keys import Keys
+    from common.recording.bag import BagWriter
+    from common.recording.summary import robot_id_of
+
+    key = reader.key_for("/control/cmd") or Keys(robot_id_of(reader)).control_cmd
+    header = {k: v for k, v in reader.info.items() if k != "created_ns"}
+    header.update(derived_from=str(reader.path), derived_by="sightline rerun", controller=controller)
+    header["set"] = " ".join(sets)
+    with BagWriter(output, header, scenario) as w:
+        for log_ns, msg in sent:
+            w.write(key, protocol.pack(msg), log_ns)
+    return Path(output)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -201,6 +227,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="only the first S seconds")
     parser.add_argument("--summary", default=None, metavar="FILE.json", help="write the comparison here")
+    parser.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        metavar="FILE.mcap",
+        help="write the new commands to a bag (for bag diff)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -210,7 +243,9 @@ def run(args: argparse.Namespace) -> int:
 
     with BagReader(args.file) as reader:
         sc = load_scenario(args.scenario) if args.scenario else None
-        res = rerun_bag(reader, args.controller, sc, args.set, args.duration, sys.stderr.isatty())
+        res = rerun_bag(
+            reader, args.controller, sc, args.set, args.duration, sys.stderr.isatty(), output=args.output
+        )
     if args.summary:
         Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
         Path(args.summary).write_text(json.dumps(res, indent=1))
@@ -225,4 +260,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {c}: max {s['max_abs']:.3g}  rms {s['rms']:.3g}")
     if args.summary:
         print(f"  summary: {args.summary}")
+    if args.output:
+        print(
+            f"  commands: {res['output']} (compare: sightline bag diff {args.file} {res['output']} --keys '**/control/cmd')"
+        )
     return 0

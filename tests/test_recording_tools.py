@@ -254,3 +254,19 @@ def test_terminal_keys_pause_step_and_stop():
         stream.close()
         os.close(master)
     assert KeyboardControl(ReplayControl(), open(os.devnull, "rb")).start() is False  # not a terminal
+
+
+def test_offline_rerun_to_a_bag_then_bag_diff(tmp_path, capsys):
+    """The offline golden check: `rerun -o` writes the commands as the service would have sent them; the
+    diff against the recorded ones is exit 0 unchanged and exit 1 after a gain change."""
+    same, changed = tmp_path / "same.mcap", tmp_path / "changed.mcap"
+    assert cli.main(["rerun", str(BAG), "-o", str(same)]) == 0
+    assert cli.main(["rerun", str(BAG), "-o", str(changed), "--set", "control.mpc.q_terminal=25"]) == 0
+    with BagReader(same) as r:
+        assert r.info["derived_by"] == "sightline rerun" and r.scenario() is not None
+    capsys.readouterr()
+    diff = ["bag", "diff", str(BAG), "--keys", "**/control/cmd", "--tolerance", "1e-6"]
+    assert cli.main(diff[:2] + [str(BAG), str(same)] + diff[3:]) == 0
+    assert "180 vs 180 samples" in capsys.readouterr().out
+    assert cli.main(diff[:2] + [str(BAG), str(changed)] + diff[3:]) == 1
+    assert "max |a-b|" in capsys.readouterr().out
