@@ -165,9 +165,10 @@ def _make_writer(args: argparse.Namespace, out: Path, meta: dict, scenario):
 
 def _describe(writer, out: Path) -> str:
     if isinstance(writer, SnapshotSink):
-        return f"{out.stem}_snapshot_NNN{out.suffix} (last {writer.window_ns * 1e-9:g} s on a trigger)"
+        name = out.with_name(f"{out.stem}_snapshot_NNN{out.suffix}")
+        return f"{name} (last {writer.window_ns * 1e-9:g} s on a trigger)"
     if isinstance(writer, SplitWriter):
-        return f"{out.stem}_NNN{out.suffix} (split)"
+        return f"{out.with_name(f'{out.stem}_NNN{out.suffix}')} (split)"
     return str(out)
 
 

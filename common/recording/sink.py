@@ -19,6 +19,7 @@ A sink has the :class:`~common.recording.writer.BagWriter` interface the recorde
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -29,6 +30,7 @@ from common.errors import InvalidArgumentError
 from common.recording.triggers import Trigger, TriggerDetector
 from common.recording.writer import BagWriter
 
+log = logging.getLogger("sightline.record")
 SNAPSHOT_METADATA = "sightline.snapshot"
 SPLIT_METADATA = "sightline.split"
 
@@ -168,6 +170,11 @@ class SnapshotSink:
 
     def _dump(self, trig: Trigger) -> None:
         if not self._buf:
+            log.warning(
+                "snapshot trigger %s: nothing received in the last %g s, no file",
+                trig.reason,
+                self.window_ns * 1e-9,
+            )
             return
         path = numbered(self.base, "snapshot", len(self.files))
         md = {**self.metadata, "snapshot_index": str(len(self.files))}
@@ -192,6 +199,9 @@ class SnapshotSink:
         counts = w.close({"reason": f"snapshot:{trig.reason}"})
         self.files.append(path)
         self.snapshots.append({**info, "file": str(path), "counts": counts})
+        log.warning(
+            "snapshot %s (%s %s): %d samples -> %s", trig.reason, trig.key, trig.detail, len(items), path
+        )
 
     def close(self, end: Mapping[str, str] | None = None) -> dict[str, int]:
         self.maybe_flush()
