@@ -176,13 +176,18 @@ class Replayer:
         for k in sorted({m.key for _, m in self.window}):
             self._publisher(remap_key(k, self.remap))
 
-    def wait_for_subscribers(self, timeout_s: float) -> bool:
-        """Wait until some publisher has a matching subscriber (or the timeout) [s]."""
+    def wait_for_subscribers(self, timeout_s: float, notice: Callable[[str], None] | None = None) -> bool:
+        """Wait until some publisher has a matching subscriber (or the timeout) [s]; ``notice`` is told
+        once if that takes more than a second (a controller still building its problems)."""
         self.declare()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        t0 = time.monotonic()
+        told = False
+        while time.monotonic() - t0 < timeout_s:
             if any(p.matching_status.matching for p in self._pubs.values()):
                 return True
+            if notice is not None and not told and time.monotonic() - t0 > 1.0:
+                notice(f"waiting up to {timeout_s:g} s for a subscriber (--wait-subscribers)")
+                told = True
             time.sleep(0.01)
         return False
 
@@ -302,9 +307,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--wait-subscribers",
         type=float,
-        default=1.0,
+        default=30.0,
         metavar="S",
-        help="wait up to S seconds for a subscriber before starting",
+        help="wait up to S seconds for a subscriber before starting (starts at once when one matches)",
     )
     add_zenoh_args(parser)
 
@@ -355,7 +360,10 @@ def run(args: argparse.Namespace) -> int:
         keyboard.start()
         if args.start_paused:
             print(f"paused: press space, or `get {control_key}?cmd=resume`", file=sys.stderr, flush=True)
-        rp.wait_for_subscribers(args.wait_subscribers)
+        if not rp.wait_for_subscribers(
+            args.wait_subscribers, lambda t: print(t, file=sys.stderr, flush=True)
+        ):
+            print("no subscriber matched; replaying anyway", file=sys.stderr, flush=True)
         stats = rp.run()
         time.sleep(0.2)  # let the last samples leave before the session closes
         rp.close()
