@@ -93,9 +93,11 @@ def test_retimed_replay_into_a_realtime_controller_is_answered(scenario_toml):
         sub.undeclare()
         session.close()
     n = stats.published[KEYS.perception_features]
+    done = [ln for ln in err.splitlines() if "control done" in ln]
     print(
-        f"realtime replay: {len(answered)}/{n} frames answered, max lateness {stats.max_late_s * 1e3:.1f} ms"
+        f"realtime replay: {len(answered)}/{n} frames answered, replay max lateness {stats.max_late_s * 1e3:.1f} ms"
     )
+    print(done[-1] if done else err[-500:], f"(load {os.getloadavg()[0]:.1f})")
     assert n == 180
     assert len(answered) >= 0.99 * n, err[-2000:]
     assert "stale_frame" not in err

@@ -237,12 +237,12 @@ class Replayer:
             if fresh:
                 anchor = self._anchor(t)
             if self.rate > 0:
-                wait = anchor[0] + (t - anchor[1]) * 1e-9 / self.rate - time.monotonic()
-                if wait > 0:
-                    if ctl.wait(wait):
-                        continue  # a command or stop: look again before publishing
-                elif not fresh:
-                    self.stats.max_late_s = max(self.stats.max_late_s, -wait)
+                due = anchor[0] + (t - anchor[1]) * 1e-9 / self.rate
+                wait = due - time.monotonic()
+                if wait > 0 and ctl.wait(wait):
+                    continue  # a command or stop: look again before publishing
+                if not fresh:  # late = behind the schedule, also after oversleeping
+                    self.stats.max_late_s = max(self.stats.max_late_s, time.monotonic() - due)
             self._publish(m, t, t_first)
             i += 1
         return True
