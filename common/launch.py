@@ -16,6 +16,7 @@ import importlib.util
 import json
 import logging
 import math
+import shlex
 import signal
 import sys
 import tempfile
@@ -62,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=("rendered", "synthetic"), default="synthetic")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
+    parser.add_argument(
+        "--record-args",
+        default="",
+        metavar="ARGS",
+        help="more `sightline record` flags, e.g. '--snapshot 3' or '--split-duration 60' (with --record)",
+    )
     parser.add_argument("--summary", metavar="FILE.json", help="write the run summary here")
     parser.add_argument("--robot-id", default="fr3", help="robot namespace sightline/<robot-id>/...")
     parser.add_argument(
@@ -94,6 +101,7 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         timeout_s=args.timeout,
         log_dir=args.log_dir,
         progress=False if args.no_progress else None,
+        extra_args={"record": shlex.split(args.record_args)} if args.record_args else {},
     )
 
 
