@@ -33,9 +33,8 @@ from common.keys import ROOT, Keys
 from common.recording.bag import BagMessage, BagReader
 from common.recording.replay_control import KeyboardControl, QueryableControl, ReplayControl, ReplayProgress
 from common.recording.retime import Retimer
+from common.recording.timeline import TIMELINES, timed_messages, timeline_of
 from common.transport import add_zenoh_args, config_from_args
-
-TIMELINES = ("auto", "log", "stamp")
 
 
 @dataclass
@@ -74,38 +73,6 @@ def remap_key(key: str, remap: tuple[str | None, str] | None) -> str:
     return "/".join(parts)
 
 
-def _timeline_of(readers: Sequence[BagReader], timeline: str) -> str:
-    if timeline not in TIMELINES:
-        raise InvalidArgumentError("timeline", f"expected one of {', '.join(TIMELINES)}, got {timeline!r}")
-    if timeline != "auto":
-        return timeline
-    from common.recording.summary import clock_of
-
-    return "stamp" if all(clock_of(r) == "lockstep" for r in readers) else "log"
-
-
-def _timed(reader: BagReader, keys: Sequence[str] | None, timeline: str) -> list[tuple[int, BagMessage]]:
-    """(timeline time [ns], message) of one bag in file order (see the module doc)."""
-    out: list[tuple[int, BagMessage]] = []
-    last: int | None = None
-    pending: list[int] = []  # indices of stampless samples before the first stamped one
-    for m in reader.messages(keys):
-        if timeline == "log":
-            t = m.log_time_ns
-        elif m.publish_time_ns != m.log_time_ns:  # the sample carries a stamp of its own
-            t = last = m.publish_time_ns
-            for j in pending:
-                out[j] = (t, out[j][1])
-            pending.clear()
-        elif last is not None:
-            t = last
-        else:
-            pending.append(len(out))
-            t = m.log_time_ns
-        out.append((t, m))
-    return out
-
-
 class Replayer:
     """Publishes the samples of one or more bags (optionally filtered) on ``session``.
 
@@ -138,14 +105,14 @@ class Replayer:
             raise InvalidArgumentError("readers", "needs at least one bag")
         self.session, self.rate, self.loop = session, float(rate), loop
         self.keys = list(keys) if keys else None
-        self.timeline = _timeline_of(self.readers, timeline)
+        self.timeline = timeline_of(self.readers, timeline)
         self.remap = parse_remap(remap_robot_id)
         self.retimer = Retimer(self.rate) if retime else None
         self.control = control or ReplayControl()
         self.on_publish = on_publish
         items: list[tuple[int, BagMessage]] = []
         for r in self.readers:  # decoded before the clock starts: a chunk mid-replay costs ms
-            items.extend(_timed(r, self.keys, self.timeline))
+            items.extend(timed_messages(r, self.keys, self.timeline))
         items.sort(key=lambda it: it[0])  # stable: file order among equal times, bags in given order
         t_first = items[0][0] if items else 0
         start_ns = t_first + int(start_s * 1e9)
