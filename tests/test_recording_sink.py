@@ -197,3 +197,77 @@ def test_realtime_run_with_a_forced_watchdog_trip_leaves_the_3s_before_it(tmp_pa
     assert any(k.endswith("/control/cmd") for k in keys) and any(
         k.endswith("/perception/features") for k in keys
     )
+
+
+def _spawn_record(ep: str, out: Path, *extra: str):
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "record", "-o", str(out), "--keys", f"{PREFIX}/**", "-m", "peer",
+         "-l", ep, "--robot-id", "sink", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)),
+    )  # fmt: skip
+    line = proc.stdout.readline()
+    assert line.startswith("recording"), line + proc.stderr.read()
+    return proc
+
+
+def _put_truth(ep: str, seconds: float, hz: float = 200.0) -> int:
+    s = zenoh.open(build_config("peer", connect=[ep]))
+    try:
+        pub = s.declare_publisher(K_TRUTH)
+        deadline = time.monotonic() + 5
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t0, i = time.monotonic(), 0
+        while time.monotonic() - t0 < seconds:
+            pub.put(msgpack.packb({"v": 1, "i": i}))
+            i += 1
+            time.sleep(max(0.0, i / hz - (time.monotonic() - t0)))
+        time.sleep(0.2)
+        return i
+    finally:
+        s.close()
+
+
+def test_record_cli_split_and_snapshot_on_sigusr1_and_trigger_key(tmp_path):
+    import signal
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = _spawn_record(ep, tmp_path / "split.mcap", "--split-duration", "0.3")
+    n = _put_truth(ep, 1.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    files = sorted(tmp_path.glob("split_*.mcap"))
+    assert proc.returncode == 0, err
+    assert len(files) >= 3 and sum(BagReader(f).counts.get(K_TRUTH, 0) for f in files) == n
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = _spawn_record(ep, tmp_path / "bb.mcap", "--snapshot", "0.5", "--keys", f"{PREFIX}/robot/*")
+    _put_truth(ep, 0.8)
+    proc.send_signal(signal.SIGUSR1)
+    time.sleep(0.5)
+    s = zenoh.open(build_config("peer", connect=[ep]))
+    try:  # not under --keys: the recorder subscribes to the trigger key of its robot id on its own
+        pub = s.declare_publisher(K_TRIG)
+        deadline = time.monotonic() + 5
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        pub.put(b"operator")
+        time.sleep(0.3)
+    finally:
+        s.close()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    snaps = sorted(tmp_path.glob("bb_snapshot_*.mcap"))
+    reasons = [BagReader(f).metadata[SNAPSHOT_METADATA]["reason"] for f in snaps]
+    assert reasons == ["SIGUSR1", "record_trigger"], out + err
+    with BagReader(snaps[0]) as r:  # the 0.5 s before the signal; publishing had stopped ~0.2 s before it
+        md = r.metadata[SNAPSHOT_METADATA]
+        first, trig = int(md["first_log_time_ns"]), int(md["trigger_log_time_ns"])
+        assert 0 < trig - first <= 0.5e9 and r.counts[K_TRUTH] >= 0.2 * 200
+    assert "2 snapshot(s)" in out

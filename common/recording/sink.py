@@ -169,7 +169,9 @@ class SnapshotSink:
             self._dump(t)
 
     def _dump(self, trig: Trigger) -> None:
-        if not self._buf:
+        horizon = trig.log_time_ns - self.window_ns  # a signal may come after the last sample
+        items = [it for it in self._buf if it[2] >= horizon]
+        if not items:
             log.warning(
                 "snapshot trigger %s: nothing received in the last %g s, no file",
                 trig.reason,
@@ -181,7 +183,6 @@ class SnapshotSink:
         w = BagWriter(
             path, md, self.scenario, self.flush_interval_s, foxglove_channels=self.foxglove_channels
         )
-        items = list(self._buf)
         for item in items:
             key, payload, log_ns, pub_ns, att, _ = item
             w.write(key, payload, log_ns, pub_ns, att)
