@@ -337,7 +337,9 @@ class CbfFilter:
             parts = [tgt] + [occ[j] for j in ids]
             try:  # the usual case, checked in one pass; on failure name the offending argument
                 allp = np.concatenate(parts)
-                good = allp.ndim == 2 and allp.shape[1] == 3 and all(a.ndim == 2 and a.shape[0] for a in parts)
+                good = (
+                    allp.ndim == 2 and allp.shape[1] == 3 and all(a.ndim == 2 and a.shape[0] for a in parts)
+                )
                 good = good and math.isfinite(float(np.abs(allp).sum())) and float(allp[:, 2].min()) > 0.0
             except ValueError:
                 good = False
