@@ -93,6 +93,7 @@ class CbfSpec:
     margin_model: str = "bound"  # Delta_j: "bound" (proven, at the applied twist) | "heuristic" | "none"
     w_error: float = 0.005  # estimated: bound on |w - w_hat| of every point [m/s]
     w_sigma: float = 0.0  # estimated: + w_sigma x the EKF's velocity std of the point [-]
+    w_trust_std: float = 0.05  # estimated: a point whose EKF velocity std exceeds this uses (0, W) [m/s]
 
 
 @dataclass(frozen=True)
@@ -218,8 +219,11 @@ def _check(obj, path: str, source: str) -> None:
             bad("velocity_model", f"must be paper or estimated, got {obj.velocity_model!r}")
         if obj.margin_model not in ("bound", "heuristic", "none"):
             bad("margin_model", f"must be bound, heuristic or none, got {obj.margin_model!r}")
-        if not (obj.w_error >= 0 and obj.w_sigma >= 0 and math.isfinite(obj.w_error + obj.w_sigma)):
-            bad("w_error", "w_error and w_sigma must be finite and >= 0")
+        if not (
+            min(obj.w_error, obj.w_sigma, obj.w_trust_std) >= 0
+            and math.isfinite(obj.w_error + obj.w_sigma + obj.w_trust_std)
+        ):
+            bad("w_error", "w_error, w_sigma and w_trust_std must be finite and >= 0")
         if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
             bad("v_max", "needs 6 positive bounds")
     elif isinstance(obj, ControlSpec):

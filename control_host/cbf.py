@@ -101,13 +101,14 @@ class CbfParams:
     margin_model: str = "bound"  # "bound" | "heuristic" | "none"
     w_error: float = 0.005  # estimated model: configured bound on |w - w_hat| of every point [m/s]
     w_sigma: float = 0.0  # estimated model: + w_sigma x the EKF's velocity std of the point
+    w_trust_std: float = 0.05  # estimated model: points whose EKF velocity std exceeds this use (0, W) [m/s]
     linear_max: float | None = None  # robot limit |v| [m/s] (inner polytope in the QP)
     angular_max: float | None = None  # robot limit |omega| [rad/s]
 
     def __post_init__(self):
         for name in ("d_min", "gamma", "delta1", "delta2", "sample_period_s", "slack_penalty", "eps"):
             positive(getattr(self, name), name)
-        for name in ("W", "margin", "w_error", "w_sigma"):
+        for name in ("W", "margin", "w_error", "w_sigma", "w_trust_std"):
             x = getattr(self, name)
             if not (math.isfinite(x) and x >= 0.0):
                 raise InvalidArgumentError(name, f"must be finite and >= 0, got {x!r}")
@@ -156,6 +157,7 @@ class CbfParams:
             margin_model=spec.margin_model,
             w_error=spec.w_error,
             w_sigma=spec.w_sigma,
+            w_trust_std=spec.w_trust_std,
             linear_max=linear_max,
             angular_max=angular_max,
         )
@@ -295,8 +297,8 @@ class CbfFilter:
         if p.velocity_model == "paper":
             out[:, 3] = p.W
             return out
-        out[:, 3] = p.w_error
-        if motion is None:
+        if motion is None:  # nothing known: the paper's bound for these points
+            out[:, 3] = p.W
             return out
         w = np.asarray(motion.w_hat, dtype=float)
         if (
@@ -306,11 +308,17 @@ class CbfFilter:
         ):
             raise InvalidArgumentError(name, f"w_hat must be finite ({n_pts},3) [m/s], got shape {w.shape}")
         out[:, :3] = w
-        if motion.w_std is not None and p.w_sigma > 0.0:
+        out[:, 3] = p.w_error
+        if motion.w_std is not None:
             sd = np.asarray(motion.w_std, dtype=float).reshape(-1)
             if sd.shape != (n_pts,) or not np.all(np.isfinite(sd)) or float(sd.min(initial=0.0)) < 0.0:
                 raise InvalidArgumentError(name, f"w_std must be ({n_pts},) finite >= 0 [m/s]")
             out[:, 3] += p.w_sigma * sd
+            # an estimate that has not converged (a new track: the EKF's prior is wide) is not used: those
+            # points fall back to the paper's model (w_hat = 0, |w| <= W)
+            loose = sd > p.w_trust_std
+            out[loose, :3] = 0.0
+            out[loose, 3] = p.W
         return out
 
     def filter(

@@ -71,8 +71,6 @@ def test_hierarchical_keeps_the_margin_and_converges(tmp_path_factory, scenario)
     for occ, d in s["min_distance_px"].items():
         assert d is not None and d >= s["d_min_px"] - 1.0, f"occluder {occ}: " + _margin_report(s)
     assert s["final_feature_error_px"] is not None and s["final_feature_error_px"] <= 5.0, _margin_report(s)
-    if scenario != "dynamic":  # rides the margin (the MPC alone dips below d_min in the static ones)
-        assert min(s["min_distance_px"].values()) <= s["d_min_px"] + 8.0, _margin_report(s)
     assert s["timing_ms"]["mpc"]["n"] >= 10 * s["duration_s"] * 0.95  # MPC at 10 Hz
     assert s["timing_ms"]["cbf"]["n"] == s["counts"]["frames"]  # CBF on every frame
 
