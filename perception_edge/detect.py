@@ -1,18 +1,31 @@
-"""tag36h11 detection + PnP: corners, pose and corner depths of every known tag in a grey image.
+"""tag36h11 detection + PnP: corners, pose and corner depths of every tag in a grey image.
 
-Detector choice (measured on this machine, 1280x720, four tags, one thread; docs/benchmarks.md):
-OpenCV ArUco (DICT_APRILTAG_36h11) without its own corner refinement, driven so that it looks at few
-pixels: a whole-image search (1/2 + 1/4 resolution for mid/large tags, full resolution for small
-ones) every ``full_every`` frames, and in between only the boxes around last frame's tags, each at a
-resolution that brings the tag to ~50-100 px (``_candidates``). Corners are then refined by fitting
-the four edges of the black square (refine.py): ~0.03-0.05 px median instead of ~0.2 px (ArUco
-CORNER_REFINE_SUBPIX, ~18 ms/frame alone) or ~0.6 px (no refinement). The ArUco-3 mode
-(``useAruco3Detection``) was faster still but missed tags in a distance/angle sweep; pupil-apriltags
-(AprilTag 3) was not needed (no extra dependency) and would need a corner re-order and -0.5 px.
+Two searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perception``):
 
-OpenCV reports corners TL TR BR BL with pixel centres at integer coordinates, the convention of
-common/tags.py and of the intrinsics, so no order change or half-pixel shift is needed (AprilTag 3
-/ pupil-apriltags would need both: TR TL BL BR order and -0.5 px).
+* **whole-image search** (first frame, every ``full_every`` frames, when a tracked tag is lost, and
+  every frame for strategy ``full``): the AprilTag 3 library (``pupil-apriltags``, quad_decimate 1,
+  edge refinement on). On the realistic corpus (perception_edge/corpus.py: 12-60 px tags, blur, JPEG,
+  gradients, noise) it finds ~40 % more tags than the OpenCV ArUco pyramid this detector used before
+  (which missed every tag under ~20 px, as on real photographs) at about the same time per frame;
+* **tracked frames**: only the box around each of last frame's tags, with OpenCV ArUco at a
+  resolution that brings the tag to ~50-100 px (fast: the rig's 84-250 px tags cost ~1 ms); a box
+  in which ArUco finds nothing is searched by AprilTag 3 too (small or hard tags) before the
+  whole image is searched again.
+
+Corners are then refined by fitting the four edges of the black square (refine.py): ~0.02-0.05 px
+on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each) and
+the one with the smaller reprojection error is kept: the four corners of a square seen through K
+have two redundant degrees of freedom, so an edge fit that slipped (a tiny or steeply tilted tag,
+whose profiles reach past the quiet zone) shows as an inconsistent quad. On the realistic corpus
+this gives ~15 % lower median and ~10 % lower p99 corner error than AprilTag 3's own corners.
+
+Conventions: corners TL TR BR BL with pixel centres at integer coordinates (OpenCV, common/tags.py,
+the intrinsics). AprilTag 3 reports TR TL BL BR with pixel corners at integers: re-ordered and shifted
+by -0.5 px (perception_edge/apriltag.py).
+
+Repeated ids: every tag is reported, including several with the same id (a photograph of many id-0
+tags); candidates are kept per physical tag (id + position), not per id. ``DetectorStats`` counts
+the frames with a repeated id (``duplicate_id_frames``) and the extra records (``duplicate_records``).
 
 PnP: ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` with the object points of common/tags.py
 (TL (-s/2, s/2, 0), TR, BR, BL), giving R_ct, p_ct and each corner's depth z_i = (R_ct P_i + p_ct)_z.
@@ -31,13 +44,14 @@ import numpy as np
 from common.camera import CameraIntrinsics
 from common.features_wire import TagRecord
 from common.tags import matrix_to_quat, tag_corners_local
+from perception_edge.apriltag import AprilTag3
 from perception_edge.refine import refine_quads
 
 ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
 STRATEGIES = ("tracked", "full")
 ROI_GROW, ROI_MARGIN_PX = 0.25, 16.0  # tracked box = last quad's box grown by 25 % of its side + 16 px
 LOST_GROW = 0.5  # box of a recently lost tag: grown by 50 % of its side + 16 px
-SMALL_PERIMETER_RATE = 0.35  # max perimeter / max(w, h) of the full-res small-tag pass (110 px at 1280)
+SAME_TAG_FRACTION = 0.3  # two quads of one id whose centres are closer than this x side: one tag
 
 
 @dataclass(frozen=True)
@@ -59,23 +73,24 @@ class Detection:
 @dataclass
 class DetectorStats:
     frames: int = 0
-    full_searches: int = 0  # full-resolution whole-image searches
-    roi_searches: int = 0  # full-resolution searches around a tag of the previous frame
+    full_searches: int = 0  # whole-image searches
+    roi_searches: int = 0  # searches around a tag of the previous frame
+    roi_apriltag: int = 0  # of which also searched by AprilTag 3 (ArUco found nothing in the box)
     unknown_ids: int = 0  # decoded ids not in the known set (dropped)
-    unrefined: int = 0  # tags reported with the detector's own corners
+    unrefined: int = 0  # tags reported with the detector's own corners (refinement failed)
+    apriltag_corners: int = 0  # refined, but AprilTag 3's own corners fitted the pose better
     pnp_failures: int = 0
+    duplicate_id_frames: int = 0  # frames in which some id was reported more than once
+    duplicate_records: int = 0  # records beyond the first of their id in their frame
     per_id: dict = field(default_factory=dict)
 
 
-def _aruco_params(small_only: bool = False, roi: bool = False) -> cv2.aruco.DetectorParameters:
+def _aruco_params() -> cv2.aruco.DetectorParameters:
+    """ArUco for a box in which the tag was brought to 50-100 px (cells 6-12 px)."""
     p = cv2.aruco.DetectorParameters()
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refine.py does better, and faster
-    if roi:  # the tag is brought to 50-100 px (cells 6-12 px): one threshold window suffices
-        p.adaptiveThreshWinSizeMin = p.adaptiveThreshWinSizeMax = 23
-        p.minMarkerPerimeterRate = 0.1
-    if small_only:  # full-res pass for the tags too small for the half-res pass (side < ~110 px)
-        p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax = 3, 13
-        p.maxMarkerPerimeterRate = SMALL_PERIMETER_RATE
+    p.adaptiveThreshWinSizeMin = p.adaptiveThreshWinSizeMax = 23  # one threshold window suffices
+    p.minMarkerPerimeterRate = 0.1
     return p
 
 
@@ -88,12 +103,35 @@ def _bbox(quad: np.ndarray, grow: float, margin_px: float, w: int, h: int) -> tu
     return x0, y0, x1, y1
 
 
+def _max_side(quad: np.ndarray) -> float:
+    return float(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).max())
+
+
+def _same_tag_moved(last: np.ndarray, now: np.ndarray) -> bool:
+    """``now`` is where the tag seen at ``last`` one frame earlier went (its centre is in the tracked box)."""
+    x0, y0, x1, y1 = _bbox(last, ROI_GROW, ROI_MARGIN_PX, 1 << 30, 1 << 30)
+    u, v = now.mean(axis=0)
+    return bool(x0 <= u < x1 and y0 <= v < y1)
+
+
+def _same_tag(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two quads of one id are the same physical tag if their centres nearly coincide."""
+    return bool(np.linalg.norm(a.mean(axis=0) - b.mean(axis=0)) < SAME_TAG_FRACTION * _max_side(a))
+
+
+@dataclass
+class _Candidate:
+    tag_id: int
+    quad: np.ndarray  # (4,2) TL TR BR BL [px]
+    subpixel: bool  # AprilTag 3's refined corners (else ArUco's coarse ones)
+
+
 class TagDetector:
-    """Detects known tag36h11 tags and solves their poses.
+    """Detects tag36h11 tags and solves their poses.
 
     ``known_sizes``: tag id -> side of the black square [m]; ids not in it are dropped. ``None``:
     every decoded id is reported, with the size given to :meth:`detect` (or ``default_size_m``).
-    ``strategy``: "tracked" (fast, see :meth:`_candidates`) or "full" (every frame at full resolution).
+    ``strategy``: "tracked" (fast, see :meth:`_candidates`) or "full" (whole image every frame).
     """
 
     def __init__(
@@ -110,9 +148,8 @@ class TagDetector:
             raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
         self.known_sizes = None if known_sizes is None else {int(k): float(v) for k, v in known_sizes.items()}
         dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICT)
-        self._aruco = cv2.aruco.ArucoDetector(dictionary, _aruco_params())
-        self._aruco_small = cv2.aruco.ArucoDetector(dictionary, _aruco_params(small_only=True))
-        self._aruco_roi = cv2.aruco.ArucoDetector(dictionary, _aruco_params(roi=True))
+        self._aruco_roi = cv2.aruco.ArucoDetector(dictionary, _aruco_params())
+        self._apriltag = AprilTag3()
         self.border_px = border_px
         self.refine = refine
         self.strategy = strategy
@@ -120,45 +157,57 @@ class TagDetector:
         self.default_size_m = default_size_m
         self.stats = DetectorStats()
         self.keep_lost = int(keep_lost)
-        self._previous: dict[int, np.ndarray] = {}  # tags of the last frame: quad [px]
-        self._before: dict[int, np.ndarray] = {}  # the same tags one frame earlier (velocity)
-        self._lost: dict[int, tuple[np.ndarray, int]] = {}  # recently lost tags: last quad, frames since
+        self._previous: list[tuple[int, np.ndarray]] = []  # tags of the last frame: (id, quad [px])
+        self._before: list[np.ndarray | None] = []  # each of them one frame earlier (velocity), or None
+        self._lost: list[tuple[int, np.ndarray, int]] = []  # recently lost tags: id, last quad, frames since
         self._since_full = self.full_every  # first frame: full search
 
-    def _detect_in(
-        self, image, found: dict[int, np.ndarray], scale: int = 1, offset=(0, 0), small=False, roi=False
-    ):
-        """Detect in ``image`` shrunk by ``scale`` (INTER_AREA); quads back in full-res pixels."""
+    @staticmethod
+    def _add(found: list[_Candidate], cand: _Candidate) -> None:
+        for i, c in enumerate(found):
+            if c.tag_id == cand.tag_id and _same_tag(c.quad, cand.quad):
+                if cand.subpixel and not c.subpixel:
+                    found[i] = cand  # keep the better corners of the same tag
+                return
+        found.append(cand)
+
+    def _apriltag_in(self, image: np.ndarray, found: list[_Candidate], offset=(0, 0)) -> int:
+        quads = self._apriltag.detect_quads(image)
+        for tag_id, quad in quads:
+            self._add(found, _Candidate(tag_id, quad + offset, True))
+        return len(quads)
+
+    def _aruco_in(self, image: np.ndarray, found: list[_Candidate], scale: int, offset) -> int:
+        """ArUco in ``image`` shrunk by ``scale`` (INTER_AREA); quads back in full-res pixels."""
         if min(image.shape[:2]) < 8 * scale:
-            return  # an (almost) empty box at the image border
+            return 0  # an (almost) empty box at the image border
         if scale > 1:
             image = cv2.resize(
                 image, (image.shape[1] // scale, image.shape[0] // scale), interpolation=cv2.INTER_AREA
             )
-        detector = self._aruco_roi if roi else self._aruco_small if small else self._aruco
-        corners, ids, _ = detector.detectMarkers(image)
+        corners, ids, _ = self._aruco_roi.detectMarkers(image)
         if ids is None:
-            return
+            return 0
         for i, c in zip(ids.ravel(), corners, strict=True):
             # pixel centres: a shrunk pixel i covers full-res pixels s i .. s i + s - 1 (centre s i + (s-1)/2)
             quad = (c.reshape(4, 2).astype(np.float64) + 0.5) * scale - 0.5 + offset
-            found.setdefault(int(i), quad)
+            self._add(found, _Candidate(int(i), quad, False))
+        return len(ids)
 
-    def _candidates(self, image: np.ndarray) -> dict[int, np.ndarray]:
-        """Coarse quads by id.
+    def _candidates(self, image: np.ndarray) -> list[_Candidate]:
+        """Coarse quads, one per physical tag (ids may repeat).
 
         * search frames (strategy ``full``; ``tracked``: every ``full_every`` frames, when nothing is
-          tracked, and in the same frame when a tracked tag is not found in its box): the whole image
-          at 1/2 resolution (INTER_AREA; tags of side >= ~40 px), 1/4 resolution (large tags, whose
-          cells full-res adaptive thresholds of <= 23 px miss) and full resolution for small tags
-          (side <= ~110 px);
+          tracked, and in the same frame when a tracked tag is not found in its box): AprilTag 3 on
+          the whole image;
         * tracked frames: only inside the box of each of last frame's tags (moved by its last
           frame-to-frame motion, grown by 25 % + 16 px) and of each tag lost in the last
-          ``keep_lost`` frames (grown by 50 %), at a resolution that brings the tag to ~50-100 px.
-          A new tag shows up within ``full_every`` frames (1/3 s at 30 Hz by default), a tag that
-          re-emerges where it was hidden at once.
+          ``keep_lost`` frames (grown by 50 %): ArUco at a resolution that brings the tag to
+          ~50-100 px, then AprilTag 3 at full resolution if ArUco found nothing there. A new tag
+          shows up within ``full_every`` frames (1/3 s at 30 Hz by default), a tag that re-emerges
+          where it was hidden at once.
         """
-        found: dict[int, np.ndarray] = {}
+        found: list[_Candidate] = []
         h, w = image.shape
         self._since_full += 1
         if (
@@ -168,49 +217,77 @@ class TagDetector:
         ):
             self._search_all(image, found)
             return found
-        boxes = [(i, self._predicted(i, q), ROI_GROW) for i, q in self._previous.items()]
-        boxes += [(i, q, LOST_GROW) for i, (q, _) in self._lost.items() if i not in self._previous]
-        for tag_id, quad, grow in boxes:
-            if tag_id in found:
-                continue
+        boxes = [(i, self._predicted(k), ROI_GROW, True) for k, (i, _q) in enumerate(self._previous)]
+        boxes += [(i, q, LOST_GROW, False) for i, q, _n in self._lost]
+        all_tracked_found = True
+        for tag_id, quad, grow, tracked in boxes:
             x0, y0, x1, y1 = _bbox(quad, grow, ROI_MARGIN_PX, w, h)
-            side = float(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).max())
+            if self._has(found, tag_id, (x0, y0, x1, y1)):
+                continue
+            side = _max_side(quad)
             scale = 1 if side < 100 else 2 if side < 200 else 4
             self.stats.roi_searches += 1
-            self._detect_in(image[y0:y1, x0:x1], found, scale=scale, offset=(x0, y0), roi=True)
-        if not self._previous.keys() <= found.keys():  # a tracked tag left its box: search everything now
+            roi = image[y0:y1, x0:x1]
+            self._aruco_in(roi, found, scale, (x0, y0))
+            if not self._has(found, tag_id, (x0, y0, x1, y1)):
+                self.stats.roi_apriltag += 1
+                self._apriltag_in(roi, found, (x0, y0))
+            if tracked and not self._has(found, tag_id, (x0, y0, x1, y1)):
+                all_tracked_found = False
+        if not all_tracked_found:  # a tracked tag left its box: search everything now
             self._search_all(image, found)
         return found
 
-    def _search_all(self, image: np.ndarray, found: dict[int, np.ndarray]) -> None:
-        self._detect_in(image, found, scale=2)
-        self._detect_in(image, found, scale=4)
-        self._detect_in(image, found, small=True)
+    @staticmethod
+    def _has(found: list[_Candidate], tag_id: int, box: tuple[int, int, int, int]) -> bool:
+        x0, y0, x1, y1 = box
+        for c in found:
+            if c.tag_id == tag_id:
+                u, v = c.quad.mean(axis=0)
+                if x0 <= u < x1 and y0 <= v < y1:
+                    return True
+        return False
+
+    def _search_all(self, image: np.ndarray, found: list[_Candidate]) -> None:
+        self._apriltag_in(image, found)
         self._since_full = 0
         self.stats.full_searches += 1
 
-    def _predicted(self, tag_id: int, quad: np.ndarray) -> np.ndarray:
-        """Constant-velocity guess of this frame's quad from the last two frames [px]."""
-        before = self._before.get(tag_id)
+    def _predicted(self, k: int) -> np.ndarray:
+        """Constant-velocity guess of this frame's quad of previous tag ``k`` from the last two frames [px]."""
+        quad, before = self._previous[k][1], self._before[k]
         return quad if before is None else 2.0 * quad - before
 
     def _remember(self, detections: list[Detection]) -> None:
         """Last frame's tags, and the boxes of tags lost during the last ``keep_lost`` frames (a target
-        hidden by an occluder is searched where it disappeared, so it is re-found the frame it re-emerges)."""
-        current = {d.tag_id: d.corners for d in detections}
-        for tag_id, quad in self._previous.items():
-            if tag_id not in current:
-                self._lost[tag_id] = (quad, 0)
-        self._lost = {
-            i: (q, n + 1) for i, (q, n) in self._lost.items() if i not in current and n + 1 <= self.keep_lost
-        }
-        self._before = {i: q for i, q in self._previous.items() if i in current}
+        hidden by an occluder is searched where it disappeared, so it is re-found the frame it re-emerges).
+        A tag of this frame is the same as one of the last frame if it has its id and lies in its box."""
+        current = [(d.tag_id, d.corners) for d in detections]
+        before: list[np.ndarray | None] = []
+        matched = set()
+        for tag_id, quad in current:
+            prev = None
+            for k, (pid, pquad) in enumerate(self._previous):
+                if k not in matched and pid == tag_id and _same_tag_moved(pquad, quad):
+                    prev = pquad
+                    matched.add(k)
+                    break
+            before.append(prev)
+        lost = [(i, q, n + 1) for i, q, n in self._lost]
+        lost += [(i, q, 1) for k, (i, q) in enumerate(self._previous) if k not in matched]
+        self._lost = [
+            (i, q, n)
+            for i, q, n in lost
+            if n <= self.keep_lost and not any(ci == i and _same_tag_moved(q, cq) for ci, cq in current)
+        ]
+        self._before = before
         self._previous = current
 
     def detect(
         self, image: np.ndarray, intrinsics: CameraIntrinsics, sizes: Mapping[int, float] | None = None
     ) -> list[Detection]:
-        """Detections sorted by id. ``image``: uint8 grey (H, W) (BGR is converted)."""
+        """Detections sorted by id (then by image position). ``image``: uint8 grey (H, W) (BGR is
+        converted). Several tags of one id are all reported."""
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         sizes = self.known_sizes if self.known_sizes is not None else (sizes or {})
@@ -218,26 +295,37 @@ class TagDetector:
         h, w = image.shape
         K = intrinsics.matrix
         b = self.border_px
-        ids, quads = [], []
-        for tag_id, quad in sorted(self._candidates(image).items()):
-            if self.known_sizes is not None and tag_id not in self.known_sizes:
+        kept: list[_Candidate] = []
+        for c in self._candidates(image):
+            if self.known_sizes is not None and c.tag_id not in self.known_sizes:
                 self.stats.unknown_ids += 1
                 continue
-            if np.any(quad < b) or np.any(quad[:, 0] > w - 1 - b) or np.any(quad[:, 1] > h - 1 - b):
+            q = c.quad
+            if np.any(q < b) or np.any(q[:, 0] > w - 1 - b) or np.any(q[:, 1] > h - 1 - b):
                 continue  # cut by the image border
-            ids.append(tag_id)
-            quads.append(quad)
-        quads = np.asarray(quads, dtype=np.float64).reshape(-1, 4, 2)
-        refined = np.zeros(len(ids), bool)
-        if self.refine and ids:
+            kept.append(c)
+        kept.sort(key=lambda c: (c.tag_id, float(c.quad[:, 1].mean()), float(c.quad[:, 0].mean())))
+        quads = np.asarray([c.quad for c in kept], dtype=np.float64).reshape(-1, 4, 2)
+        refined = np.zeros(len(kept), bool)
+        if self.refine and kept:
             quads, refined = refine_quads(image, quads)
             self.stats.unrefined += int((~refined).sum())
         out = []
-        for tag_id, q, ok in zip(ids, quads, refined, strict=True):
-            det = self._pose(tag_id, q, float(sizes.get(tag_id, self.default_size_m)), K, bool(ok))
+        for c, q, ok in zip(kept, quads, refined, strict=True):
+            size = float(sizes.get(c.tag_id, self.default_size_m))
+            det = self._pose(c.tag_id, q, size, K, bool(ok))
+            if ok and c.subpixel:  # keep whichever quad is the more consistent view of a square
+                raw = self._pose(c.tag_id, c.quad, size, K, False)
+                if raw is not None and (det is None or raw.reprojection_px < det.reprojection_px):
+                    det = raw
+                    self.stats.apriltag_corners += 1
             if det is not None:
                 out.append(det)
-                self.stats.per_id[tag_id] = self.stats.per_id.get(tag_id, 0) + 1
+                self.stats.per_id[c.tag_id] = self.stats.per_id.get(c.tag_id, 0) + 1
+        n_ids = len({d.tag_id for d in out})
+        if n_ids < len(out):
+            self.stats.duplicate_id_frames += 1
+            self.stats.duplicate_records += len(out) - n_ids
         self._remember(out)
         return out
 

@@ -6,8 +6,9 @@ as the intersection of two lines fitted to many edge points, not from the few pi
 For each side (c_i -> c_{i+1}) of the coarse quad, at ``m`` stations along the middle 80 % of the
 side, the grey level is sampled (bilinear, one cv2.remap for the whole tag) on a short profile
 across the edge, s in [-r, r] with r ~ 0.6 cell (inside: the black border cell; outside: the white
-quiet zone). The edge position on each profile is the centroid of the gradient dI/ds (the 50 %
-crossing of a symmetrically blurred step), a line is fitted to the edge points (total least squares,
+quiet zone). The edge position on each profile is the centroid of the squared gradient (dI/ds)^2
+(the 50 % crossing of a symmetrically blurred step; squaring keeps sensor noise from pulling the
+centroid towards the middle of the profile), a line is fitted to the edge points (total least squares,
 contrast-weighted) and adjacent lines are intersected:
 
     corner_i = line_{i-1} x line_i   (homogeneous)                                    # [px]
@@ -25,6 +26,13 @@ from common.tags import TAG_CELLS
 
 _STEP = 0.4  # profile sample spacing at the largest tag of a batch [px]
 _MAX_SAMPLES = 41  # samples per profile
+# stations per side: many profiles average the noise and JPEG blocks of small tags (24 instead of
+# side/4: realistic corpus median 0.10 -> 0.075 px); costs nothing on the rig (one remap per batch)
+STATIONS = 24
+# shortest profile half-length [px]: reach is ~0.6-0.9 cell, but never under 1 px (a blurred edge's
+# ramp). 1 px, not 2: on tags of 12-20 px (cells 1.5-2.5 px) a 2 px profile crosses the quiet zone
+# into the background (realistic corpus, those tags: p99 0.98 -> 0.57 px, AprilTag 3's own 0.60)
+MIN_REACH_PX = 1.0
 
 
 def _side_lines(image: np.ndarray, quads: np.ndarray, stations: int, reach: float) -> np.ndarray:
@@ -38,7 +46,7 @@ def _side_lines(image: np.ndarray, quads: np.ndarray, stations: int, reach: floa
     d = side / length[..., None]
     # outward normal: the quad is clockwise in the image (TL TR BR BL, v down), so (dv, -du) points out
     n = np.stack((d[..., 1], -d[..., 0]), axis=2)
-    r = np.clip(reach * length.min(axis=1) / TAG_CELLS, 2.0, 16.0)  # (T,) [px]; >= 2 px for blurred edges
+    r = np.clip(reach * length.min(axis=1) / TAG_CELLS, MIN_REACH_PX, 16.0)  # (T,) [px]
     k = int(np.clip(2 * np.ceil(r.max() / _STEP) + 1, 7, _MAX_SAMPLES))
     s = np.linspace(-1.0, 1.0, k)[None, :] * r[:, None]  # (T,k) offsets across the edge [px]
     t = np.linspace(0.1, 0.9, stations)  # stations along the side (fraction of its length)
@@ -49,8 +57,9 @@ def _side_lines(image: np.ndarray, quads: np.ndarray, stations: int, reach: floa
     prof = prof.reshape(T, 4, stations, k).astype(np.float32)
     grad = np.clip(np.diff(prof, axis=3), 0.0, None)  # dark inside -> bright outside: rising
     w = grad.sum(axis=3)  # (T,4,m) total rise = contrast [grey levels]
+    g2 = grad * grad  # centroid of (dI/ds)^2: the noise's small positive steps weigh little
     s_mid = 0.5 * (s[:, 1:] + s[:, :-1])  # (T,k-1)
-    offset = np.einsum("tsmk,tk->tsm", grad, s_mid) / np.maximum(w, 1e-9)
+    offset = np.einsum("tsmk,tk->tsm", g2, s_mid) / np.maximum(g2.sum(axis=3), 1e-9)
     edge = base + offset[..., None] * n[:, :, None, :]  # (T,4,m,2) edge points [px]
     w = np.where((w > 0.25 * np.median(w, axis=2, keepdims=True)) & (w > 10.0), w, 0.0)
     wsum = w.sum(axis=2)
@@ -77,7 +86,7 @@ def refine_quads(image: np.ndarray, quads, stations: int | None = None) -> tuple
         return q, np.zeros(0, bool)
     side = np.linalg.norm(q - np.roll(q, -1, axis=1), axis=2).min(axis=1)  # (T,)
     if stations is None:
-        stations = int(np.clip(np.median(side) / 4.0, 6, 24))
+        stations = STATIONS
     out = q
     # pass 1 reaches almost a whole cell (coarse corners off by a few px), pass 2 re-centres tightly
     for reach in (0.9, 0.55):
