@@ -42,7 +42,7 @@ DECODE_REASONS = (
     "non_finite",  # NaN/inf in a float field
     "unknown_id",  # id above 586 or not in known_ids
     "bad_quaternion",  # |q| not 1 within QUAT_NORM_TOL
-    "duplicate_id",  # the same tag twice in one frame
+    "duplicate_id",  # the same tag id twice in one frame (unless allow_duplicates)
     "mixed_capture_time",  # records of one frame with different capture times
     "bad_attachment",  # attachment missing or not 16 bytes
     "capture_mismatch",  # records' capture time differs from the attachment's
@@ -113,8 +113,13 @@ def encode_frame(records: Iterable[TagRecord]) -> bytes:
     return b"".join(encode_record(r) for r in records)
 
 
-def decode_frame(payload, known_ids: Iterable[int] | None = None) -> list[TagRecord]:
-    """Decode a frame. ``known_ids``: if given, any other id is rejected. Raises DecodeError(reason)."""
+def decode_frame(
+    payload, known_ids: Iterable[int] | None = None, allow_duplicates: bool = False
+) -> list[TagRecord]:
+    """Decode a frame. ``known_ids``: if given, any other id is rejected. Raises DecodeError(reason).
+
+    ``allow_duplicates``: several records of one id (several physical tags with that id) are returned
+    instead of rejected as ``duplicate_id``; the consumer decides what an ambiguous id means."""
     try:
         data = bytes(payload)
     except Exception:  # a memoryview of something odd, a str, ...
@@ -138,7 +143,7 @@ def decode_frame(payload, known_ids: Iterable[int] | None = None) -> list[TagRec
         norm = math.sqrt(sum(x * x for x in q))
         if abs(norm - 1.0) > QUAT_NORM_TOL:
             raise DecodeError("bad_quaternion", f"tag {tag_id}: |q| = {norm:.6g}")
-        if tag_id in seen:
+        if tag_id in seen and not allow_duplicates:
             raise DecodeError("duplicate_id", f"tag {tag_id}")
         if out and capture_ns != out[0].capture_ns:
             raise DecodeError("mixed_capture_time", f"tag {tag_id}: {capture_ns} != {out[0].capture_ns}")
@@ -188,11 +193,12 @@ class FrameDecoder:
 
     ``decode(payload, attachment)`` -> (seq, capture_ns, records) or None if rejected (counted in
     ``rejected[reason]``; the last error is kept in ``last_error``). A record whose capture time
-    differs from the attachment's is ``capture_mismatch``.
+    differs from the attachment's is ``capture_mismatch``. ``allow_duplicates``: see :func:`decode_frame`.
     """
 
-    def __init__(self, known_ids: Iterable[int] | None = None):
+    def __init__(self, known_ids: Iterable[int] | None = None, allow_duplicates: bool = False):
         self.known_ids = None if known_ids is None else frozenset(int(i) for i in known_ids)
+        self.allow_duplicates = bool(allow_duplicates)
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
         self.last_error: DecodeError | None = None
@@ -200,7 +206,7 @@ class FrameDecoder:
     def decode(self, payload, attachment) -> tuple[int, int, list[TagRecord]] | None:
         try:
             seq, capture_ns = decode_attachment(attachment)
-            records = decode_frame(payload, self.known_ids)
+            records = decode_frame(payload, self.known_ids, self.allow_duplicates)
             if records and records[0].capture_ns != capture_ns:
                 raise DecodeError(
                     "capture_mismatch", f"records {records[0].capture_ns} != attachment {capture_ns}"

@@ -15,6 +15,9 @@ Per frame (30 Hz), in this order:
      subject to (33);
   7. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
 
+A frame in which the target's (or an occluder's) id appears twice is ambiguous: zero twist, flagged
+``duplicate_target`` (``duplicate_occluder:<id>``), counted (``duplicate_frames``), logged.
+
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
 Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
@@ -25,8 +28,10 @@ MPC result a frame sees depends on wall-clock solve time).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -37,6 +42,7 @@ from common.features_wire import TagRecord, corner_depths
 from common.scenario import Scenario
 from control_host.ibvs import Ibvs
 
+log = logging.getLogger("sightline.control")
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 _USES_MPC = {"hierarchical", "mpc"}
 _USES_CBF = {"hierarchical", "ibvs-cbf"}
@@ -218,6 +224,7 @@ class ControlCore:
         self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
         self._v_mpc = ZERO6.copy()
         self.frames = 0
+        self.duplicate_frames = 0  # frames not servoed on: an id it uses appeared twice
 
     # -- public ---------------------------------------------------------------------------------------
     @property
@@ -280,6 +287,7 @@ class ControlCore:
         diag["seen"] = sorted(meas)
         if bad:
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
+        hold = self._repeated_ids(records, meas, flags, diag)
 
         # Remark 1: propagate with the command actually sent over the last period, then correct.
         try:
@@ -289,6 +297,9 @@ class ControlCore:
             self.tracker = build_tracker(self.scenario)
             self._estimate(t, meas)
 
+        if hold:  # an id the control law uses appears twice: which tag is it? Hold still.
+            self._mpc_due_s = None
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
         target = self.tracker.get(self.target_id)
         if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
             self._mpc_due_s = None  # re-plan as soon as the target is back
@@ -366,6 +377,28 @@ class ControlCore:
                 continue
             meas[rec.tag_id] = np.column_stack((corners, depth))
         return meas, bad
+
+    def _repeated_ids(self, records: Sequence[TagRecord], meas: dict, flags: list[str], diag: dict) -> bool:
+        """Ids reported more than once in this frame (several physical tags with one id) are ambiguous:
+        they are not measured (removed from ``meas``), flagged ``duplicate_target`` /
+        ``duplicate_occluder:<id>``, counted in ``duplicate_frames``; True if the frame must not be
+        servoed on (the target or an occluder is ambiguous)."""
+        counts = Counter(int(r.tag_id) for r in records)
+        repeated = sorted(i for i, n in counts.items() if n > 1 and i in self.sizes)
+        if not repeated:
+            return False
+        for i in repeated:
+            meas.pop(i, None)
+        diag["duplicate_ids"] = repeated
+        if self.target_id in repeated:
+            flags.append("duplicate_target")
+        flags.extend(f"duplicate_occluder:{j}" for j in repeated if j in self.occluder_ids)
+        self.duplicate_frames += 1
+        if self.duplicate_frames <= 5 or self.duplicate_frames % 100 == 0:
+            log.warning(
+                "frame with repeated tag ids %s (%d so far): holding still", repeated, self.duplicate_frames
+            )
+        return True
 
     def _update_mpc(self, t, target_eta, target_w, occluders, flags, diag) -> float | None:
         """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""

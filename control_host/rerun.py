@@ -119,7 +119,7 @@ def rerun_bag(
     key = reader.key_for("/perception/features")
     frames = list(reader.messages([key])) if key else []
     core = ControlCore(sc, controller, mpc_threaded=False)
-    decoder = FrameDecoder(known_ids=set(core.sizes))
+    decoder = FrameDecoder(known_ids=set(core.sizes), allow_duplicates=True)  # as control_host/service.py
     new: dict[int, np.ndarray] = {}
     skipped = dropped = 0
     first_cap = last_cap = None

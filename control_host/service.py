@@ -53,7 +53,8 @@ class ControlNode:
         self.session_id = random.SystemRandom().randrange(1, 2**31)
         self.seq = 0
         self.known_ids = set(core.sizes)
-        self.decoder = FrameDecoder(known_ids=self.known_ids)
+        # repeated ids reach the core, which flags them and holds (ControlCore: duplicate_target)
+        self.decoder = FrameDecoder(known_ids=self.known_ids, allow_duplicates=True)
         self.frames_in = 0
         self.frames_missed = 0  # gaps in the edge's frame_seq (or Zenoh miss notifications)
         self.superseded = 0  # realtime: frames skipped because a newer one was already waiting
@@ -178,6 +179,7 @@ class ControlNode:
             "missed": self.frames_missed,
             "superseded": self.superseded,
             "zenoh_missed": self.zenoh_missed,
+            "duplicate_frames": self.core.duplicate_frames,
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
         }
         self.diag_pub.put(protocol.pack(body))

@@ -1,4 +1,5 @@
-"""``sightline bench perception [--json]``: render, detect + PnP times and corner error, per resolution.
+"""``sightline bench perception [--json]``: detect + PnP times and corner error on the rig's frames
+(per resolution) and on the realistic corpus.
 
 The four-tag scene (perception_edge/scene.py: target + three occluders, 0.6-1.1 m, tilted, moving a
 little every frame so that the tracked detector really tracks) is rendered at 1280x720 (D435i colour
@@ -6,8 +7,17 @@ intrinsics) and 640x480, on one OpenCV thread. Corner error = distance of each d
 K-projection of the true corner [px]. Same-process references: the detector's ``full`` strategy and
 OpenCV ArUco with CORNER_REFINE_SUBPIX on the same frames.
 
+``realistic`` (``--realistic-images N``, 0 skips it): the seeded corpus of perception_edge/corpus.py
+(tags of 12-60 px, tilt to 70 deg, blur, gradients, vignetting, noise, JPEG 50-90), every image
+searched whole by TagDetector (strategy ``full``, the search of a first or lost frame) and by the
+reference AprilTag 3 library (pupil-apriltags, same settings as ours, its own corners) in the same run:
+recall (found / true tags, ``by_size`` per side bin), corner error median / p99 [px] over the corners
+of the found tags, time per frame (detect + PnP for ours, detect for the reference) [ms].
+
 Output (``--json``): {"1280x720": {"render_ms": {"median", "p99"}, "detect_pnp_ms": {"median", "p99"},
-"corner_error_px": {"median", "max"}, ...extra}, "640x480": {...}}.
+"corner_error_px": {"median", "max"}, ...extra}, "640x480": {...}, "realistic": {"ours": {"recall",
+"corner_error_px": {"median", "p99"}, "time_ms": {"median", "p99"}, "false_positives", "by_size"},
+"reference_apriltag3": {same}, "recall_ratio", "images", "tags"}}.
 """
 
 from __future__ import annotations
@@ -23,6 +33,8 @@ import numpy as np
 from common.bench import cpu_model
 from common.camera import CameraIntrinsics
 from common.scenario import PerceptionSpec
+from perception_edge.apriltag import AprilTag3
+from perception_edge.corpus import CorpusGenerator, CorpusSpec, score
 from perception_edge.detect import TagDetector
 from perception_edge.render import TagRenderer
 from perception_edge.scene import four_tag_scene
@@ -130,11 +142,76 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
     }
 
 
+SIZE_BINS = (12.0, 20.0, 30.0, 45.0, 61.0)  # side_px bins of the realistic section [px]
+
+
+def _summary(scores, times_ms, sides) -> dict:
+    errors = [e for s in scores for e in s.corner_errors]
+    found_sides = np.array([x for s in scores for x in s.found_sides])
+    by_size = {}
+    for lo, hi in zip(SIZE_BINS[:-1], SIZE_BINS[1:], strict=True):
+        n = int(((sides >= lo) & (sides < hi)).sum())
+        k = int(((found_sides >= lo) & (found_sides < hi)).sum())
+        by_size[f"{lo:.0f}-{hi:.0f}px"] = {"tags": n, "recall": k / n if n else None}
+    return {
+        "recall": sum(s.found for s in scores) / max(1, sum(s.tags for s in scores)),
+        "corner_error_px": _stats(errors),
+        "time_ms": _stats(times_ms),
+        "false_positives": sum(s.false_positives for s in scores),
+        "by_size": by_size,
+    }
+
+
+def bench_realistic(images: int, seed: int = CorpusSpec.seed) -> dict:
+    """Recall, corner error and time of TagDetector and of AprilTag 3 on the same corpus images."""
+    corpus = CorpusGenerator(CorpusSpec(images=images, seed=seed)).generate()
+    ours = TagDetector(None, strategy="full")
+    reference = AprilTag3()
+    results = {"ours": ([], []), "reference": ([], [])}
+    for item in corpus:
+        t0 = time.perf_counter()
+        dets = ours.detect(item.image, item.intrinsics)
+        t1 = time.perf_counter()
+        ref = reference.detect_quads(item.image)
+        t2 = time.perf_counter()
+        results["ours"][0].append(score(item, [(d.tag_id, d.corners) for d in dets]))
+        results["ours"][1].append((t1 - t0) * 1e3)
+        results["reference"][0].append(score(item, ref))
+        results["reference"][1].append((t2 - t1) * 1e3)
+    sides = np.array([t.side_px for item in corpus for t in item.tags])
+    out = {k: _summary(sc, ms, sides) for k, (sc, ms) in results.items()}
+    spec = CorpusSpec(images=images, seed=seed)
+    return {
+        "images": images,
+        "tags": int(sides.size),
+        "seed": seed,
+        "corpus": {
+            "size": f"{spec.width}x{spec.height}",
+            "side_px": list(spec.side_px),
+            "max_tilt_deg": spec.max_tilt_deg,
+            "jpeg_quality": list(spec.jpeg_quality),
+            "blur_px": list(spec.blur_px),
+        },
+        "ours": out["ours"],
+        "reference_apriltag3": out["reference"],
+        "recall_ratio": out["ours"]["recall"] / max(1e-12, out["reference"]["recall"]),
+        "detector": "TagDetector strategy full: AprilTag 3 whole-image search + edge-fit corners "
+        "(or the library's, whichever fits the IPPE pose better), IPPE_SQUARE",
+        "reference": "pupil-apriltags (AprilTag 3) tag36h11, quad_decimate 1, refine_edges, 1 thread",
+    }
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--frames", type=int, default=200, help="frames per resolution")
     parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (the goal is one core)")
     parser.add_argument("--resolution", action="append", choices=sorted(RESOLUTIONS), help="default: both")
+    parser.add_argument(
+        "--realistic-images",
+        type=int,
+        default=48,
+        help="images of the realistic corpus (0: skip that section)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,10 +221,22 @@ def run(args: argparse.Namespace) -> int:
         name: bench_resolution(RESOLUTIONS[name], args.frames, spec)
         for name in (args.resolution or RESOLUTIONS)
     }
+    if args.realistic_images > 0:
+        out["realistic"] = bench_realistic(args.realistic_images)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         for name, r in out.items():
+            if name == "realistic":
+                o, ref = r["ours"], r["reference_apriltag3"]
+                print(
+                    f"realistic ({r['images']} images, {r['tags']} tags): recall {o['recall']:.3f} "
+                    f"(reference {ref['recall']:.3f}, ratio {r['recall_ratio']:.3f}), corner error median "
+                    f"{o['corner_error_px']['median']:.3f} p99 {o['corner_error_px']['p99']:.3f} px "
+                    f"(reference {ref['corner_error_px']['median']:.3f} / {ref['corner_error_px']['p99']:.3f}), "
+                    f"{o['time_ms']['median']:.1f} ms/frame (reference {ref['time_ms']['median']:.1f})"
+                )
+                continue
             print(
                 f"{name}: render {r['render_ms']['median']:.2f} ms (p99 {r['render_ms']['p99']:.2f}), "
                 f"detect+PnP {r['detect_pnp_ms']['median']:.2f} ms (p99 {r['detect_pnp_ms']['p99']:.2f}; "

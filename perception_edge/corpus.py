@@ -1,7 +1,7 @@
 """A realistic tag36h11 test corpus, generated: the emulator's renderer plus what real cameras do.
 
-Each image (default 800x600) holds up to 12 tags on a 4x3 grid of cells (no overlap), so every tag is
-fully visible. Per tag: black-square size 12-60 px (sqrt of its image area, log-uniform), tilt 0-70
+Each image (default 800x600) holds up to 12 tags on a 4x3 grid of cells, each tag's whole printed
+extent inside its cell (drawn again if not), so every tag is fully visible and none overlaps another. Per tag: black-square size 12-60 px (sqrt of its image area, log-uniform), tilt 0-70
 degrees about a random in-plane axis (the foreshortened side is then down to cos 70 = 0.34 of the other),
 random roll, depth 0.4-3 m; ids drawn from 0..586 with a third of the tags id 0 (repeated ids, as in
 photographs of many tags). Per image, in camera order:
@@ -114,22 +114,28 @@ class CorpusGenerator:
             for gx in range(GRID[0]):
                 if rng.random() > sp.fill:
                     continue
-                side = float(np.exp(rng.uniform(*np.log(sp.side_px))))
-                tilt = float(rng.uniform(0.0, sp.max_tilt_deg)) * DEG
-                axis = rng.uniform(0, 2 * np.pi)
-                roll = rng.uniform(-np.pi, np.pi)
-                z = float(rng.uniform(0.4, 3.0))
-                size_m = side * z / (intr.fx * np.sqrt(np.cos(tilt)))  # area shrinks by cos(tilt)
-                # printed extent (1.25 x side, up to 1/cos at the tilt) must stay in the cell
-                slack = np.array([cw, ch]) / 2 - 0.8 * side - 4
-                c = np.array([(gx + 0.5) * cw, (gy + 0.5) * ch]) + rng.uniform(-1, 1, 2) * np.maximum(
-                    slack, 0
-                )
-                p = np.array([(c[0] - intr.cx) * z / intr.fx, (c[1] - intr.cy) * z / intr.fy, z])
-                R = facing_rotation(tilt * np.cos(axis), tilt * np.sin(axis), roll)
-                tag_id = 0 if rng.random() < sp.repeated_id_fraction else int(rng.integers(1, 587))
-                out.append(camera_tag(tag_id, size_m, R, p, np.eye(3), np.zeros(3)))
+                cell = np.array([[gx * cw, gy * ch], [(gx + 1) * cw, (gy + 1) * ch]])
+                for _attempt in range(20):  # a steep tag may not fit its cell: draw it again
+                    tag = self._draw_tag(rng, intr, cell)
+                    printed = intr.project_unchecked(tag.printed)
+                    if np.all(printed >= cell[0] + 2) and np.all(printed <= cell[1] - 2):
+                        out.append(tag)  # the whole printed tag lies in its cell: visible, no overlap
+                        break
         return out
+
+    def _draw_tag(self, rng: np.random.Generator, intr: CameraIntrinsics, cell: np.ndarray):
+        sp = self.spec
+        side = float(np.exp(rng.uniform(*np.log(sp.side_px))))
+        tilt = float(rng.uniform(0.0, sp.max_tilt_deg)) * DEG
+        axis = rng.uniform(0, 2 * np.pi)
+        roll = rng.uniform(-np.pi, np.pi)
+        z = float(rng.uniform(0.4, 3.0))
+        size_m = side * z / (intr.fx * np.sqrt(np.cos(tilt)))  # the image area shrinks by cos(tilt)
+        c = cell[0] + rng.uniform(0.2, 0.8, 2) * (cell[1] - cell[0])
+        p = np.array([(c[0] - intr.cx) * z / intr.fx, (c[1] - intr.cy) * z / intr.fy, z])
+        R = facing_rotation(tilt * np.cos(axis), tilt * np.sin(axis), roll)
+        tag_id = 0 if rng.random() < sp.repeated_id_fraction else int(rng.integers(1, 587))
+        return camera_tag(tag_id, size_m, R, p, np.eye(3), np.zeros(3))
 
     def image(self, k: int) -> CorpusImage:
         sp = self.spec
@@ -181,3 +187,37 @@ class CorpusGenerator:
             tilt = float(np.degrees(np.arccos(min(1.0, abs(float(t.rotation[:, 2] @ ray))))))
             truth.append(CorpusTag(t.tag_id, corners, float(np.sqrt(area)), tilt))
         return CorpusImage(img, intr, tuple(truth), cond)
+
+
+@dataclass(frozen=True)
+class Score:
+    """One detector on one corpus image."""
+
+    tags: int  # true tags in the image
+    found: int  # true tags matched by a detection of the same id
+    false_positives: int  # detections matching no true tag
+    corner_errors: tuple[float, ...]  # |detected - true| of every corner of every found tag [px]
+    found_sides: tuple[float, ...]  # side_px of the found tags [px]
+
+
+def score(image: CorpusImage, detections) -> Score:
+    """Match ``detections`` ((tag_id, quad (4,2) TL TR BR BL [px]) pairs) to the true tags: same id,
+    centre within half the tag's side (several tags may share an id), each used once."""
+    dets = [(int(i), np.asarray(q, dtype=float).reshape(4, 2)) for i, q in detections]
+    used: set[int] = set()
+    errors: list[float] = []
+    sides: list[float] = []
+    for t in image.tags:
+        centre = t.corners.mean(axis=0)
+        best = None
+        for k, (i, q) in enumerate(dets):
+            if i != t.tag_id or k in used:
+                continue
+            d = float(np.linalg.norm(q.mean(axis=0) - centre))
+            if d < 0.5 * t.side_px and (best is None or d < best[0]):
+                best = (d, k)
+        if best is not None:
+            used.add(best[1])
+            errors += np.linalg.norm(dets[best[1]][1] - t.corners, axis=1).tolist()
+            sides.append(t.side_px)
+    return Score(len(image.tags), len(used), len(dets) - len(used), tuple(errors), tuple(sides))

@@ -62,7 +62,9 @@ class Detection:
     position: np.ndarray  # p_ct (3,) [m]
     corner_depths: np.ndarray  # (4,) z of each corner [m]
     reprojection_px: float  # RMS reprojection error of the PnP pose [px]
-    refined: bool  # edge refinement succeeded (else the detector's corners)
+    # sub-pixel corners: the edge fit, or AprilTag 3's where they fit the pose better (False: the edge
+    # fit failed and these are the search's own corners)
+    refined: bool
 
     def to_record(self, capture_ns: int) -> TagRecord:
         return TagRecord.from_arrays(
@@ -315,7 +317,7 @@ class TagDetector:
             size = float(sizes.get(c.tag_id, self.default_size_m))
             det = self._pose(c.tag_id, q, size, K, bool(ok))
             if ok and c.subpixel:  # keep whichever quad is the more consistent view of a square
-                raw = self._pose(c.tag_id, c.quad, size, K, False)
+                raw = self._pose(c.tag_id, c.quad, size, K, True)
                 if raw is not None and (det is None or raw.reprojection_px < det.reprojection_px):
                     det = raw
                     self.stats.apriltag_corners += 1

@@ -132,6 +132,8 @@ class PerceptionService:
             "malformed": dict(self.malformed),
             "decode_errors": sum(self.malformed.values()),
             "detector": self._detector_counts(),
+            # frames in which one tag id was reported more than once (several physical tags)
+            "duplicate_id": self._detector_counts().get("duplicate_id_frames", 0),
         }
 
     def _detector_counts(self) -> dict:
@@ -145,6 +147,10 @@ class PerceptionService:
             "unknown_ids": st.unknown_ids,
             "unrefined": st.unrefined,
             "pnp_failures": st.pnp_failures,
+            "roi_apriltag": st.roi_apriltag,
+            "apriltag_corners": st.apriltag_corners,
+            "duplicate_id_frames": st.duplicate_id_frames,
+            "duplicate_records": st.duplicate_records,
         }
 
     def _publish_diag(self) -> None:
