@@ -1,8 +1,9 @@
 """A realistic tag36h11 test corpus, generated: the emulator's renderer plus what real cameras do.
 
 Each image (default 800x600) holds up to 12 tags on a 4x3 grid of cells, each tag's whole printed
-extent inside its cell (drawn again if not), so every tag is fully visible and none overlaps another. Per tag: black-square size 12-60 px (sqrt of its image area, log-uniform), tilt 0-70
-degrees about a random in-plane axis (the foreshortened side is then down to cos 70 = 0.34 of the other),
+extent inside its cell, so every tag is fully visible and none overlaps another (a tag that does not
+fit, or falls outside the size or tilt range, is drawn again). Per tag: black-square size 12-60 px (sqrt of its image area, about log-uniform), tilt 0-70
+degrees between its normal and the viewing ray (drawn about a random in-plane axis) (the foreshortened side is then down to cos 70 = 0.34 of the other),
 random roll, depth 0.4-3 m; ids drawn from 0..586 with a third of the tags id 0 (repeated ids, as in
 photographs of many tags). Per image, in camera order:
 
@@ -95,6 +96,17 @@ def _line(length_px: float, angle: float) -> np.ndarray:
     return k / k.sum()
 
 
+def _side_and_tilt(tag, intr: CameraIntrinsics) -> tuple[float, float]:
+    """sqrt of the black square's image area [px] and the angle between the tag's normal and the
+    viewing ray of its centre [deg]."""
+    corners = intr.project_unchecked(tag.corners)
+    x, y = corners[:, 0], corners[:, 1]
+    area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    ray = tag.position / np.linalg.norm(tag.position)
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(float(tag.rotation[:, 2] @ ray))))))
+    return float(np.sqrt(area)), tilt
+
+
 class CorpusGenerator:
     """``generate()`` -> list of CorpusImage; ``image(k)`` one of them (independent of the others)."""
 
@@ -118,8 +130,14 @@ class CorpusGenerator:
                 for _attempt in range(20):  # a steep tag may not fit its cell: draw it again
                     tag = self._draw_tag(rng, intr, cell)
                     printed = intr.project_unchecked(tag.printed)
-                    if np.all(printed >= cell[0] + 2) and np.all(printed <= cell[1] - 2):
-                        out.append(tag)  # the whole printed tag lies in its cell: visible, no overlap
+                    side, tilt = _side_and_tilt(tag, intr)
+                    if (
+                        np.all(printed >= cell[0] + 2)  # the whole printed tag in its cell: visible,
+                        and np.all(printed <= cell[1] - 2)  # and overlapping no other tag
+                        and sp.side_px[0] <= side <= sp.side_px[1]
+                        and tilt <= sp.max_tilt_deg
+                    ):
+                        out.append(tag)
                         break
         return out
 
@@ -178,14 +196,9 @@ class CorpusGenerator:
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         img = cv2.imdecode(jpg, cv2.IMREAD_GRAYSCALE)
-        truth = []
-        for t in tags:
-            corners = intr.project_unchecked(t.corners)
-            x, y = corners[:, 0], corners[:, 1]
-            area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-            ray = t.position / np.linalg.norm(t.position)
-            tilt = float(np.degrees(np.arccos(min(1.0, abs(float(t.rotation[:, 2] @ ray))))))
-            truth.append(CorpusTag(t.tag_id, corners, float(np.sqrt(area)), tilt))
+        truth = [
+            CorpusTag(t.tag_id, intr.project_unchecked(t.corners), *_side_and_tilt(t, intr)) for t in tags
+        ]
         return CorpusImage(img, intr, tuple(truth), cond)
 
 
