@@ -156,3 +156,25 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
     assert b.publish and not np.allclose(a.twist, b.twist)
     # first order: the prediction moves the features by the image velocity of the last command
     assert np.linalg.norm(a.twist - b.twist) < 0.2 * np.linalg.norm(a.twist)
+
+
+@pytest.mark.parametrize("controller", ["hierarchical", "ibvs"])
+def test_repeated_target_or_occluder_id_holds_still_then_servoing_resumes(hierarchical_run, controller):
+    inputs, _ = hierarchical_run
+    core = ControlCore(SCENARIO, controller)
+    (recs, cap), (recs2, cap2), (recs3, cap3) = inputs[0], inputs[1], inputs[2]
+    assert np.linalg.norm(core.on_frame(recs, cap, cap).twist) > 0
+    target = next(r for r in recs2 if r.tag_id == SCENARIO.target.id)
+    twin = dataclasses.replace(target, corners=tuple((u + 60.0, v) for u, v in target.corners))
+    out = core.on_frame([*recs2, twin], cap2, cap2)  # a second tag with the target's id
+    assert out.publish and np.array_equal(out.twist, np.zeros(6))
+    assert "duplicate_target" in out.flags and out.diag["duplicate_ids"] == [SCENARIO.target.id]
+    assert core.duplicate_frames == 1 and np.array_equal(core.last_twist, np.zeros(6))
+    occluder = next(r for r in recs3 if r.tag_id != SCENARIO.target.id)
+    out = core.on_frame([*recs3, occluder], cap3, cap3)  # an ambiguous occluder: no safety guarantee
+    assert np.array_equal(out.twist, np.zeros(6)) and f"duplicate_occluder:{occluder.tag_id}" in out.flags
+    assert core.duplicate_frames == 2
+    (recs4, cap4) = inputs[3]
+    out = core.on_frame(recs4, cap4, cap4)  # one target again: servoing resumes
+    assert not any(f.startswith("duplicate") for f in out.flags) and np.linalg.norm(out.twist) > 0
+    core.close()

@@ -9,13 +9,14 @@ import pytest
 from common.camera import CameraIntrinsics
 from common.features_wire import corner_depths, decode_frame, encode_frame
 from common.scenario import PerceptionSpec
+from perception_edge.bench import bench_realistic
 from perception_edge.detect import TagDetector
 from perception_edge.pipeline import EdgePipeline
 from perception_edge.refine import refine_corners
 from perception_edge.render import TagRenderer
 from perception_edge.scene import PlacedTag, facing_rotation, four_tag_scene, world_message
 from perception_edge.synthetic import synthetic_records, tag_visibility
-from perception_edge.world import parse_world
+from perception_edge.world import WorldView, camera_tag, parse_world
 
 SPEC = PerceptionSpec()  # sensor noise 2 grey levels, no blur, exposure 1
 DEG = np.pi / 180
@@ -247,3 +248,56 @@ def test_same_seed_same_features():
     a, b, c = run(7), run(7), run(8)
     assert a == b
     assert a != c  # a different noise seed moves the sub-pixel corners
+
+
+def _dup_view(shift_px: float = 0.0):
+    """Two tags with id 0 and one with id 1, 0.9-1.2 m ahead, tilted (built directly: a world message
+    keys its tags by id, so it cannot hold two id-0 tags)."""
+    intr = CameraIntrinsics()
+    dx = shift_px * 1.0 / intr.fx
+    tags = [
+        camera_tag(0, 0.1, facing_rotation(0.3, 0.1, 0.2), (-0.25 + dx, 0.0, 1.0), np.eye(3), np.zeros(3)),
+        camera_tag(0, 0.1, facing_rotation(-0.2, 0.4, -0.3), (0.22 + dx, 0.05, 1.2), np.eye(3), np.zeros(3)),
+        camera_tag(1, 0.1, facing_rotation(0.1, -0.3, 0.5), (0.0 + dx, -0.18, 0.9), np.eye(3), np.zeros(3)),
+    ]
+    return WorldView(0, 0, intr, tuple(tags))
+
+
+@pytest.mark.parametrize("strategy", ["full", "tracked"])
+def test_repeated_ids_are_all_reported_and_counted(renderer, strategy):
+    det = TagDetector({0: 0.1, 1: 0.1}, strategy=strategy)
+    for k in range(6):  # tracked: frame 0 searches the image, frames 1-5 only the boxes
+        view = _dup_view(shift_px=4.0 * k)
+        truth = [view.intrinsics.project_unchecked(t.corners) for t in view.tags]
+        dets = det.detect(renderer.render(view), view.intrinsics)
+        assert [d.tag_id for d in dets] == [0, 0, 1]
+        for d in dets:  # each detection is one of the true tags of its id, to sub-pixel accuracy
+            err = min(
+                np.abs(d.corners - t).max()
+                for t, tag in zip(truth, view.tags, strict=True)
+                if tag.tag_id == d.tag_id
+            )
+            assert err < 0.3
+        assert (
+            abs(dets[0].corners[:, 0].mean() - dets[1].corners[:, 0].mean()) > 100
+        )  # two tags, not one twice
+    assert det.stats.duplicate_id_frames == 6 and det.stats.duplicate_records == 6
+    if strategy == "tracked":
+        assert det.stats.full_searches == 1 and det.stats.roi_searches >= 15
+
+
+def test_realistic_corpus_recall_and_corners_match_the_reference_library():
+    # the issue's bar, on the seeded corpus (48 images, ~480 tags of 12-60 px, blur, JPEG, gradients,
+    # noise, tilt to 70 deg) with the AprilTag 3 library in the same run
+    r = bench_realistic(48)
+    ours, ref = r["ours"], r["reference_apriltag3"]
+    assert r["tags"] > 400
+    assert ours["recall"] >= 0.98 * ref["recall"]
+    assert ours["corner_error_px"]["median"] <= ref["corner_error_px"]["median"]
+    assert ours["corner_error_px"]["p99"] <= ref["corner_error_px"]["p99"]
+    assert ours["false_positives"] == 0
+    # the tags the old detector never found (all under 21 px in photographs): most are found now
+    small = ours["by_size"]["12-20px"]
+    assert small["tags"] > 100 and small["recall"] >= 0.98 * ref["by_size"]["12-20px"]["recall"]
+    assert small["recall"] > 0.6
+    assert ours["by_size"]["30-45px"]["recall"] == 1.0 and ours["by_size"]["45-61px"]["recall"] == 1.0
