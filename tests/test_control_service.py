@@ -120,3 +120,39 @@ def test_heartbeat_frame_without_target_is_answered_with_prediction_then_zero(lo
     flags = [c["flags"] for c in cmds[n0:]]
     assert "target_predicted" in flags[1]
     assert "target_lost" in flags[-1] and cmds[-1]["twist"] == [0.0] * 6
+
+
+def test_rendered_frame_with_two_target_tags_is_flagged_and_not_servoed_on(loop):
+    # the edge's real detector on a rendered image holding two tags with the target's id: both are
+    # reported, and the control host answers with a zero twist flagged duplicate_target (over Zenoh)
+    from perception_edge.detect import TagDetector
+    from perception_edge.render import TagRenderer
+    from perception_edge.scene import facing_rotation
+    from perception_edge.world import WorldView, camera_tag
+
+    pub, cmds, diags, node = loop
+    intr, size = SCENARIO.intrinsics, SCENARIO.target.size_m
+    sizes = {t.id: t.size_m for t in SCENARIO.tags}
+
+    def frame(xs):
+        tags = [
+            camera_tag(0, size, facing_rotation(0.2, 0.1), (x, 0.02, 0.8), np.eye(3), np.zeros(3)) for x in xs
+        ]
+        image = TagRenderer(seed=1).render(WorldView(0, 0, intr, tuple(tags)))
+        return TagDetector(sizes).detect(image, intr)
+
+    n0 = len(cmds)
+    t0 = 20_000_000_000
+    twins = frame([-0.12, 0.12])
+    assert [d.tag_id for d in twins] == [0, 0]
+    pub.put(encode_frame([d.to_record(t0) for d in twins]), attachment=encode_attachment(200, t0))
+    assert _wait(lambda: len(cmds) == n0 + 1)
+    assert cmds[-1]["twist"] == [0.0] * 6 and "duplicate_target" in cmds[-1]["flags"]
+    one = frame([0.05])
+    cap = t0 + 33_333_333
+    pub.put(encode_frame([d.to_record(cap) for d in one]), attachment=encode_attachment(201, cap))
+    assert _wait(lambda: len(cmds) == n0 + 2)
+    assert np.linalg.norm(cmds[-1]["twist"]) > 0 and "duplicate_target" not in cmds[-1]["flags"]
+    assert _wait(lambda: diags and diags[-1].get("frame_stamp_ns") == cap)
+    assert diags[-1]["counters"]["duplicate_frames"] == 1
+    assert "rejected_duplicate_id" not in diags[-1]["counters"]  # decoded, then judged by the core

@@ -169,3 +169,16 @@ def test_fuzz_record_sized_garbage(chunks, flip):
         decode_attachment(payload[:16] if flip % 2 else payload[:flip])
     except DecodeError as exc:
         assert exc.reason == "bad_attachment"
+
+
+def test_repeated_ids_rejected_by_default_passed_on_when_allowed():
+    payload = encode_frame([_record(0), _record(0), _record(1)])
+    with pytest.raises(DecodeError) as ei:
+        decode_frame(payload)
+    assert ei.value.reason == "duplicate_id"
+    assert [r.tag_id for r in decode_frame(payload, allow_duplicates=True)] == [0, 0, 1]
+    strict, lenient = FrameDecoder(), FrameDecoder(allow_duplicates=True)
+    att = encode_attachment(1, 123_456_789_012)
+    assert strict.decode(payload, att) is None and strict.rejected["duplicate_id"] == 1
+    seq, cap, recs = lenient.decode(payload, att)
+    assert (seq, cap, len(recs)) == (1, 123_456_789_012, 3) and not lenient.rejected

@@ -175,3 +175,35 @@ def test_stale_world_messages_are_dropped_newest_wins(edge):
     assert captures == sorted(captures) and len(captures) < len(burst)  # in order, stale ones skipped
     d = edge.diag_until(lambda d: d["frames_dropped"] >= len(burst) - len(captures))
     assert d["frames_dropped"] > 0
+
+
+def test_diag_reports_frames_with_repeated_ids():
+    # in-process service on a real session; the image (two id-0 tags) goes through the service's own
+    # detector, as a camera frame source would send it
+    import numpy as np
+
+    from common.camera import CameraIntrinsics
+    from perception_edge.pipeline import EdgePipeline
+    from perception_edge.render import TagRenderer
+    from perception_edge.scene import facing_rotation
+    from perception_edge.service import PerceptionService
+    from perception_edge.world import WorldView, camera_tag
+
+    session = zenoh.open(build_config("peer", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    try:
+        pipe = EdgePipeline("rendered", known_sizes={0: 0.1})
+        service = PerceptionService(session, KEYS, pipe)
+        assert service.diag_message()["duplicate_id"] == 0
+        tags = [
+            camera_tag(0, 0.1, facing_rotation(0.2, 0.0), (x, 0.0, 1.0), np.eye(3), np.zeros(3))
+            for x in (-0.2, 0.2)
+        ]
+        intr = CameraIntrinsics()
+        image = TagRenderer(seed=2).render(WorldView(0, 0, intr, tuple(tags)))
+        assert [d.tag_id for d in pipe.detector.detect(image, intr)] == [0, 0]
+        diag = service.diag_message()
+        assert diag["duplicate_id"] == 1
+        assert diag["detector"]["duplicate_records"] == 1 and diag["detector"]["duplicate_id_frames"] == 1
+        service.close()
+    finally:
+        session.close()
