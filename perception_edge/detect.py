@@ -1,23 +1,24 @@
 """tag36h11 detection + PnP: corners, pose and corner depths of every tag in a grey image.
 
-Two searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perception``):
+Searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perception``):
 
-* **whole-image search** (first frame, every ``full_every`` frames, when a tracked tag is lost, and
-  every frame for strategy ``full``): the AprilTag 3 library (``pupil-apriltags``, quad_decimate 1,
-  edge refinement on). On the realistic corpus (perception_edge/corpus.py: 12-60 px tags, blur, JPEG,
-  gradients, noise) it finds ~40 % more tags than the OpenCV ArUco pyramid this detector used before
-  (which missed every tag under ~20 px, as on real photographs) at about the same time per frame;
+* **whole-image search** (first frame, when a tracked tag is lost, every frame for strategy
+  ``full``): the AprilTag 3 library (``pupil-apriltags``, perception_edge/apriltag.py) at full
+  resolution. On the realistic corpus (perception_edge/corpus.py: 12-60 px tags, blur, JPEG,
+  gradients, noise) the OpenCV ArUco pyramid this detector used before found 0.58 of the tags (none
+  under ~20 px, as on real photographs), AprilTag 3 0.83, at about the same time per frame;
 * **tracked frames**: only the box around each of last frame's tags, with OpenCV ArUco at a
-  resolution that brings the tag to ~50-100 px (fast: the rig's 84-250 px tags cost ~1 ms); a box
-  in which ArUco finds nothing is searched by AprilTag 3 too (small or hard tags) before the
-  whole image is searched again.
+  resolution that brings the tag to ~50-100 px (the rig's 84-250 px tags: ~1 ms); a box in which
+  ArUco finds nothing is searched by AprilTag 3 too (small or hard tags) before the whole image is;
+* **new tags** (every ``full_every`` tracked frames): AprilTag 3 at half resolution on the whole
+  image plus full resolution on one of ``BANDS`` horizontal bands (``_candidates``).
 
 Corners are then refined by fitting the four edges of the black square (refine.py): ~0.02-0.05 px
 on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each) and
 the one with the smaller reprojection error is kept: the four corners of a square seen through K
 have two redundant degrees of freedom, so an edge fit that slipped (a tiny or steeply tilted tag,
 whose profiles reach past the quiet zone) shows as an inconsistent quad. On the realistic corpus
-this gives ~15 % lower median and ~10 % lower p99 corner error than AprilTag 3's own corners.
+this gives a ~15 % lower median and ~5 % lower p99 corner error than AprilTag 3's own corners.
 
 Conventions: corners TL TR BR BL with pixel centres at integer coordinates (OpenCV, common/tags.py,
 the intrinsics). AprilTag 3 reports TR TL BL BR with pixel corners at integers: re-ordered and shifted
@@ -51,6 +52,8 @@ ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
 STRATEGIES = ("tracked", "full")
 ROI_GROW, ROI_MARGIN_PX = 0.25, 16.0  # tracked box = last quad's box grown by 25 % of its side + 16 px
 LOST_GROW = 0.5  # box of a recently lost tag: grown by 50 % of its side + 16 px
+BANDS = 4  # the periodic search for new tags covers the image at full resolution in 4 steps
+BAND_OVERLAP_PX = 48  # bands overlap by 2 x this: a tag too small for half resolution fits in one [px]
 SAME_TAG_FRACTION = 0.3  # two quads of one id whose centres are closer than this x side: one tag
 
 
@@ -75,7 +78,8 @@ class Detection:
 @dataclass
 class DetectorStats:
     frames: int = 0
-    full_searches: int = 0  # whole-image searches
+    full_searches: int = 0  # whole-image searches at full resolution
+    new_tag_searches: int = 0  # periodic half-resolution + one-band searches for new tags
     roi_searches: int = 0  # searches around a tag of the previous frame
     roi_apriltag: int = 0  # of which also searched by AprilTag 3 (ArUco found nothing in the box)
     unknown_ids: int = 0  # decoded ids not in the known set (dropped)
@@ -152,6 +156,8 @@ class TagDetector:
         dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICT)
         self._aruco_roi = cv2.aruco.ArucoDetector(dictionary, _aruco_params())
         self._apriltag = AprilTag3()
+        self._apriltag_half = AprilTag3(quad_decimate=2.0)
+        self._band = 0
         self.border_px = border_px
         self.refine = refine
         self.strategy = strategy
@@ -199,24 +205,24 @@ class TagDetector:
     def _candidates(self, image: np.ndarray) -> list[_Candidate]:
         """Coarse quads, one per physical tag (ids may repeat).
 
-        * search frames (strategy ``full``; ``tracked``: every ``full_every`` frames, when nothing is
-          tracked, and in the same frame when a tracked tag is not found in its box): AprilTag 3 on
-          the whole image;
+        * whole-image search (strategy ``full``; ``tracked``: when nothing is tracked, and in the
+          same frame when a tracked tag is not found in its box): AprilTag 3 on the whole image at
+          full resolution;
         * tracked frames: only inside the box of each of last frame's tags (moved by its last
           frame-to-frame motion, grown by 25 % + 16 px) and of each tag lost in the last
           ``keep_lost`` frames (grown by 50 %): ArUco at a resolution that brings the tag to
-          ~50-100 px, then AprilTag 3 at full resolution if ArUco found nothing there. A new tag
-          shows up within ``full_every`` frames (1/3 s at 30 Hz by default), a tag that re-emerges
+          ~50-100 px, then AprilTag 3 at full resolution if ArUco found nothing there;
+        * and every ``full_every`` frames, for new tags: AprilTag 3 on the whole image at half
+          resolution (tags of >= ~25 px) plus one of ``BANDS`` overlapping horizontal bands at full
+          resolution (small tags), a quarter of a full-resolution search's time (the frame's
+          deadline, not only the median). A new tag shows up within ``full_every`` frames (1/3 s
+          at 30 Hz by default), a small new one within ``BANDS`` x that; a tag that re-emerges
           where it was hidden at once.
         """
         found: list[_Candidate] = []
         h, w = image.shape
         self._since_full += 1
-        if (
-            self.strategy == "full"
-            or self._since_full >= self.full_every
-            or not (self._previous or self._lost)
-        ):
+        if self.strategy == "full" or not (self._previous or self._lost):
             self._search_all(image, found)
             return found
         boxes = [(i, self._predicted(k), ROI_GROW, True) for k, (i, _q) in enumerate(self._previous)]
@@ -238,6 +244,8 @@ class TagDetector:
                 all_tracked_found = False
         if not all_tracked_found:  # a tracked tag left its box: search everything now
             self._search_all(image, found)
+        elif self._since_full >= self.full_every:
+            self._search_new(image, found)
         return found
 
     @staticmethod
@@ -254,6 +262,19 @@ class TagDetector:
         self._apriltag_in(image, found)
         self._since_full = 0
         self.stats.full_searches += 1
+
+    def _search_new(self, image: np.ndarray, found: list[_Candidate]) -> None:
+        """Half resolution on the whole image + full resolution on the next band (see _candidates)."""
+        for tag_id, quad in self._apriltag_half.detect_quads(image):
+            self._add(found, _Candidate(tag_id, quad, True))
+        h = image.shape[0]
+        step = -(-h // BANDS)
+        y0 = max(0, self._band * step - BAND_OVERLAP_PX)
+        y1 = min(h, (self._band + 1) * step + BAND_OVERLAP_PX)
+        self._apriltag_in(image[y0:y1], found, (0, y0))
+        self._band = (self._band + 1) % BANDS
+        self._since_full = 0
+        self.stats.new_tag_searches += 1
 
     def _predicted(self, k: int) -> np.ndarray:
         """Constant-velocity guess of this frame's quad of previous tag ``k`` from the last two frames [px]."""

@@ -145,7 +145,27 @@ def test_tracking_follows_motion_and_finds_a_new_tag(renderer):
         assert ids[:3] == [0, 1, 2]
         if k >= 4 + 5:  # found by the next whole-image search
             assert ids == [0, 1, 2, 3]
-    assert det.stats.roi_searches > 0 and det.stats.full_searches >= 2
+    # one whole-image search (frame 0); tag 3 was found by a periodic search for new tags
+    assert det.stats.roi_searches > 0 and det.stats.full_searches == 1 and det.stats.new_tag_searches >= 1
+
+
+def test_small_new_tag_is_found_by_the_banded_search(renderer):
+    from perception_edge.detect import BANDS
+
+    intr = CameraIntrinsics()
+    det = TagDetector({0: 0.1, 5: 0.016}, full_every=2)
+    big = PlacedTag(0, 0.1, (-0.2, 0.0, 0.8))
+    small = PlacedTag(5, 0.016, (0.25, 0.25, 1.0), facing_rotation(0.3, 0.0))  # ~14 px, low in the image
+    det.detect(renderer.render(_view([big])), intr)  # frame 0: whole image, tag 0 tracked from now on
+    seen = []
+    for _ in range(2 * BANDS + 1):
+        view = _view([big, small])
+        dets = det.detect(renderer.render(view), intr)
+        seen.append(5 in [d.tag_id for d in dets])
+    assert seen[-1] and sum(seen) >= 2  # found within BANDS periodic searches, then tracked
+    assert det.stats.full_searches == 1  # by the periodic half-resolution + band search, not a whole one
+    d5 = next(d for d in dets if d.tag_id == 5)
+    assert np.abs(d5.corners - _truth(view)[5]).max() < 0.5
 
 
 def test_renderer_sensor_model():
