@@ -150,12 +150,16 @@ def test_tracking_follows_motion_and_finds_a_new_tag(renderer):
 
 
 def test_small_new_tag_is_found_by_the_banded_search(renderer):
+    from perception_edge.apriltag import AprilTag3
     from perception_edge.detect import BANDS
 
     intr = CameraIntrinsics()
-    det = TagDetector({0: 0.1, 5: 0.016}, full_every=2)
+    det = TagDetector({0: 0.1, 5: 0.012}, full_every=2)
     big = PlacedTag(0, 0.1, (-0.2, 0.0, 0.8))
-    small = PlacedTag(5, 0.016, (0.25, 0.25, 1.0), facing_rotation(0.3, 0.0))  # ~14 px, low in the image
+    # 11 px, low in the image: found at full resolution, not at half (checked below)
+    small = PlacedTag(5, 0.012, (0.25, 0.25, 1.0))
+    both = renderer.render(_view([big, small]))
+    assert [i for i, _q in AprilTag3(quad_decimate=2.0).detect_quads(both)] == [0]
     det.detect(renderer.render(_view([big])), intr)  # frame 0: whole image, tag 0 tracked from now on
     seen = []
     for _ in range(2 * BANDS + 1):
