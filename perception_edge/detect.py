@@ -11,7 +11,7 @@ Searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perceptio
   resolution that brings the tag to ~50-100 px (the rig's 84-250 px tags: ~1 ms); a box in which
   ArUco finds nothing is searched by AprilTag 3 too (small or hard tags) before the whole image is;
 * **new tags** (every ``full_every`` tracked frames): AprilTag 3 at half resolution on the whole
-  image plus full resolution on one of ``BANDS`` horizontal bands (``_candidates``).
+  image, or at full resolution on one of ``BANDS`` horizontal bands, alternately (``_candidates``).
 
 Corners are then refined by fitting the four edges of the black square (refine.py): ~0.02-0.05 px
 on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each) and
@@ -52,7 +52,7 @@ ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
 STRATEGIES = ("tracked", "full")
 ROI_GROW, ROI_MARGIN_PX = 0.25, 16.0  # tracked box = last quad's box grown by 25 % of its side + 16 px
 LOST_GROW = 0.5  # box of a recently lost tag: grown by 50 % of its side + 16 px
-BANDS = 4  # the periodic search for new tags covers the image at full resolution in 4 steps
+BANDS = 4  # the periodic search for new tags covers the image at full resolution in 4 band steps
 BAND_OVERLAP_PX = 48  # bands overlap by 2 x this: a tag too small for half resolution fits in one [px]
 SAME_TAG_FRACTION = 0.3  # two quads of one id whose centres are closer than this x side: one tag
 
@@ -79,7 +79,7 @@ class Detection:
 class DetectorStats:
     frames: int = 0
     full_searches: int = 0  # whole-image searches at full resolution
-    new_tag_searches: int = 0  # periodic half-resolution + one-band searches for new tags
+    new_tag_searches: int = 0  # periodic searches for new tags (half resolution, or one band)
     roi_searches: int = 0  # searches around a tag of the previous frame
     roi_apriltag: int = 0  # of which also searched by AprilTag 3 (ArUco found nothing in the box)
     unknown_ids: int = 0  # decoded ids not in the known set (dropped)
@@ -157,7 +157,8 @@ class TagDetector:
         self._aruco_roi = cv2.aruco.ArucoDetector(dictionary, _aruco_params())
         self._apriltag = AprilTag3()
         self._apriltag_half = AprilTag3(quad_decimate=2.0)
-        self._band = 0
+        self._band = 0  # next full-resolution band of the periodic search
+        self._periodic = 0  # periodic searches so far (even: half resolution, odd: a band)
         self.border_px = border_px
         self.refine = refine
         self.strategy = strategy
@@ -212,12 +213,12 @@ class TagDetector:
           frame-to-frame motion, grown by 25 % + 16 px) and of each tag lost in the last
           ``keep_lost`` frames (grown by 50 %): ArUco at a resolution that brings the tag to
           ~50-100 px, then AprilTag 3 at full resolution if ArUco found nothing there;
-        * and every ``full_every`` frames, for new tags: AprilTag 3 on the whole image at half
-          resolution (tags of >= ~25 px) plus one of ``BANDS`` overlapping horizontal bands at full
-          resolution (small tags), a quarter of a full-resolution search's time (the frame's
-          deadline, not only the median). A new tag shows up within ``full_every`` frames (1/3 s
-          at 30 Hz by default), a small new one within ``BANDS`` x that; a tag that re-emerges
-          where it was hidden at once.
+        * and every ``full_every`` frames, for new tags, alternately: AprilTag 3 on the whole
+          image at half resolution (tags of >= ~15-25 px), or on the next of ``BANDS`` overlapping
+          horizontal bands at full resolution (small tags). Each costs ~1/4 of a full-resolution
+          search (the deadline of that frame, not only the median). A new tag shows up within
+          2 x ``full_every`` frames (2/3 s at 30 Hz by default), a small one within 2 x ``BANDS`` x
+          that; a tag that re-emerges where it was hidden at once.
         """
         found: list[_Candidate] = []
         h, w = image.shape
@@ -264,15 +265,18 @@ class TagDetector:
         self.stats.full_searches += 1
 
     def _search_new(self, image: np.ndarray, found: list[_Candidate]) -> None:
-        """Half resolution on the whole image + full resolution on the next band (see _candidates)."""
-        for tag_id, quad in self._apriltag_half.detect_quads(image):
-            self._add(found, _Candidate(tag_id, quad, True))
-        h = image.shape[0]
-        step = -(-h // BANDS)
-        y0 = max(0, self._band * step - BAND_OVERLAP_PX)
-        y1 = min(h, (self._band + 1) * step + BAND_OVERLAP_PX)
-        self._apriltag_in(image[y0:y1], found, (0, y0))
-        self._band = (self._band + 1) % BANDS
+        """Alternately the whole image at half resolution and the next band at full (see _candidates)."""
+        if self._periodic % 2 == 0:
+            for tag_id, quad in self._apriltag_half.detect_quads(image):
+                self._add(found, _Candidate(tag_id, quad, True))
+        else:
+            h = image.shape[0]
+            step = -(-h // BANDS)
+            y0 = max(0, self._band * step - BAND_OVERLAP_PX)
+            y1 = min(h, (self._band + 1) * step + BAND_OVERLAP_PX)
+            self._apriltag_in(image[y0:y1], found, (0, y0))
+            self._band = (self._band + 1) % BANDS
+        self._periodic += 1
         self._since_full = 0
         self.stats.new_tag_searches += 1
 

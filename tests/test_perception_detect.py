@@ -162,11 +162,11 @@ def test_small_new_tag_is_found_by_the_banded_search(renderer):
     assert [i for i, _q in AprilTag3(quad_decimate=2.0).detect_quads(both)] == [0]
     det.detect(renderer.render(_view([big])), intr)  # frame 0: whole image, tag 0 tracked from now on
     seen = []
-    for _ in range(2 * BANDS + 1):
+    for _ in range(4 * BANDS + 1):  # one band every second periodic search
         view = _view([big, small])
         dets = det.detect(renderer.render(view), intr)
         seen.append(5 in [d.tag_id for d in dets])
-    assert seen[-1] and sum(seen) >= 2  # found within BANDS periodic searches, then tracked
+    assert seen[-1] and sum(seen) >= 2  # found within 2 x BANDS periodic searches, then tracked
     assert det.stats.full_searches == 1  # by the periodic half-resolution + band search, not a whole one
     d5 = next(d for d in dets if d.tag_id == 5)
     assert np.abs(d5.corners - _truth(view)[5]).max() < 0.5
