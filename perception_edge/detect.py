@@ -15,10 +15,10 @@ Searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perceptio
 
 Corners are then refined by fitting the four edges of the black square (refine.py): ~0.02-0.05 px
 on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each) and
-the one with the smaller reprojection error is kept: the four corners of a square seen through K
+the library's are kept if their reprojection error is clearly smaller (``PREFER_EDGE_FIT``): the four corners of a square seen through K
 have two redundant degrees of freedom, so an edge fit that slipped (a tiny or steeply tilted tag,
 whose profiles reach past the quiet zone) shows as an inconsistent quad. On the realistic corpus
-this gives a ~15 % lower median and ~5 % lower p99 corner error than AprilTag 3's own corners.
+this gives a ~20 % lower median and ~8 % lower p99 corner error than AprilTag 3's own corners.
 
 Conventions: corners TL TR BR BL with pixel centres at integer coordinates (OpenCV, common/tags.py,
 the intrinsics). AprilTag 3 reports TR TL BL BR with pixel corners at integers: re-ordered and shifted
@@ -54,6 +54,10 @@ ROI_GROW, ROI_MARGIN_PX = 0.25, 16.0  # tracked box = last quad's box grown by 2
 LOST_GROW = 0.5  # box of a recently lost tag: grown by 50 % of its side + 16 px
 BANDS = 4  # the periodic search for new tags covers the image at full resolution in 4 band steps
 BAND_OVERLAP_PX = 48  # bands overlap by 2 x this: a tag too small for half resolution fits in one [px]
+# AprilTag 3's corners replace the edge fit only if their IPPE reprojection error is below 0.7 x the
+# fit's (on the rig's sharp frames the fit is ~2x more accurate and both errors are tiny; realistic
+# corpus p99 0.42 -> 0.40 px, rig max 0.20 -> 0.13 px against a plain "smaller wins")
+PREFER_EDGE_FIT = 0.7
 SAME_TAG_FRACTION = 0.3  # two quads of one id whose centres are closer than this x side: one tag
 
 
@@ -343,7 +347,9 @@ class TagDetector:
             det = self._pose(c.tag_id, q, size, K, bool(ok))
             if ok and c.subpixel:  # keep whichever quad is the more consistent view of a square
                 raw = self._pose(c.tag_id, c.quad, size, K, True)
-                if raw is not None and (det is None or raw.reprojection_px < det.reprojection_px):
+                if raw is not None and (
+                    det is None or raw.reprojection_px < PREFER_EDGE_FIT * det.reprojection_px
+                ):
                     det = raw
                     self.stats.apriltag_corners += 1
             if det is not None:

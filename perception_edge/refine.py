@@ -6,10 +6,10 @@ as the intersection of two lines fitted to many edge points, not from the few pi
 For each side (c_i -> c_{i+1}) of the coarse quad, at ``m`` stations along the middle 80 % of the
 side, the grey level is sampled (bilinear, one cv2.remap for the whole tag) on a short profile
 across the edge, s in [-r, r] with r ~ 0.6 cell (inside: the black border cell; outside: the white
-quiet zone). The edge position on each profile is the centroid of the squared gradient (dI/ds)^2
-(the 50 % crossing of a symmetrically blurred step; squaring keeps sensor noise from pulling the
-centroid towards the middle of the profile), a line is fitted to the edge points (total least squares,
-contrast-weighted) and adjacent lines are intersected:
+quiet zone). The edge position on each profile is the centroid of the gradient dI/ds (the 50 %
+crossing of a symmetrically blurred step; the centroid of (dI/ds)^2 was tried: it is pulled towards
+the 0.4 px sample grid on sharp edges, rig p99 0.06 -> 0.24 px), a line is fitted to the edge points
+(total least squares, contrast-weighted) and adjacent lines are intersected:
 
     corner_i = line_{i-1} x line_i   (homogeneous)                                    # [px]
 
@@ -27,7 +27,7 @@ from common.tags import TAG_CELLS
 _STEP = 0.4  # profile sample spacing at the largest tag of a batch [px]
 _MAX_SAMPLES = 41  # samples per profile
 # stations per side: many profiles average the noise and JPEG blocks of small tags (24 instead of
-# side/4: realistic corpus median 0.10 -> 0.075 px); costs nothing on the rig (one remap per batch)
+# side/4; realistic corpus median 0.10 -> 0.08 px); costs nothing on the rig (one remap per batch)
 STATIONS = 24
 # shortest profile half-length [px]: reach is ~0.6-0.9 cell, but never under 1 px (a blurred edge's
 # ramp). 1 px, not 2: on tags of 12-20 px (cells 1.5-2.5 px) a 2 px profile crosses the quiet zone
@@ -57,9 +57,8 @@ def _side_lines(image: np.ndarray, quads: np.ndarray, stations: int, reach: floa
     prof = prof.reshape(T, 4, stations, k).astype(np.float32)
     grad = np.clip(np.diff(prof, axis=3), 0.0, None)  # dark inside -> bright outside: rising
     w = grad.sum(axis=3)  # (T,4,m) total rise = contrast [grey levels]
-    g2 = grad * grad  # centroid of (dI/ds)^2: the noise's small positive steps weigh little
     s_mid = 0.5 * (s[:, 1:] + s[:, :-1])  # (T,k-1)
-    offset = np.einsum("tsmk,tk->tsm", g2, s_mid) / np.maximum(g2.sum(axis=3), 1e-9)
+    offset = np.einsum("tsmk,tk->tsm", grad, s_mid) / np.maximum(w, 1e-9)
     edge = base + offset[..., None] * n[:, :, None, :]  # (T,4,m,2) edge points [px]
     w = np.where((w > 0.25 * np.median(w, axis=2, keepdims=True)) & (w > 10.0), w, 0.0)
     wsum = w.sum(axis=2)
