@@ -14,10 +14,11 @@ Searches, chosen by measurement (docs/benchmarks.md, ``sightline bench perceptio
   image, or at full resolution on one of ``BANDS`` horizontal bands, alternately (``_candidates``).
 
 Corners are then refined by fitting the four edges of the black square (refine.py): ~0.02-0.05 px
-on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each) and
-the library's are kept if their reprojection error is clearly smaller (``PREFER_EDGE_FIT``): the four corners of a square seen through K
-have two redundant degrees of freedom, so an edge fit that slipped (a tiny or steeply tilted tag,
-whose profiles reach past the quiet zone) shows as an inconsistent quad. On the realistic corpus
+on the emulator's frames. For an AprilTag 3 quad both corner sets are solved (IPPE, ~15 us each)
+and the library's are kept if their reprojection error is clearly smaller (``PREFER_EDGE_FIT``):
+the four corners of a square seen through K have two redundant degrees of freedom, so an edge fit
+that slipped (a tiny or steeply tilted tag, whose profiles reach past the quiet zone) shows as an
+inconsistent quad. On the realistic corpus
 this gives a ~20 % lower median and ~8 % lower p99 corner error than AprilTag 3's own corners.
 
 Conventions: corners TL TR BR BL with pixel centres at integer coordinates (OpenCV, common/tags.py,
