@@ -8,6 +8,12 @@ Settings: full resolution (``quad_decimate`` 2 misses tags under ~25 px: realist
 0.65 instead of 0.83), the library's own edge refinement, one thread (the edge leaves the other core
 to the robot).
 
+The binding stores ``int(decode_sharpening)``, so its 0.25 acts as 0, for ours and for the reference
+alike. Setting the C field to 0.25 (``tag_detector_ptr.contents.decode_sharpening``) raised recall on
+the realistic corpus from 0.927 to 0.944, but the extra tags are the hardest ones and push our p99
+corner error (0.446 px) just above the stock library's (0.441 px, which does not find them): not
+done, pending a corner comparison on the tags both find.
+
 pupil-apriltags 1.0.4's ``Detector.__del__`` frees the tag family before the detector that still
 refers to it, which crashes the process when a second detector is freed (a known bug of the
 binding); :class:`AprilTag3` frees them in the library's own order instead.
