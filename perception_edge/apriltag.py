@@ -15,8 +15,10 @@ corner error (0.446 px) just above the stock library's (0.441 px, which does not
 done, pending a corner comparison on the tags both find.
 
 pupil-apriltags 1.0.4's ``Detector.__del__`` frees the tag family before the detector that still
-refers to it, which crashes the process when a second detector is freed (a known bug of the
-binding); :class:`AprilTag3` frees them in the library's own order instead.
+refers to it (a known bug of the binding, fixed that way in a sibling binding); here it crashed
+``sightline bench perception`` with a segmentation fault in ``__del__`` when its detectors were freed
+(not reproduced by small scripts: it depends on the heap). :class:`AprilTag3` frees them in the
+library's own order: the detector, then the family.
 """
 
 from __future__ import annotations
