@@ -1,12 +1,12 @@
 """The AprilTag 3 library (``pupil-apriltags``) in this project's conventions.
 
-``AprilTag3().detect(gray)`` -> list of (tag_id, quad) with quad (4,2) TL TR BR BL, pixel centres at
-integer coordinates [px] (common/tags.py, OpenCV, the intrinsics). The library reports TR TL BL BR
-with pixel *corners* at integers, so its corners are re-ordered and shifted by -0.5 px.
+``AprilTag3().detect_quads(gray)`` -> list of (tag_id, quad) with quad (4,2) TL TR BR BL, pixel
+centres at integer coordinates [px] (common/tags.py, OpenCV, the intrinsics). The library reports
+TR TL BL BR with pixel *corners* at integers, so its corners are re-ordered and shifted by -0.5 px.
 
-Settings: full resolution (``quad_decimate`` 2 misses tags under ~25 px: realistic corpus recall
-0.65 instead of 0.83), the library's own edge refinement, one thread (the edge leaves the other core
-to the robot).
+Settings: full resolution (``quad_decimate`` 2 misses many tags under ~25 px: realistic corpus
+recall 0.65 instead of 0.83 on an earlier draw of the corpus), the library's own edge refinement,
+one thread (the edge leaves the other core to the robot).
 
 The binding stores ``int(decode_sharpening)``, so its 0.25 acts as 0, for ours and for the reference
 alike. Setting the C field to 0.25 (``tag_detector_ptr.contents.decode_sharpening``) raised recall on
