@@ -346,7 +346,7 @@ class TagDetector:
         for c, q, ok in zip(kept, quads, refined, strict=True):
             size = float(sizes.get(c.tag_id, self.default_size_m))
             det = self._pose(c.tag_id, q, size, K, bool(ok))
-            if ok and c.subpixel:  # keep whichever quad is the more consistent view of a square
+            if ok and c.subpixel:  # the library's corners if clearly the more consistent view of a square
                 raw = self._pose(c.tag_id, c.quad, size, K, True)
                 if raw is not None and (
                     det is None or raw.reprojection_px < PREFER_EDGE_FIT * det.reprojection_px
