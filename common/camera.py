@@ -1,9 +1,15 @@
-"""Pinhole camera model and the interaction matrices of eq. (4)/(21).
+"""Camera model (pinhole + OpenCV lens distortion) and the interaction matrices of eq. (4)/(21).
 
 Conventions (OpenCV): camera frame x right, y down, z forward (optical axis) [m]; pixel u to the right,
-v down [px]. A camera-frame point P = (x, y, z) projects to
+v down [px]. A camera-frame point P = (x, y, z) projects to the *ideal* (undistorted) pixel
 
     u = fx x / z + cx,    v = fy y / z + cy.                                    # [px]
+
+A real lens moves it to the *observed* pixel by OpenCV's distortion model (``distortion`` = k1, k2, p1,
+p2[, k3[, k4, k5, k6[, s1..s4[, tx, ty]]]], as ``cv2.projectPoints``). The edge undistorts detected
+corners back to ideal pixels before publishing, so everything downstream of the edge (features, the
+controller's J and S, the truth corners) lives in ideal pixels of the same K. With no distortion (the
+default) every method is the plain pinhole model, bit for bit.
 
 The paper writes eta = f/z (x, y) relative to the principal point with one focal length f. Here the
 augmented state is eta_bar = (u, v, z) in *absolute* pixels; J and S are written with the centred
@@ -18,17 +24,22 @@ velocity in the camera frame [m/s] (so P' = -v_c - omega_c x P + w).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from common.errors import InvalidArgumentError
 from common.validation import as_array, positive
 
+DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)  # the coefficient counts OpenCV accepts
+# cv2.undistortImagePoints iterates until the step is below 1e-12 (its default is a fixed 5 iterations,
+# which leaves ~0.01-0.1 px near the image corners at k1 = -0.05)
+UNDISTORT_CRITERIA = (3, 50, 1e-12)  # (COUNT + EPS, max iterations, eps)
+
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics. Default: RealSense D435i colour stream, 1280x720."""
+    """Intrinsics: pinhole K plus optional OpenCV distortion. Default: RealSense D435i colour, 1280x720."""
 
     fx: float = 910.4  # [px]
     fy: float = 910.0  # [px]
@@ -36,6 +47,7 @@ class CameraIntrinsics:
     cy: float = 362.5  # [px]
     width: int = 1280  # [px]
     height: int = 720  # [px]
+    distortion: tuple[float, ...] = ()  # OpenCV (k1, k2, p1, p2[, k3, ...]) []; all zero -> () (pinhole)
 
     def __post_init__(self):
         for name in ("fx", "fy", "width", "height"):
@@ -43,18 +55,71 @@ class CameraIntrinsics:
         for name in ("cx", "cy"):
             if not np.isfinite(getattr(self, name)):
                 raise InvalidArgumentError(name, "must be finite")
+        dist = tuple(float(k) for k in self.distortion)
+        if len(dist) not in DISTORTION_LENGTHS:
+            raise InvalidArgumentError(
+                "distortion", f"needs {DISTORTION_LENGTHS[1:]} coefficients, got {len(dist)}"
+            )
+        if not all(np.isfinite(dist)):
+            raise InvalidArgumentError("distortion", "coefficients must be finite")
+        object.__setattr__(self, "distortion", dist if any(dist) else ())
 
     @property
     def matrix(self) -> np.ndarray:
         """The 3x3 OpenCV camera matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def distorted(self) -> bool:
+        """The lens has a (non-zero) distortion."""
+        return bool(self.distortion)
+
+    @property
+    def dist_coeffs(self) -> np.ndarray | None:
+        """OpenCV distortion vector, or None for a pinhole camera (what cv2 functions take)."""
+        return np.asarray(self.distortion, dtype=np.float64) if self.distortion else None
+
+    def pinhole(self) -> CameraIntrinsics:
+        """The same K without distortion (the camera of the ideal pixels)."""
+        return replace(self, distortion=())
+
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+        d = {k: getattr(self, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+        if self.distortion:  # a pinhole camera's message stays exactly as before
+            d["distortion"] = list(self.distortion)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> CameraIntrinsics:
-        return cls(**{k: d[k] for k in ("fx", "fy", "cx", "cy", "width", "height") if k in d})
+        kw = {k: d[k] for k in ("fx", "fy", "cx", "cy", "width", "height") if k in d}
+        if d.get("distortion"):
+            kw["distortion"] = tuple(d["distortion"])
+        return cls(**kw)
+
+    def undistort_pixels(self, pixels) -> np.ndarray:
+        """Observed pixels (N,2) [px] -> ideal pixels (N,2) of the same K [px]. Identity when pinhole."""
+        uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        if not self.distortion or uv.shape[0] == 0:
+            return uv.copy()
+        import cv2  # only the edge and calibration need OpenCV here
+
+        out = cv2.undistortImagePoints(
+            uv.reshape(-1, 1, 2), self.matrix, self.dist_coeffs, criteria=UNDISTORT_CRITERIA
+        )
+        return out.reshape(-1, 2)
+
+    def distort_pixels(self, pixels) -> np.ndarray:
+        """Ideal pixels (N,2) [px] -> observed pixels (N,2) [px] (cv2.projectPoints). Identity when pinhole."""
+        uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        if not self.distortion or uv.shape[0] == 0:
+            return uv.copy()
+        import cv2
+
+        rays = np.column_stack(
+            ((uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy, np.ones(len(uv)))
+        )
+        out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.matrix, self.dist_coeffs)
+        return out.reshape(-1, 2)
 
     def project(self, points_cam) -> np.ndarray:
         """Project camera-frame points (N,3) [m] to pixels (N,2) [px]. Requires z > 0."""

@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.camera import CameraIntrinsics
+from common.camera import DISTORTION_LENGTHS, CameraIntrinsics
 from common.errors import ScenarioError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
@@ -32,9 +32,12 @@ class CameraSpec:
     width: int = 1280  # [px]
     height: int = 720  # [px]
     rate_hz: float = 30.0  # camera frame rate [Hz]
+    # lens distortion, OpenCV model (k1, k2, p1, p2[, k3, ...]) []; the renderer applies it, the edge
+    # undistorts the corners; empty or all zero: a pinhole camera
+    distortion: tuple[float, ...] = ()
 
     def intrinsics(self) -> CameraIntrinsics:
-        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.distortion)
 
 
 @dataclass(frozen=True)
@@ -167,6 +170,11 @@ def _check(obj, path: str, source: str) -> None:
         for k in ("fx", "fy", "width", "height", "rate_hz"):
             if getattr(obj, k) <= 0:
                 bad(k, "must be > 0")
+        if len(obj.distortion) not in DISTORTION_LENGTHS:
+            bad(
+                "distortion",
+                f"needs {', '.join(map(str, DISTORTION_LENGTHS[1:]))} coefficients (k1, k2, p1, p2, k3, ...)",
+            )
     elif isinstance(obj, RobotSpec):
         if len(obj.q0) != 7:
             bad("q0", f"needs 7 joint angles, got {len(obj.q0)}")
@@ -273,7 +281,9 @@ def _build(cls, data: dict, path: str, source: str):
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source)
+            kwargs[f.name] = _convert(
+                hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source
+            )
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{path}.{f.name}" if path else f.name, "required key is missing", source)
     obj = cls(**kwargs)
@@ -293,7 +303,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not p.suffix and not p.exists():
         p = SCENARIO_DIR / f"{name_or_path}.toml"
         if not p.exists():
-            raise ScenarioError("scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})")
+            raise ScenarioError(
+                "scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})"
+            )
     try:
         text = p.read_text()
     except OSError as exc:

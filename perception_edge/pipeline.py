@@ -1,6 +1,8 @@
 """One world message in, one feature frame out: the edge's per-image work, without any transport.
 
-``rendered``: camera emulator (render.py) -> tag36h11 detection + IPPE-square PnP (detect.py).
+``rendered``: camera emulator (render.py) -> tag36h11 detection + IPPE-square PnP (detect.py); a
+distorted camera's corners are then undistorted to ideal pixels and its PnP uses the distortion
+(undistort.py). ``process_image`` runs the same detector on a real camera's frame (sources.py).
 ``synthetic``: true projection with noise and coverage-based hiding (synthetic.py).
 Both give the same :class:`TagRecord` list stamped with the world message's ``stamp_ns``.
 """
@@ -13,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.camera import CameraIntrinsics
+from common.errors import DecodeError
 from common.features_wire import TagRecord
 from common.scenario import PerceptionSpec, Scenario
 from perception_edge.synthetic import synthetic_records
@@ -40,6 +44,7 @@ class EdgePipeline:
         spec: PerceptionSpec | None = None,
         known_sizes: Mapping[int, float] | None = None,
         seed: int = 0,
+        camera: CameraIntrinsics | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -47,6 +52,9 @@ class EdgePipeline:
         self.spec = spec or PerceptionSpec()
         self.known_sizes = None if known_sizes is None else {int(k): float(v) for k, v in known_sizes.items()}
         self.rng = np.random.default_rng(seed)
+        # the edge's camera model (a calibration file, the device); None: the world message's intrinsics
+        self.camera = camera
+        self.last_image: np.ndarray | None = None  # the last observed image (for the images key)
         self.renderer = None
         self.detector = None
         if mode == "rendered":
@@ -58,10 +66,14 @@ class EdgePipeline:
 
     @classmethod
     def from_scenario(
-        cls, scenario: Scenario, mode: str = "rendered", seed: int | None = None
+        cls,
+        scenario: Scenario,
+        mode: str = "rendered",
+        seed: int | None = None,
+        camera: CameraIntrinsics | None = None,
     ) -> EdgePipeline:
         sizes = {t.id: t.size_m for t in scenario.tags}
-        return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed)
+        return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed, camera)
 
     def process(self, world) -> FrameResult:
         """World message (bytes, map or WorldView) -> records. Raises DecodeError if malformed."""
@@ -75,7 +87,30 @@ class EdgePipeline:
         image = self.renderer.render(view)
         t1 = time.perf_counter()
         sizes = self.known_sizes if self.known_sizes is not None else {t.tag_id: t.size_m for t in view.tags}
-        dets = self.detector.detect(image, view.intrinsics, sizes)
+        recs = self._detect(image, self.camera or view.intrinsics, sizes, view.stamp_ns)
         t2 = time.perf_counter()
-        recs = tuple(d.to_record(view.stamp_ns) for d in dets)
+        self.last_image = image
         return FrameResult(view.stamp_ns, view.seq, recs, t1 - t0, t2 - t1)
+
+    def process_image(self, image: np.ndarray, capture_ns: int, seq: int = 0) -> FrameResult:
+        """A camera's frame (grey or BGR uint8) -> records, with the pipeline's ``camera`` model."""
+        if self.detector is None or self.camera is None:
+            raise ValueError("process_image needs a rendered-mode pipeline with a camera model")
+        h, w = image.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise DecodeError(
+                "bad_image", f"frame is {w}x{h}, the camera model {self.camera.width}x{self.camera.height}"
+            )
+        t0 = time.perf_counter()
+        recs = self._detect(image, self.camera, self.known_sizes or {}, capture_ns)
+        self.last_image = image
+        return FrameResult(int(capture_ns), int(seq), recs, 0.0, time.perf_counter() - t0)
+
+    def _detect(self, image, camera, sizes, capture_ns: int) -> tuple[TagRecord, ...]:
+        """Detector + PnP on the observed image; corners undistorted to ideal pixels (undistort.py)."""
+        dets = self.detector.detect(image, camera, sizes)
+        if camera.distorted:
+            from perception_edge.undistort import undistort_detections
+
+            dets = undistort_detections(dets, camera, sizes, self.detector.default_size_m)
+        return tuple(d.to_record(capture_ns) for d in dets)

@@ -14,6 +14,9 @@ drawn as a plain grey plate (it still occludes). The texture is regenerated at a
 the tag's on-screen cell size along its most foreshortened side (mip-level choice), so that bilinear
 sampling never draws an edge sharper than a pixel (no aliasing).
 
+Lens: a camera with distortion (OpenCV model) is rendered as its ideal image on a larger canvas and
+warped through the lens (lens.py), so the detector sees curved edges as a real camera would.
+
 Sensor model, in camera order: Gaussian blur (optics, sigma ``blur_px``) -> x exposure (saturating
 at 255: an over-exposed white quiet zone clips the edge ramp and biases corners inwards, as in a real
 camera) -> additive Gaussian read noise (std ``image_noise`` grey levels; from a bank of
@@ -27,6 +30,7 @@ import numpy as np
 
 from common.scenario import PerceptionSpec
 from common.tags import QUIET_CELLS, TAG_CELLS
+from perception_edge.lens import LensWarp
 from perception_edge.world import CameraTag, WorldView
 
 ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
@@ -49,6 +53,7 @@ class TagRenderer:
         self._backgrounds: dict[tuple[int, int], np.ndarray] = {}
         self._noise: dict[tuple[int, int], list[np.ndarray]] = {}
         self.skipped_near = 0  # tags not drawn because they cross the near plane
+        self._lens: LensWarp | None = None
 
     # -- assets --------------------------------------------------------------------------------------
     def texture(self, tag_id: int, cell_px: int) -> np.ndarray:
@@ -123,9 +128,21 @@ class TagRenderer:
             tex, H, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT
         )
 
+    def lens(self, camera) -> LensWarp:
+        """The (cached) distortion warp of a distorted camera."""
+        if self._lens is None or self._lens.camera != camera:
+            self._lens = LensWarp(camera)
+        return self._lens
+
     def render_clean(self, view: WorldView) -> np.ndarray:
-        """Background + tags in depth order, no sensor effects."""
-        intr = view.intrinsics
+        """Background + tags in depth order, through the lens (if distorted), no sensor effects."""
+        if view.intrinsics.distorted:  # render the ideal image on a larger canvas, then distort it
+            warp = self.lens(view.intrinsics)
+            return warp.apply(self._paint(view, warp.canvas))
+        return self._paint(view, view.intrinsics)
+
+    def _paint(self, view: WorldView, intr) -> np.ndarray:
+        """Background + tags in depth order for the pinhole camera ``intr``."""
         img = self.background(intr.width, intr.height).copy()
         K = intr.matrix
         for tag in sorted(view.tags, key=lambda t: -t.depth):  # far to near

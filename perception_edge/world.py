@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.camera import CameraIntrinsics
+from common.camera import DISTORTION_LENGTHS, CameraIntrinsics
 from common.errors import DecodeError, SightlineError
 from common.protocol import finite_floats, unpack
 from common.tags import QUIET_CELLS, TAG_CELLS, matrix_to_quat, quat_to_matrix, tag_corners_local
@@ -112,6 +112,13 @@ def parse_world(message) -> WorldView:
         ):
             raise DecodeError("bad_field", f"intrinsics width/height must be integers <= {MAX_SIDE_PX}")
         vals["width"], vals["height"] = int(vals["width"]), int(vals["height"])
+        if intr_d.get("distortion") is not None:  # optional: OpenCV coefficients of the lens
+            dist = intr_d["distortion"]
+            if not isinstance(dist, (list, tuple)) or len(dist) not in DISTORTION_LENGTHS:
+                raise DecodeError(
+                    "bad_field", f"intrinsics.distortion needs {DISTORTION_LENGTHS[1:]} numbers"
+                )
+            vals["distortion"] = tuple(finite_floats(dist, "intrinsics.distortion", len(dist)))
         intr = CameraIntrinsics(**vals)
     except SightlineError as exc:
         if isinstance(exc, DecodeError):
