@@ -58,6 +58,10 @@ class Keys:
         return f"{self.prefix}/perception/features"
 
     @property
+    def perception_image(self) -> str:  # msgpack: JPEG camera frames (optional, `--publish-images`)
+        return f"{self.prefix}/perception/image"
+
+    @property
     def perception_diag(self) -> str:  # msgpack, ~1 Hz
         return f"{self.prefix}/perception/diag"
 

@@ -55,6 +55,7 @@ class EdgePipeline:
         # the edge's camera model (a calibration file, the device); None: the world message's intrinsics
         self.camera = camera
         self.last_image: np.ndarray | None = None  # the last observed image (for the images key)
+        self.last_camera: CameraIntrinsics | None = None  # the camera of the last rendered image
         self.renderer = None
         self.detector = None
         if mode == "rendered":
@@ -89,7 +90,7 @@ class EdgePipeline:
         sizes = self.known_sizes if self.known_sizes is not None else {t.tag_id: t.size_m for t in view.tags}
         recs = self._detect(image, self.camera or view.intrinsics, sizes, view.stamp_ns)
         t2 = time.perf_counter()
-        self.last_image = image
+        self.last_image, self.last_camera = image, view.intrinsics
         return FrameResult(view.stamp_ns, view.seq, recs, t1 - t0, t2 - t1)
 
     def process_image(self, image: np.ndarray, capture_ns: int, seq: int = 0) -> FrameResult:

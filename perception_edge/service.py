@@ -1,7 +1,11 @@
-"""``sightline perception``: the edge computer. robot/world in, perception/features out.
+"""``sightline perception``: the edge computer. robot/world (or a camera) in, perception/features out.
 
-One feature frame per world message: capture time = the world message's ``stamp_ns`` (in the 16-byte
-attachment and in every 72-byte record). Features go out like the paper's UDP datagrams: express (no
+``--source render`` (default): one feature frame per world message: capture time = the world message's
+``stamp_ns`` (in the 16-byte attachment and in every 72-byte record). A camera source (sources.py:
+RealSense, UVC, video file, images) runs the same detector, PnP and publisher on its frames, with the
+source's capture time and frame index; the camera model is ``--camera-info FILE``, the device's or
+the scenario's ``[camera]``, and corners of a distorted lens are undistorted before they go out.
+``--publish-images``: every N-th frame also goes out as JPEG on ``perception/image`` (images.py). Features go out like the paper's UDP datagrams: express (no
 batching), priority REAL_TIME, congestion control DROP, reliability BEST_EFFORT.
 
 If processing falls behind, only the newest world message is kept; the overwritten ones are counted
@@ -20,13 +24,17 @@ from collections import Counter, deque
 
 import numpy as np
 
-from common.errors import DecodeError, TransportError
+from common.camera import CameraIntrinsics
+from common.camera_info import load_camera_info
+from common.errors import DecodeError, SightlineError, TransportError
 from common.features_wire import encode_attachment, encode_frame
 from common.procs import stop_on_signals
 from common.protocol import now_ns, pack
 from common.scenario import Scenario, load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from perception_edge.images import ImageOptions, encode_image
 from perception_edge.pipeline import MODES, EdgePipeline
+from perception_edge.sources import Frame, FrameSource, SourceError, open_source, parse_source
 
 ZENOH_MODES = ("peer", "client", "router")
 log = logging.getLogger("sightline.perception")
@@ -36,13 +44,29 @@ DIAG_WINDOW = 300  # frames kept for the time medians
 class PerceptionService:
     """Runs an :class:`EdgePipeline` on a Zenoh session (already open). ``start()``, ``close()``."""
 
-    def __init__(self, session, keys, pipeline: EdgePipeline, diag_period_s: float = 1.0):
+    def __init__(
+        self,
+        session,
+        keys,
+        pipeline: EdgePipeline,
+        diag_period_s: float = 1.0,
+        source: FrameSource | None = None,
+        images: ImageOptions | None = None,
+        start_wait_s: float = 5.0,
+    ):
         import zenoh
 
         self.session, self.keys, self.pipeline = session, keys, pipeline
         self.diag_period_s = diag_period_s
+        self.source = source  # None: frames are rendered from robot/world messages
+        self.images = images
+        self.start_wait_s = start_wait_s  # file sources: wait this long for a features subscriber [s]
+        self.source_done = threading.Event()  # a file source reached its end (and was processed)
+        self.images_sent = 0
         self._cond = threading.Condition()
-        self._pending: bytes | None = None
+        self._pending: bytes | Frame | None = None
+        self._pending_end = False
+        self.source_error: str | None = None
         self._stop = threading.Event()
         self.frames = 0
         self.frames_dropped = 0
@@ -59,7 +83,19 @@ class PerceptionService:
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._diag_pub = session.declare_publisher(keys.perception_diag)
+        self._image_pub = (
+            None
+            if images is None
+            else session.declare_publisher(
+                keys.perception_image, congestion_control=zenoh.CongestionControl.DROP
+            )
+        )
         self._worker = threading.Thread(target=self._work, name="perception-worker", daemon=True)
+        self._reader = (
+            None
+            if source is None
+            else threading.Thread(target=self._read, name="perception-source", daemon=True)
+        )
         self._sub = None
         self._token = None
 
@@ -75,23 +111,57 @@ class PerceptionService:
             self._pending = payload
             self._cond.notify()
 
+    # -- source thread (camera sources): a live camera overwrites, a file waits for the worker ------
+    def _read(self) -> None:
+        src = self.source
+        if not src.live:  # a file plays for a listener: wait (bounded) for a subscriber of the features
+            end = time.monotonic() + self.start_wait_s
+            while (
+                time.monotonic() < end and not self._stop.is_set() and not self._pub.matching_status.matching
+            ):
+                time.sleep(0.02)
+        try:
+            while not self._stop.is_set():
+                frame = src.read()
+                if frame is None:
+                    break
+                with self._cond:
+                    while not src.live and self._pending is not None and not self._stop.is_set():
+                        self._cond.wait(0.1)
+                    if self._pending is not None:
+                        self.frames_dropped += 1
+                    self._pending = frame
+                    self._cond.notify_all()
+        except SightlineError as exc:
+            log.error("%s", exc)
+            self.source_error = str(exc)
+        with self._cond:  # the end: once the last frame is processed, source_done is set
+            self._pending_end = True
+            self._cond.notify_all()
+
     # -- worker thread -------------------------------------------------------------------------------
     def _work(self) -> None:
         next_diag = time.monotonic() + self.diag_period_s
         while not self._stop.is_set():
             with self._cond:
                 if self._pending is None:
+                    if self._pending_end:
+                        self.source_done.set()
                     self._cond.wait(timeout=max(0.0, min(0.1, next_diag - time.monotonic())))
                 payload, self._pending = self._pending, None
+                self._cond.notify_all()  # a paced file source may hand over its next frame
             if payload is not None:
                 self._process(payload)
             if time.monotonic() >= next_diag:
                 next_diag = time.monotonic() + self.diag_period_s
                 self._publish_diag()
 
-    def _process(self, payload: bytes) -> None:
+    def _process(self, payload) -> None:
         try:
-            result = self.pipeline.process(payload)
+            if isinstance(payload, Frame):
+                result = self.pipeline.process_image(payload.image, payload.capture_ns, payload.seq)
+            else:
+                result = self.pipeline.process(payload)
         except DecodeError as exc:
             self._reject(exc.reason, str(exc))
             return
@@ -99,9 +169,10 @@ class PerceptionService:
             log.exception("processing a world message failed")
             self._reject("internal_error", repr(exc))
             return
-        self._pub.put(
-            encode_frame(result.records), attachment=encode_attachment(self.frames, result.capture_ns)
-        )
+        seq = result.seq if isinstance(payload, Frame) else self.frames  # a camera's own frame index
+        self._pub.put(encode_frame(result.records), attachment=encode_attachment(seq, result.capture_ns))
+        if self._image_pub is not None and self.frames % self.images.every == 0:
+            self._publish_image(result, seq)
         self.frames += 1
         self._last_stamp_ns = result.capture_ns
         self._detect_ms.append(result.detect_s * 1e3)
@@ -109,6 +180,19 @@ class PerceptionService:
             self._render_ms.append(result.render_s * 1e3)
         for r in result.records:
             self.tags_seen[r.tag_id] += 1
+
+    def _publish_image(self, result, seq: int) -> None:
+        image = self.pipeline.last_image
+        if image is None:
+            return
+        camera = self.pipeline.camera or self.pipeline.last_camera
+        try:
+            msg = encode_image(image, result.capture_ns, seq, camera, self.images)
+        except Exception:  # an encoder failure costs the image, never the features
+            log.exception("image encoding failed")
+            return
+        self._image_pub.put(msg)
+        self.images_sent += 1
 
     def _reject(self, reason: str, detail: str) -> None:
         self.malformed[reason] += 1
@@ -124,7 +208,9 @@ class PerceptionService:
             "stamp_ns": self._last_stamp_ns,  # capture time of the last frame (the frames' clock) [ns]
             "wall_ns": now_ns(),
             "mode": self.pipeline.mode,
+            "source": self.source.__class__.__name__ if self.source is not None else "render",
             "frames": self.frames,
+            "images_sent": self.images_sent,
             "detect_ms_median": median(self._detect_ms),
             "render_ms_median": median(self._render_ms),
             "tags_seen": {str(k): v for k, v in sorted(self.tags_seen.items())},
@@ -156,7 +242,10 @@ class PerceptionService:
     # -- lifecycle -----------------------------------------------------------------------------------
     def start(self) -> PerceptionService:
         self._worker.start()
-        self._sub = self.session.declare_subscriber(self.keys.robot_world, self._on_world)
+        if self._reader is not None:
+            self._reader.start()
+        else:
+            self._sub = self.session.declare_subscriber(self.keys.robot_world, self._on_world)
         self._token = self.session.liveliness().declare_token(self.keys.liveliness("perception"))
         return self
 
@@ -172,6 +261,9 @@ class PerceptionService:
                     pass
         if self._worker.is_alive():
             self._worker.join(timeout=5.0)
+        if self._reader is not None:
+            self._reader.join(timeout=2.0)
+            self.source.close()
         self._publish_diag()
 
 
@@ -210,23 +302,97 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)"
     )
+    parser.add_argument(
+        "--source",
+        default="render",
+        metavar="SPEC",
+        help="frames: render (from robot/world, default) | realsense[:SERIAL] | uvc:DEVICE | video:FILE | images:GLOB",
+    )
+    parser.add_argument(
+        "--camera-info",
+        default=None,
+        metavar="FILE",
+        help="camera model (ROS camera_info or OpenCV calibration YAML) instead of the device's / scenario's",
+    )
+    parser.add_argument(
+        "--rate", type=float, default=30.0, help="images: frame rate; uvc: requested rate [Hz]"
+    )
+    parser.add_argument(
+        "--no-pace",
+        action="store_true",
+        help="video/images: process as fast as possible (not at the file's rate)",
+    )
+    parser.add_argument(
+        "--publish-images", action="store_true", help="publish the frames as JPEG on perception/image"
+    )
+    parser.add_argument(
+        "--start-wait",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="video/images: wait up to S s for a subscriber",
+    )
+    parser.add_argument("--image-scale", type=float, default=0.5, help="published image size / camera size")
+    parser.add_argument("--image-every", type=int, default=1, help="publish every N-th frame's image")
+    parser.add_argument(
+        "--jpeg-quality", type=int, default=80, help="JPEG quality of published images (1-100)"
+    )
 
 
-def make_pipeline(mode: str, scenario: Scenario | None, seed: int | None) -> EdgePipeline:
+def make_pipeline(
+    mode: str, scenario: Scenario | None, seed: int | None, camera: CameraIntrinsics | None = None
+) -> EdgePipeline:
     if scenario is None:
-        return EdgePipeline(mode, seed=seed or 0)
-    return EdgePipeline.from_scenario(scenario, mode, seed)
+        return EdgePipeline(mode, seed=seed or 0, camera=camera)
+    return EdgePipeline.from_scenario(scenario, mode, seed, camera)
+
+
+def camera_model(args, scenario: Scenario | None, source: FrameSource | None) -> CameraIntrinsics | None:
+    """The edge's camera model: --camera-info, else the device's, else (camera sources) the scenario's;
+    None for the render source (each world message carries its intrinsics)."""
+    if args.camera_info:
+        return load_camera_info(args.camera_info)
+    if source is None:
+        return None
+    if source.camera is not None:
+        return source.camera
+    if scenario is not None:
+        return scenario.intrinsics
+    raise SourceError(f"--source {args.source}: needs a camera model: --camera-info FILE or --scenario")
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario = load_scenario(args.scenario) if args.scenario else None
+    kind, _ = parse_source(args.source)
+    if kind != "render" and args.pipeline != "rendered":
+        raise SourceError(f"--source {args.source}: a camera source needs the rendered (detecting) edge mode")
     if args.pipeline == "rendered":
         import cv2
 
         cv2.setNumThreads(max(1, int(args.threads)))
-    pipeline = make_pipeline(args.pipeline, scenario, args.seed)
+    camera = load_camera_info(args.camera_info) if args.camera_info else None
+    source = open_source(
+        args.source, camera or (scenario.intrinsics if scenario else None), args.rate, not args.no_pace
+    )
+    try:
+        camera = camera_model(args, scenario, source)
+        if source is not None and source.size is not None and source.size != (camera.width, camera.height):
+            raise SourceError(
+                f"--source {args.source}: frames are {source.size[0]}x{source.size[1]}, "
+                f"the camera model {camera.width}x{camera.height}"
+            )
+    except SightlineError:
+        if source is not None:
+            source.close()
+        raise
+    images = (
+        ImageOptions(args.image_scale, max(1, args.image_every), args.jpeg_quality)
+        if args.publish_images
+        else None
+    )
+    pipeline = make_pipeline(args.pipeline, scenario, args.seed, camera)
     set_low_latency_runtime()
     keys = keys_from_args(args)
     stop = threading.Event()
@@ -236,11 +402,14 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(config_from_args(args))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, ...
         raise TransportError(f"cannot open the Zenoh session: {exc}") from None
-    service = PerceptionService(session, keys, pipeline, args.diag_period).start()
-    log.info("perception (%s) up: %s -> %s", args.pipeline, keys.robot_world, keys.perception_features)
+    service = PerceptionService(
+        session, keys, pipeline, args.diag_period, source, images, args.start_wait
+    ).start()
+    log.info("perception (%s, source %s) up: -> %s", args.pipeline, args.source, keys.perception_features)
     try:
-        while not stop.wait(0.5):
-            pass
+        while not stop.wait(0.1):
+            if service.source_done.is_set():  # a file source is finished
+                break
     finally:
         service.close()
         session.close()
@@ -250,4 +419,6 @@ def run(args: argparse.Namespace) -> int:
         service.frames_dropped,
         dict(service.malformed),
     )
+    if service.source_error:
+        raise SourceError(service.source_error)
     return 0
