@@ -35,7 +35,7 @@ def _scenario_frames(name: str, n: int):
     sim = Simulation(sc)
     renderer = TagRenderer(sc.perception, seed=3)
     images, truth = [], []
-    for k in range(n):
+    for _ in range(n):
         sim.set_command([0.03, -0.02, 0.02, 0.0, 0.05, 0.02])
         world = sim.world_message()
         uv, z, _ = sim.image_truth()
