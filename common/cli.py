@@ -17,12 +17,28 @@ from common.errors import SightlineError
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("common.demo", "install-free main job: three-static, hierarchical, rendered, recorded, reported"),
-    "run": ("common.launch", "run a scenario with robot, perception and control as separate processes over Zenoh"),
-    "experiments": ("common.experiments", "the paper's four scenarios x four controllers, figures and tables"),
+    "demo": (
+        "common.demo",
+        "install-free main job: three-static, hierarchical, rendered, recorded, reported",
+    ),
+    "run": (
+        "common.launch",
+        "run a scenario with robot, perception and control as separate processes over Zenoh",
+    ),
+    "experiments": (
+        "common.experiments",
+        "the paper's four scenarios x four controllers, figures and tables",
+    ),
     "scenarios": ("common.scenario", "list the shipped scenarios (or validate a scenario file)"),
     "robot": ("robot_sim.service", "the MuJoCo FR3 robot service"),
-    "perception": ("perception_edge.service", "the perception edge: render/detect or synthetic, publish features"),
+    "perception": (
+        "perception_edge.service",
+        "the perception edge: render/detect or synthetic, publish features",
+    ),
+    "calibrate": (
+        "perception_edge.calibrate",
+        "ChArUco camera calibration (and the board to print) -> camera file",
+    ),
     "control": ("control_host.service", "the control host: EKF, MPC (10 Hz), CBF-QP (30 Hz)"),
     "record": ("common.recording.record", "record Zenoh samples into MCAP"),
     "replay": ("common.recording.replay", "publish a recording back onto Zenoh"),
