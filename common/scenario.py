@@ -47,6 +47,9 @@ class RobotSpec:
     max_linear_speed: float = 0.5  # commands faster than this are rejected [m/s]
     max_angular_speed: float = 1.5  # [rad/s]
     gain: float = 20.0  # Cartesian velocity-error gain K (times identity) [1/s]
+    # hand-eye: T_flange_cam as (x, y, z [m], roll, pitch, yaw [deg]), R = Rz Ry Rx; empty: the built-in
+    # D435i bracket of the simulated arm (robot_sim/model.py). The sim and the FR3 driver both use it.
+    camera_mount: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,8 @@ def _check(obj, path: str, source: str) -> None:
         for k in ("watchdog_s", "max_linear_speed", "max_angular_speed", "gain"):
             if getattr(obj, k) <= 0:
                 bad(k, "must be > 0")
+        if len(obj.camera_mount) not in (0, 6):
+            bad("camera_mount", "needs 6 numbers: x, y, z [m], roll, pitch, yaw [deg] (or none)")
     elif isinstance(obj, MotionSpec):
         if obj.type not in MOTION_TYPES:
             bad("type", f"must be one of {', '.join(MOTION_TYPES)}, got {obj.type!r}")

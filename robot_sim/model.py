@@ -78,11 +78,21 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def flange_to_camera() -> np.ndarray:
-    """4x4 homogeneous T_flange_cam (camera axes OpenCV)."""
+def flange_to_camera(mount: tuple[float, ...] = ()) -> np.ndarray:
+    """4x4 homogeneous T_flange_cam (camera axes OpenCV).
+
+    ``mount``: the hand-eye result (x, y, z [m], roll, pitch, yaw [deg]; R = Rz(yaw) Ry(pitch) Rx(roll),
+    the scenario's ``[robot].camera_mount``); empty: the built-in D435i bracket (CAMERA_OFFSET, CAMERA_YAW)."""
     T = np.eye(4)
-    T[:3, :3] = rot_z(CAMERA_YAW)
-    T[:3, 3] = CAMERA_OFFSET
+    if not mount:
+        T[:3, :3] = rot_z(CAMERA_YAW)
+        T[:3, 3] = CAMERA_OFFSET
+        return T
+    x, y, z, roll, pitch, yaw = (float(v) for v in mount)
+    cp, sp = math.cos(math.radians(pitch)), math.sin(math.radians(pitch))
+    rot_y = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    T[:3, :3] = rot_z(math.radians(yaw)) @ rot_y @ rot_x(math.radians(roll))
+    T[:3, 3] = (x, y, z)
     return T
 
 
@@ -132,7 +142,7 @@ def camera_attributes(intrinsics=None) -> str:
     )
 
 
-def robot_xml(camera_attrs: str = 'fovy="43.2"') -> str:
+def robot_xml(camera_attrs: str = 'fovy="43.2"', mount: tuple[float, ...] = ()) -> str:
     """MJCF fragment of the arm (bodies nested under the worldbody), with camera site and camera."""
     body_pos = [np.array([a, -math.sin(al) * d, math.cos(al) * d]) for a, d, al in DH]
     flange_pos = np.array([0.0, 0.0, FLANGE_D])
@@ -153,7 +163,7 @@ def robot_xml(camera_attrs: str = 'fovy="43.2"') -> str:
             f'limited="true" armature="{ARMATURE}" damping="0"/>'
         )
         parts.append(geom)
-    T = flange_to_camera()
+    T = flange_to_camera(mount)
     R_cv = T[:3, :3]
     R_mj = R_cv @ rot_x(math.pi)  # MuJoCo camera looks along its -z with y up
     parts.append(f'<body name="flange" pos="{_vec(flange_pos)}">')
@@ -179,7 +189,13 @@ def actuators_xml() -> str:
     )
 
 
-def model_xml(world_bodies: str = "", intrinsics=None, assets: str = "", offscreen=(1280, 720)) -> str:
+def model_xml(
+    world_bodies: str = "",
+    intrinsics=None,
+    assets: str = "",
+    offscreen=(1280, 720),
+    mount: tuple[float, ...] = (),
+) -> str:
     """Complete MJCF: FR3 at the origin, a floor, and ``world_bodies`` (tags, stands) from world.py.
 
     ``assets``: extra <asset> children (tag textures); ``offscreen``: largest render size (w, h) [px].
@@ -198,7 +214,7 @@ def model_xml(world_bodies: str = "", intrinsics=None, assets: str = "", offscre
   <worldbody>
     <light pos="0.5 0 2.5" dir="0 0 -1" directional="true" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.01" rgba="0.55 0.55 0.52 1"/>
-    {robot_xml(camera_attributes(intrinsics))}
+    {robot_xml(camera_attributes(intrinsics), mount)}
     {world_bodies}
   </worldbody>
   <actuator>
@@ -213,13 +229,17 @@ def fovy_from_intrinsics(fy: float, height: int) -> float:
 
 
 def build_model(
-    world_bodies: str = "", intrinsics=None, assets: str = "", offscreen=(1280, 720)
+    world_bodies: str = "",
+    intrinsics=None,
+    assets: str = "",
+    offscreen=(1280, 720),
+    mount: tuple[float, ...] = (),
 ) -> mujoco.MjModel:
     """Compile the MJCF model (the arm alone when ``world_bodies`` is empty).
 
     ``intrinsics`` (common.camera.CameraIntrinsics) sets the ``eye`` camera's pinhole model for rendering.
     """
-    return mujoco.MjModel.from_xml_string(model_xml(world_bodies, intrinsics, assets, offscreen))
+    return mujoco.MjModel.from_xml_string(model_xml(world_bodies, intrinsics, assets, offscreen, mount))
 
 
 def dh_forward(q) -> np.ndarray:

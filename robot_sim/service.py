@@ -1,4 +1,4 @@
-"""``sightline robot``: the MuJoCo FR3 service over Zenoh.
+"""``sightline robot``: the MuJoCo FR3 service over Zenoh (``--driver franka``: the real FR3, franka_service.py).
 
 Subscribes to ``control/cmd``; publishes ``robot/state`` every 10 ms of sim time (100 Hz),
 ``robot/truth`` every 2 ms (500 Hz), ``robot/world`` once per camera period, ``robot/events``; holds the
@@ -60,6 +60,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=5.0,
         metavar="S",
         help="wait up to S s of wall time for a subscriber of robot/world before starting",
+    )
+    parser.add_argument("--driver", choices=("sim", "franka"), default="sim", help="MuJoCo sim or a real FR3")
+    parser.add_argument("--robot-ip", default=None, metavar="IP", help="franka: FCI address of the FR3")
+    parser.add_argument("--dry-run", action="store_true", help="franka: connect and stream state, never move")
+    parser.add_argument(
+        "--dynamics-factor", type=float, default=0.2, help="franka: velocity/acceleration/jerk scale (0..1]"
+    )
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="franka: allow a kernel without PREEMPT_RT (not for motion)",
     )
     add_zenoh_args(parser)
 
@@ -203,6 +214,10 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario = load_scenario(args.scenario)
+    if args.driver == "franka":  # the real arm: same keys, gate and watchdog (robot_sim/franka_service.py)
+        from robot_sim.franka_service import run_franka
+
+        return run_franka(args, scenario)
     if args.duration is not None:
         if not args.duration > 0:
             raise SystemExit("sightline robot: --duration must be > 0")

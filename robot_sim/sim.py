@@ -33,8 +33,8 @@ from robot_sim.watchdog import (
     WATCHDOG_STOPPED,
     WATCHDOG_STOPPING,
     Command,
-    CommandGate,
     Watchdog,
+    command_gate,
 )
 from robot_sim.world import World
 
@@ -57,6 +57,7 @@ class Simulation:
             self.intr,
             assets=self.world.mjcf_assets(tex_dir),
             offscreen=(max(cam.width, 1280), max(cam.height, 720)),
+            mount=scenario.robot.camera_mount,
         )
         self.data = mujoco.MjData(self.model)
         q0 = np.asarray(scenario.robot.q0, dtype=float)
@@ -67,8 +68,7 @@ class Simulation:
         )
         self.controller.hold(q0)
         r = scenario.robot
-        self.gate = CommandGate(r.max_linear_speed, r.max_angular_speed, stale_s=max(r.watchdog_s, 0.1))
-        self.watchdog = Watchdog(r.watchdog_s)
+        self.gate, self.watchdog = command_gate(r), Watchdog(r.watchdog_s)
         self.steps = 0
         self.frame_index = 0  # frames published so far
         self.dropouts = 0

@@ -10,6 +10,8 @@ Watchdog (all times on the sim clock, also in lockstep): no valid command for wa
 state "stopping" (the controller brakes the joints at a bounded deceleration) -> "stopped" (holding)
 once every joint speed is below STOPPED_SPEED. A new valid command resumes tracking ("ok").
 Before the first command the robot holds its start configuration ("stopped", no trip counted).
+
+Shared by the simulated robot (robot_sim/sim.py) and the FR3 driver (robot_sim/franka.py).
 """
 
 from __future__ import annotations
@@ -119,6 +121,11 @@ class CommandGate:
 
     def count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
+
+
+def command_gate(robot) -> CommandGate:
+    """The gate of a robot (the scenario's ``[robot]`` limits): the same for the sim and the FR3 driver."""
+    return CommandGate(robot.max_linear_speed, robot.max_angular_speed, stale_s=max(robot.watchdog_s, 0.1))
 
 
 class Watchdog:
