@@ -8,7 +8,8 @@ Writes into DIR (default: ``<FILE stem>-report`` beside the bag):
 - ``features.png``: the target's four corners in the image over time (as perceived), the desired
   corners and the occluders at the start and the end;
 - ``timing.md``: Table I columns (mean, min, max, std [ms]) for the MPC and the CBF-QP;
-- ``camera.mp4``: the camera view with the Fig. 5 overlay (:mod:`.overlay`), one frame per feature frame.
+- ``camera.mp4``: the camera view with the Fig. 5 overlay (:mod:`.overlay`), one frame per feature frame:
+  the edge's recorded frames when the bag has ``perception/image``, else re-rendered from robot/world.
 """
 
 from __future__ import annotations
@@ -84,6 +85,30 @@ def feature_frames(reader: BagReader) -> list[tuple[int, dict]]:
         )
         out.append((cap, {r.tag_id: r.corners_array for r in recs}))
     return out
+
+
+def recorded_images(reader: BagReader) -> dict[int, bytes]:
+    """{capture stamp_ns: JPEG} of the edge's perception/image messages (empty when not recorded)."""
+    if reader.key_for("/perception/image") is None:
+        return {}
+    out = {}
+    for _m, msg in reader.decoded("/perception/image"):
+        data, stamp = msg.get("data"), msg.get("stamp_ns")
+        if isinstance(data, bytes) and isinstance(stamp, int):
+            out[stamp] = data
+    return out
+
+
+def _recorded_image(jpeg: bytes | None, size: tuple[int, int]):
+    """A recorded JPEG as a BGR image of ``size``, or None (missing or undecodable)."""
+    import cv2
+
+    if jpeg is None:
+        return None
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        return None
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
 def world_messages(bag: str | Path) -> dict[int, dict]:
@@ -205,12 +230,15 @@ def write_video(
     scale: float = 0.5,
     progress: bool = False,
     worlds: dict | None = None,
+    images: dict | None = None,
 ) -> int:
     """MP4 (mp4v) camera view with the Fig. 5 overlay; returns the number of frames written.
 
-    ``worlds``: {stamp_ns: robot/world message}; a frame whose world is known is drawn by the perception
-    edge's camera emulator (:class:`perception_edge.render.TagRenderer`, the real tag patterns), else
-    on a plain canvas from the truth polygons."""
+    ``images``: {stamp_ns: JPEG} recorded by the edge (perception/image): the frame the camera saw.
+    Else ``worlds``: {stamp_ns: robot/world message}; a frame whose world is known is drawn by the
+    perception edge's camera emulator (:class:`perception_edge.render.TagRenderer`, the real tag
+    patterns), else on a plain canvas from the truth polygons. Without ground truth (a real robot's
+    bag) the occlusion zones are drawn around the detected occluders."""
     import cv2
     from tqdm import tqdm
 
@@ -223,11 +251,13 @@ def write_video(
         raise OSError(f"cannot open an mp4v video writer for {path}")
     d_min = scenario.control.d_min_px
     desired = np.asarray(scenario.control.desired_px, dtype=float)
-    renderer = _renderer() if worlds else None
+    renderer = _renderer() if worlds and not images else None
     n = 0
     try:
         for cap, detected in tqdm(frames, desc="video", unit="frame", disable=not progress, leave=False):
-            img = _camera_image(renderer, (worlds or {}).get(cap), size)
+            img = _recorded_image((images or {}).get(cap), size)
+            if img is None:
+                img = _camera_image(renderer, (worlds or {}).get(cap), size)
             rendered = img is not None
             img = img if rendered else blank_canvas(*size)
             k = (
@@ -238,6 +268,8 @@ def write_video(
             tags = truth.tags[k] if k >= 0 else {}
             front = truth.in_front[k] if k >= 0 else {}
             visible = {i: c for i, c in tags.items() if front.get(i, True)}
+            if not truth.tags:  # no ground truth (a real camera): the zones of what was detected
+                visible = dict(detected)
             if not rendered:
                 draw_tags(img, visible, scale)
             dmin = min(
@@ -281,6 +313,7 @@ def make_report(
         summary = summary_from_bag(reader, scenario, progress)
         truth = truth_series(reader)
         frames = feature_frames(reader)
+        images = {} if plain_canvas else recorded_images(reader)
     files = {
         "summary": out / "summary.json",
         "distances": out / "distances.png",
@@ -298,8 +331,11 @@ def make_report(
     files["timing"].write_text(timing_table(summary))
     if video and frames:
         files["video"] = out / "camera.mp4"
-        worlds = None if plain_canvas else world_messages(bag)
-        write_video(frames, truth, scenario, files["video"], video_scale, progress, worlds)
+        worlds = None if plain_canvas or images else world_messages(bag)
+        write_video(frames, truth, scenario, files["video"], video_scale, progress, worlds, images or None)
+        files["video_source"] = (
+            "recorded images" if images else "camera emulator" if worlds else "plain canvas"
+        )
     return {**{k: str(v) for k, v in files.items()}, "summary_data": summary}
 
 

@@ -31,6 +31,7 @@ from common.recording.format import (
     stamp_of,
     versions,
 )
+from common.recording.foxglove_image import ImageViews
 
 
 class BagWriter:
@@ -54,6 +55,8 @@ class BagWriter:
         self.flush_interval_s = float(flush_interval_s)
         self.foxglove_channels = foxglove_channels
         self.counts: dict[str, int] = {}
+        control = getattr(scenario, "control", None)
+        self._image_views = ImageViews(control.d_min_px if control is not None else 20.0)
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -132,8 +135,12 @@ class BagWriter:
                 self._mcap.add_message(aid, log_time_ns, bytes(attachment), publish_time_ns, seq & 0xFFFFFFFF)
             self._mcap.add_message(cid, log_time_ns, payload, publish_time_ns, seq & 0xFFFFFFFF)
             if self.foxglove_channels:
-                for topic, schema, obj in foxglove.derive(key, payload, attachment, seq):
-                    sid = self._schema(topic, "jsonschema", json.dumps(schema).encode())
+                views = foxglove.derive(key, payload, attachment, seq) + self._image_views.derive(
+                    key, payload, attachment
+                )
+                for topic, schema, obj in views:
+                    # the schema's title is its name: the topic for ours, foxglove.* for the image views
+                    sid = self._schema(schema.get("title", topic), "jsonschema", json.dumps(schema).encode())
                     did = self._channel(topic, "json", ROLE_DERIVED, key, sid)
                     self._mcap.add_message(
                         did, log_time_ns, json.dumps(obj).encode(), publish_time_ns, seq & 0xFFFFFFFF
