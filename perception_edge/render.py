@@ -165,3 +165,12 @@ class TagRenderer:
             noisy = cv2.add(img, self._noise_field(img.shape[1], img.shape[0]), dtype=cv2.CV_16S)
             img = cv2.convertScaleAbs(noisy)  # saturates to 0..255
         return img
+
+
+def world_renderer(spec: PerceptionSpec | None = None):
+    """``render(world map) -> clean grey image``: the camera emulator for tools that only hold recorded
+    robot/world messages (``sightline report``); raises DecodeError on a malformed message."""
+    from perception_edge.world import parse_world
+
+    renderer = TagRenderer(spec)
+    return lambda world: renderer.render_clean(parse_world(world))

@@ -13,6 +13,7 @@ import pytest
 
 from common.recording.overlay import YELLOW, blank_canvas, draw_overlay
 from common.recording.report import make_report
+from perception_edge.render import world_renderer
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 BAG = BAGS / "one-static-hierarchical.mcap"
@@ -21,7 +22,7 @@ BAG = BAGS / "one-static-hierarchical.mcap"
 @pytest.mark.skipif(not BAG.exists(), reason="shipped bag missing: run `make bags`")
 def test_report_from_a_shipped_bag_matches_the_live_summary(tmp_path):
     live = {e["file"]: e for e in json.loads((BAGS / "manifest.json").read_text())}[BAG.name]
-    files = make_report(BAG, tmp_path, video=True, video_scale=0.25)
+    files = make_report(BAG, tmp_path, video=True, video_scale=0.25, render_world=world_renderer())
     s = files.pop("summary_data")
     assert s["scenario"] == live["scenario"] and s["controller"] == live["controller"]
     assert s["min_distance_px"] == pytest.approx(live["min_distance_px"], abs=1e-9)
@@ -40,6 +41,7 @@ def test_report_from_a_shipped_bag_matches_the_live_summary(tmp_path):
     while cap.read()[0]:
         n += 1
     assert n == s["counts"]["frames"]  # one video frame per feature frame
+    assert files["video_source"] == "camera emulator"  # no recorded images: re-rendered from robot/world
 
 
 def _square(cx, cy, half):

@@ -199,27 +199,17 @@ def timing_table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _camera_image(renderer, world: dict | None, size: tuple[int, int]):
+def _camera_image(render_world, world: dict | None, size: tuple[int, int]):
     """The emulated camera image of a recorded robot/world message (BGR, ``size``), or None."""
     import cv2
 
-    if renderer is None or world is None:
+    if render_world is None or world is None:
         return None
     try:
-        from perception_edge.world import parse_world
-
-        grey = renderer.render_clean(parse_world(world))
+        grey = render_world(world)
     except Exception:  # a malformed world message: fall back to the plain canvas for this frame
         return None
     return cv2.cvtColor(cv2.resize(grey, size, interpolation=cv2.INTER_AREA), cv2.COLOR_GRAY2BGR)
-
-
-def _renderer():
-    try:
-        from perception_edge.render import TagRenderer
-    except ImportError:
-        return None
-    return TagRenderer()
 
 
 def write_video(
@@ -231,14 +221,15 @@ def write_video(
     progress: bool = False,
     worlds: dict | None = None,
     images: dict | None = None,
+    render_world=None,
 ) -> int:
     """MP4 (mp4v) camera view with the Fig. 5 overlay; returns the number of frames written.
 
     ``images``: {stamp_ns: JPEG} recorded by the edge (perception/image): the frame the camera saw.
-    Else ``worlds``: {stamp_ns: robot/world message}; a frame whose world is known is drawn by the
-    perception edge's camera emulator (:class:`perception_edge.render.TagRenderer`, the real tag
-    patterns), else on a plain canvas from the truth polygons. Without ground truth (a real robot's
-    bag) the occlusion zones are drawn around the detected occluders."""
+    Else ``worlds``: {stamp_ns: robot/world message}; a frame whose world is known is drawn by
+    ``render_world(world) -> grey image`` (the CLI passes the edge's camera emulator,
+    :func:`perception_edge.render.world_renderer`), else on a plain canvas from the truth polygons.
+    Without ground truth (a real robot's bag) the occlusion zones are drawn around the detected occluders."""
     import cv2
     from tqdm import tqdm
 
@@ -251,13 +242,12 @@ def write_video(
         raise OSError(f"cannot open an mp4v video writer for {path}")
     d_min = scenario.control.d_min_px
     desired = np.asarray(scenario.control.desired_px, dtype=float)
-    renderer = _renderer() if worlds and not images else None
     n = 0
     try:
         for cap, detected in tqdm(frames, desc="video", unit="frame", disable=not progress, leave=False):
             img = _recorded_image((images or {}).get(cap), size)
             if img is None:
-                img = _camera_image(renderer, (worlds or {}).get(cap), size)
+                img = _camera_image(render_world, (worlds or {}).get(cap), size)
             rendered = img is not None
             img = img if rendered else blank_canvas(*size)
             k = (
@@ -302,9 +292,12 @@ def make_report(
     video_scale: float = 0.5,
     progress: bool = False,
     plain_canvas: bool = False,
+    render_world=None,
 ) -> dict:
     """Write the report files; returns {name: path} plus the summary under ``summary_data``.
-    ``plain_canvas``: draw the video on a plain canvas instead of the camera emulator's images."""
+
+    Video frames: the recorded camera frames when the bag has them; else ``render_world(world) ->
+    grey image`` of each robot/world message (None: a plain canvas); ``plain_canvas`` forces the canvas."""
     bag = Path(bag)
     out = Path(out_dir) if out_dir else bag.with_name(bag.stem + "-report")
     out.mkdir(parents=True, exist_ok=True)
@@ -331,8 +324,18 @@ def make_report(
     files["timing"].write_text(timing_table(summary))
     if video and frames:
         files["video"] = out / "camera.mp4"
-        worlds = None if plain_canvas or images else world_messages(bag)
-        write_video(frames, truth, scenario, files["video"], video_scale, progress, worlds, images or None)
+        worlds = None if plain_canvas or images or render_world is None else world_messages(bag)
+        write_video(
+            frames,
+            truth,
+            scenario,
+            files["video"],
+            video_scale,
+            progress,
+            worlds,
+            images or None,
+            render_world,
+        )
         files["video_source"] = (
             "recorded images" if images else "camera emulator" if worlds else "plain canvas"
         )
@@ -357,6 +360,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    render_world = None
+    if not args.plain_canvas:  # the edge's emulator re-renders frames of bags without recorded images
+        try:
+            from perception_edge.render import world_renderer
+
+            render_world = world_renderer()
+        except ImportError:  # a build without the edge: plain canvas
+            pass
     res = make_report(
         args.file,
         args.output,
@@ -365,6 +376,7 @@ def run(args: argparse.Namespace) -> int:
         args.video_scale,
         sys.stderr.isatty(),
         args.plain_canvas,
+        render_world,
     )
     s = res.pop("summary_data")
     mins = ", ".join(f"{k}: {'-' if v is None else f'{v:.2f}'}" for k, v in s["min_distance_px"].items())
