@@ -62,6 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=("rendered", "synthetic"), default="synthetic")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
+    parser.add_argument(
+        "--images",
+        action="store_true",
+        help="rendered perception: the edge publishes its frames (JPEG, half size) and the recording keeps them",
+    )
     parser.add_argument("--summary", metavar="FILE.json", help="write the run summary here")
     parser.add_argument("--robot-id", default="fr3", help="robot namespace sightline/<robot-id>/...")
     parser.add_argument(
@@ -94,6 +99,7 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         timeout_s=args.timeout,
         log_dir=args.log_dir,
         progress=False if args.no_progress else None,
+        extra_args={"perception": ["--publish-images"]} if args.images else {},
     )
 
 

@@ -163,7 +163,14 @@ class UvcSource(FrameSource):
 
         self._cv2 = cv2
         dev = int(device) if device.isdigit() else device
-        self._cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+        if isinstance(dev, str) and not os.path.exists(dev):
+            raise SourceError(f"--source uvc:{device}: no such device (check `v4l2-ctl --list-devices`)")
+        quiet = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # our error line says it once
+        try:
+            self._cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+        finally:
+            cv2.utils.logging.setLogLevel(quiet)
         if not self._cap.isOpened():
             raise SourceError(f"--source uvc:{device}: no camera there (check `v4l2-ctl --list-devices`)")
         if size is not None:

@@ -150,6 +150,9 @@ def test_video_source_errors_are_one_line(tmp_path):
     assert "cannot open the video" in _one_line_error(
         ["perception", "--source", f"video:{tmp_path}/none.mp4"]
     )
+    assert "no such device" in _one_line_error(
+        ["perception", "--source", "uvc:/dev/video-none", "--scenario", "one-static"]
+    )
     # a camera source without a camera model
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8), np.uint8))
     assert "--camera-info" in _one_line_error(["perception", "--source", f"images:{tmp_path}/*.png"])
