@@ -6,6 +6,9 @@ intrinsics) and 640x480, on one OpenCV thread. Corner error = distance of each d
 K-projection of the true corner [px]. Same-process references: the detector's ``full`` strategy and
 OpenCV ArUco with CORNER_REFINE_SUBPIX on the same frames.
 
+``--distortion K1[,...]``: the camera gets that lens (OpenCV model): the renderer warps through it and the
+detection time includes the edge's undistortion + distortion-aware PnP; corner errors are in ideal pixels.
+
 Output (``--json``): {"1280x720": {"render_ms": {"median", "p99"}, "detect_pnp_ms": {"median", "p99"},
 "corner_error_px": {"median", "max"}, ...extra}, "640x480": {...}}.
 """
@@ -13,6 +16,7 @@ Output (``--json``): {"1280x720": {"render_ms": {"median", "p99"}, "detect_pnp_m
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -27,8 +31,10 @@ from perception_edge.detect import TagDetector
 from perception_edge.render import TagRenderer
 from perception_edge.scene import four_tag_scene
 from perception_edge.synthetic import tag_visibility
+from perception_edge.undistort import undistort_detections
 from perception_edge.world import parse_world
 
+SIZES = {0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}  # black-square sides of the scene's tags [m]
 RESOLUTIONS = {
     "1280x720": CameraIntrinsics(),  # RealSense D435i colour
     "640x480": CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480),
@@ -51,8 +57,8 @@ def _err_stats(x) -> dict:
 
 def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) -> dict:
     renderer = TagRenderer(spec, seed=1)
-    tracked = TagDetector({0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}, strategy="tracked")
-    full = TagDetector({0: 0.1, 1: 0.1, 2: 0.1, 3: 0.1}, strategy="full")
+    tracked = TagDetector(SIZES, strategy="tracked")
+    full = TagDetector(SIZES, strategy="full")
     p = cv2.aruco.DetectorParameters()
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     subpix = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
@@ -70,6 +76,8 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         img = renderer.render(view)
         c1, t1 = time.thread_time(), time.perf_counter()
         dets = tracked.detect(img, intr)
+        if intr.distorted:  # the edge's undistortion + distortion-aware PnP is part of its per-frame cost
+            dets = undistort_detections(dets, intr, SIZES, 0.1)
         c2, t2 = time.thread_time(), time.perf_counter()
         render_cpu.append((c1 - c0) * 1e3)
         detect_cpu.append((c2 - c1) * 1e3)
@@ -82,7 +90,7 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
         ]
         if k % 4 == 0:  # references on every 4th frame (keeps the run short)
             c0, t0 = time.thread_time(), time.perf_counter()
-            fd = full.detect(img, intr)
+            fd = undistort_detections(full.detect(img, intr), intr, SIZES, 0.1)
             full_ms.append((time.perf_counter() - t0) * 1e3)
             full_cpu.append((time.thread_time() - c0) * 1e3)
             subpix_t0 = time.thread_time()
@@ -98,7 +106,8 @@ def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) 
             subpix_cpu.append((time.thread_time() - subpix_t0) * 1e3)
             for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
                 if int(i) in truth:
-                    subpix_err += list(np.linalg.norm(c.reshape(4, 2) - truth[int(i)], axis=1))
+                    ideal = intr.undistort_pixels(c.reshape(4, 2))
+                    subpix_err += list(np.linalg.norm(ideal - truth[int(i)], axis=1))
     return {
         "render_ms": _stats(render_ms),
         "detect_pnp_ms": _stats(detect_ms),
@@ -135,15 +144,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=200, help="frames per resolution")
     parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (the goal is one core)")
     parser.add_argument("--resolution", action="append", choices=sorted(RESOLUTIONS), help="default: both")
+    parser.add_argument(
+        "--distortion",
+        default=None,
+        metavar="K1[,K2,P1,P2,K3]",
+        help="lens distortion (OpenCV model): rendered through it; undistortion + PnP timed with detection",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(int(args.threads))
     spec = PerceptionSpec()  # image noise 2 grey levels, no blur, exposure 1
+    dist = ()
+    if args.distortion:
+        dist = tuple(float(x) for x in args.distortion.split(","))
+        dist = dist + (0.0,) * (5 - len(dist)) if len(dist) < 5 else dist
     out = {
-        name: bench_resolution(RESOLUTIONS[name], args.frames, spec)
+        name: bench_resolution(dataclasses.replace(RESOLUTIONS[name], distortion=dist), args.frames, spec)
         for name in (args.resolution or RESOLUTIONS)
     }
+    for r in out.values():
+        r["distortion"] = list(dist)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
