@@ -146,11 +146,10 @@ class ImagesSource(FrameSource):
     def read(self) -> Frame | None:
         while self._k < len(self.files):
             k, self._k = self._k, self._k + 1
-            img = self._cv2.imread(self.files[k], self._cv2.IMREAD_UNCHANGED)
+            # grey 8-bit is what the detector uses (colour, alpha and 16-bit files are converted)
+            img = self._cv2.imread(self.files[k], self._cv2.IMREAD_GRAYSCALE)
             if img is None:
                 raise SourceError(f"--source images: cannot read {self.files[k]}")
-            if img.dtype != np.uint8:
-                img = self._cv2.convertScaleAbs(img, alpha=255.0 / max(1, int(img.max())))
             return Frame(img, self._clock.stamp(int(round(k * 1e9 / self.rate_hz)), self.pace), k)
         return None
 
