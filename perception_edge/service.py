@@ -132,8 +132,7 @@ class PerceptionService:
                         self.frames_dropped += 1
                     self._pending = frame
                     self._cond.notify_all()
-        except SightlineError as exc:
-            log.error("%s", exc)
+        except SightlineError as exc:  # reported once, as the exit line of run()
             self.source_error = str(exc)
         with self._cond:  # the end: once the last frame is processed, source_done is set
             self._pending_end = True
