@@ -40,9 +40,15 @@ def test_undistort_inverts_distort_over_the_image(dist):
     assert np.abs(cam.undistort_pixels(observed) - uv).max() < 1e-6
 
 
-@pytest.mark.parametrize("dist", [BARREL, FULL])
-def test_distorted_render_gives_undistorted_corners_within_0_3px(dist):
-    cam = CameraIntrinsics(distortion=dist)
+WEBCAM = CameraIntrinsics(615.0, 615.0, 319.5, 239.5, 640, 480, (-0.2, 0.05, 0.0, 0.0, 0.0))  # wide, 640x480
+
+
+@pytest.mark.parametrize(
+    "cam",
+    [CameraIntrinsics(distortion=BARREL), CameraIntrinsics(distortion=FULL), WEBCAM],
+    ids=["d435-k1", "d435-full", "webcam-k1-0.2"],
+)
+def test_distorted_render_gives_undistorted_corners_within_0_3px(cam):
     pipe = EdgePipeline("rendered", seed=2)
     errors, lens_shift = [], []
     for k in range(8):
