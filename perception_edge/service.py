@@ -197,7 +197,7 @@ class PerceptionService:
         self.malformed[reason] += 1
         n = sum(self.malformed.values())
         if n <= 5 or n % 100 == 0:
-            log.warning("skipped world message #%d: %s", n, detail)
+            log.warning("skipped %s #%d: %s", "world message" if self.source is None else "frame", n, detail)
 
     def diag_message(self) -> dict:
         def median(d):

@@ -140,6 +140,10 @@ class ImagesSource(FrameSource):
         if not self.files:
             raise SourceError(f"--source images:{pattern}: no file matches")
         self.rate_hz, self.pace = float(rate_hz), pace
+        first = cv2.imread(self.files[0], cv2.IMREAD_GRAYSCALE)
+        if first is None:
+            raise SourceError(f"--source images: cannot read {self.files[0]}")
+        self.size = (first.shape[1], first.shape[0])  # the stills are expected to share it
         self._k = 0
         self._clock = _Paced()
 

@@ -153,6 +153,18 @@ def test_video_source_errors_are_one_line(tmp_path):
     assert "no such device" in _one_line_error(
         ["perception", "--source", "uvc:/dev/video-none", "--scenario", "one-static"]
     )
+    # a calibration file that does not fit the frames, and one that is broken
+    from common.camera import CameraIntrinsics
+    from common.camera_info import save_camera_info
+
+    cv2.imwrite(str(tmp_path / "still.png"), np.zeros((48, 64), np.uint8))
+    info = save_camera_info(tmp_path / "cam.yaml", CameraIntrinsics(500, 500, 320, 240, 640, 480))
+    line = _one_line_error(
+        ["perception", "--source", f"images:{tmp_path}/still.png", "--camera-info", str(info)]
+    )
+    assert "64x48" in line and "640x480" in line
+    (tmp_path / "bad.yaml").write_text("image_width: 640\n")
+    assert "camera file" in _one_line_error(["perception", "--camera-info", str(tmp_path / "bad.yaml")])
     # a camera source without a camera model
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8), np.uint8))
     assert "--camera-info" in _one_line_error(["perception", "--source", f"images:{tmp_path}/*.png"])
