@@ -74,7 +74,11 @@ class EdgePipeline:
         camera: CameraIntrinsics | None = None,
     ) -> EdgePipeline:
         sizes = {t.id: t.size_m for t in scenario.tags}
-        return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed, camera)
+        pipe = cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed, camera)
+        if pipe.renderer is not None and scenario.intrinsics.distorted:
+            # the lens maps take ~0.3-1.2 s to build: at start-up, not on the first (lockstep) frame
+            pipe.renderer.lens(scenario.intrinsics)
+        return pipe
 
     def process(self, world) -> FrameResult:
         """World message (bytes, map or WorldView) -> records. Raises DecodeError if malformed."""
