@@ -113,7 +113,8 @@ def test_closed_loop_with_a_distorted_camera_keeps_the_margin(tmp_path):
             progress=False,
         )
     )
-    assert s["ended_by"] == "finished" and s["counts"]["dropouts"] == 0, s
+    dropouts = [e for e in s["events"] if e["event"] == "dropout"]
+    assert s["ended_by"] == "finished" and s["counts"]["dropouts"] == 0, (s["ended_by"], dropouts)
     for occ, d in s["min_distance_px"].items():
         assert d >= s["d_min_px"] - 1.0, f"occluder {occ}: {s['min_distance_px']}"
     assert s["target_detected_fraction"] >= 0.99, s["target_detected_fraction"]
