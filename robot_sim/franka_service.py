@@ -6,7 +6,8 @@ Subscribes to ``control/cmd``; publishes ``robot/state`` at 100 Hz from the real
 on the wall clock. There is no ``robot/world`` or ``robot/truth``: the world is real, the edge sees it
 through a camera source (``sightline perception --source realsense``).
 
-``--dry-run``: connect, stream state, validate and count commands, move nothing.
+``--dry-run``: connect, stream state, validate and count commands, move nothing. After a reflex
+(``robot_error`` event) commands are counted as ``refused_robot_error`` until the driver is restarted.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class FrankaNode:
         self.stop = threading.Event()
         self.commands: queue.Queue[bytes] = queue.Queue(256)
         self.applied = np.zeros(6)
+        self.faulted = False  # a reflex / motion error happened
         self.state_pub = session.declare_publisher(keys.robot_state)
         self.events_pub = session.declare_publisher(keys.robot_events)
         self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
@@ -65,6 +67,9 @@ class FrankaNode:
             self.watchdog.feed(time.monotonic())
             if self.dry_run:
                 self.gate.count("refused_dry_run")
+                continue
+            if self.faulted:  # after a reflex nothing moves until the operator restarts the driver
+                self.gate.count("refused_robot_error")
                 continue
             self.arm.send_twist(cmd.twist, state.T_O_C, self.watchdog.timeout_s)
             self.applied = np.asarray(cmd.twist)
@@ -101,6 +106,7 @@ class FrankaNode:
                 wd.mark_stopped()
             error = self.arm.poll() if self.arm.moving else None
             if error:  # a reflex: the arm stopped itself; no automatic recovery (the operator decides)
+                self.faulted = True
                 wd.mark_stopped()
                 self.applied = np.zeros(6)
                 self.event("robot_error", error)
