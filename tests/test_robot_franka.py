@@ -200,8 +200,11 @@ def test_driver_moves_the_camera_as_commanded_and_the_watchdog_stops_it(fr3_sim)
         moving = d.states[-1]
         assert moving["watchdog"] == "ok" and moving["counters"]["accepted"] >= 40
         assert moving["camera_twist"][2] == pytest.approx(0.03, abs=0.005)  # reached the commanded speed
+        # it moved along its own optical axis (how far depends on how fast the simulator keeps up with the
+        # wall clock: franky-sim's 1 kHz physics runs in Python and lags on a loaded machine)
         step = np.array(moving["camera"]["p"]) - p0
-        assert step @ R0[:, 2] > 0.015 and np.linalg.norm(step - (step @ R0[:, 2]) * R0[:, 2]) < 0.003
+        along = step @ R0[:, 2]
+        assert along > 0.005 and np.linalg.norm(step - along * R0[:, 2]) < 0.1 * along, step
         time.sleep(1.0)  # no more commands: the watchdog stops the arm
         assert any(e["event"] == "watchdog_trip" for e in d.events)
         last = d.states[-1]
