@@ -205,7 +205,9 @@ def test_driver_moves_the_camera_as_commanded_and_the_watchdog_stops_it(fr3_sim)
         step = np.array(moving["camera"]["p"]) - p0
         along = step @ R0[:, 2]
         assert along > 0.005 and np.linalg.norm(step - along * R0[:, 2]) < 0.1 * along, step
-        time.sleep(1.0)  # no more commands: the watchdog stops the arm
+        deadline = time.monotonic() + 5.0  # no more commands: the watchdog stops the arm (watchdog_s 0.1)
+        while time.monotonic() < deadline and d.states[-1]["watchdog"] != "stopped":
+            time.sleep(0.05)
         assert any(e["event"] == "watchdog_trip" for e in d.events)
         last = d.states[-1]
         assert last["watchdog"] == "stopped" and max(abs(x) for x in last["dq"]) < 1e-3
