@@ -11,6 +11,7 @@ A pinhole camera's detections are returned unchanged (the same objects: bit-iden
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 
 import cv2
@@ -36,7 +37,10 @@ def undistort_detection(det: Detection, camera: CameraIntrinsics, size_m: float)
     reproj, _ = cv2.projectPoints(obj, rvec, tvec, camera.matrix, camera.dist_coeffs)
     rms = float(np.sqrt(np.mean(np.sum((reproj.reshape(4, 2) - observed.reshape(4, 2)) ** 2, axis=1))))
     ideal = camera.undistort_pixels(observed.reshape(4, 2))
-    return Detection(det.tag_id, ideal, R, t, cam[:, 2].copy(), rms, det.refined)
+    # replace(): whatever else the detector attaches to a detection is kept as it is
+    return dataclasses.replace(
+        det, corners=ideal, rotation=R, position=t, corner_depths=cam[:, 2].copy(), reprojection_px=rms
+    )
 
 
 def undistort_detections(
