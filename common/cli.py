@@ -35,6 +35,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "perception_edge.service",
         "the perception edge: render/detect or synthetic, publish features",
     ),
+    "calibrate": (
+        "perception_edge.calibrate",
+        "ChArUco camera calibration (and the board to print) -> camera file",
+    ),
     "control": ("control_host.service", "the control host: EKF, MPC (10 Hz), CBF-QP (30 Hz)"),
     "record": ("common.recording.record", "record Zenoh samples into MCAP"),
     "replay": ("common.recording.replay", "publish a recording back onto Zenoh"),
