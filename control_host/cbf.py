@@ -478,7 +478,9 @@ class CbfFilter:
         for i in range(6):
             e = v.copy()
             e[i] += step
-            grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+            with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
+                grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+        grad = np.where(np.isfinite(grad), grad, 0.0)
         work = out.copy()
         row = out[:, K.PSI1 : K.PSI1 + 6] - grad
         nrm = np.linalg.norm(row, axis=1)
@@ -532,6 +534,8 @@ class CbfFilter:
                 # Delta_j depends on the twist: add the rows linearised at v (cutting planes, kept across
                 # rounds so the iterate cannot return where it fell short) and re-solve exactly
                 work = self._linearised(frame, out, at, v)
+                if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
+                    break
                 cut_rows.append(work[short, K.ROW : K.ROW + 6])
                 cut_rhs.append(work[short, K.RHS])
                 keep = np.ones(out.shape[0], dtype=bool)
