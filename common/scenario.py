@@ -96,9 +96,19 @@ class EstimatorSpec:
     process_noise: float = 0.05  # std of point acceleration [m/s^2]
     pixel_noise: float = 0.5  # measurement std [px]
     depth_noise: float = 0.01  # measurement std [m]
-    occluder_keep_s: float = 1.0  # an unseen occluder is predicted this long, then dropped [s]
     target_timeout_s: float = 0.5  # a lost target is predicted this long, then zero velocity [s]
     stale_frame_s: float = 0.2  # frames older than this on arrival are dropped [s]
+
+
+@dataclass(frozen=True)
+class ObjectMapSpec:
+    """Object permanence (control_host/object_map.py): unseen tags kept in 3D, and when to forget them."""
+
+    forget_after_frames: int = 15  # an occluder in view, uncovered and undetected this many frames is dropped
+    moving_keep_s: float = 3.0  # an unseen moving occluder is dropped after this [s]
+    static_speed: float = 0.005  # estimated world speed below which a tag is static [m/s]
+    accel_std: float = 0.02  # white acceleration of the world constant-velocity filter [m/s^2]
+    uncertainty_sigmas: float = 2.0  # an unseen moving tag's polygon is widened by this many position stds
 
 
 @dataclass(frozen=True)
@@ -118,6 +128,7 @@ class ControlSpec:
     mpc: MpcSpec = field(default_factory=MpcSpec)
     cbf: CbfSpec = field(default_factory=CbfSpec)
     estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
+    object_map: ObjectMapSpec = field(default_factory=ObjectMapSpec)
     ibvs: IbvsSpec = field(default_factory=IbvsSpec)
 
 
@@ -212,6 +223,12 @@ def _check(obj, path: str, source: str) -> None:
             bad("W", "W and margin must be >= 0")
         if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
             bad("v_max", "needs 6 positive bounds")
+    elif isinstance(obj, ObjectMapSpec):
+        if obj.forget_after_frames < 1:
+            bad("forget_after_frames", "must be >= 1")
+        for k in ("moving_keep_s", "static_speed", "accel_std", "uncertainty_sigmas"):
+            if not getattr(obj, k) > 0:
+                bad(k, "must be > 0")
     elif isinstance(obj, ControlSpec):
         if obj.d_min_px <= 0:
             bad("d_min_px", "must be > 0")

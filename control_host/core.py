@@ -5,8 +5,12 @@ Per frame (30 Hz), in this order:
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
      from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
   3. EKF (Remark 1): propagate every tracked tag with the *last command sent* V(k-1), then correct the
-     tags seen in this frame. Occluders are matched by tag ID; an unseen one is kept on its prediction for
-     ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
+     tags seen in this frame (their point velocities w). Every detection is also anchored in the world
+     frame in the object map (control_host/object_map.py) through the frame's camera pose (robot/state,
+     control_host/camera_pose.py; dead-reckoned with V(k-1) when none is given). An unseen tag is the
+     map's re-projection through the current pose; an unseen occluder stays until the map's forget rule
+     drops it (in view, uncovered, undetected for ``forget_after_frames``; moving: ``moving_keep_s``);
+     a lost target is predicted for ``target_timeout_s``, then the output is zero;
   4. a late frame (realtime: processed after its capture) is predicted to "now" with the twist being
      applied (eq. 5, first order); in lockstep "now" is the capture time and nothing changes;
   5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
@@ -35,7 +39,9 @@ import numpy as np
 from common.camera import feature_rates
 from common.features_wire import TagRecord, corner_depths
 from common.scenario import Scenario
+from control_host.camera_pose import CameraPose, advance
 from control_host.ibvs import Ibvs
+from control_host.object_map import ObjectMap
 
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 _USES_MPC = {"hierarchical", "mpc"}
@@ -59,6 +65,12 @@ def build_tracker(scenario: Scenario):
     from control_host.estimation import TagTracker
 
     return TagTracker(scenario.intrinsics, scenario.control.estimator, target_id=scenario.target.id)
+
+
+def build_object_map(scenario: Scenario) -> ObjectMap:
+    """ObjectMap (object permanence in the world frame) with the estimator's measurement noise."""
+    est = scenario.control.estimator
+    return ObjectMap(scenario.intrinsics, scenario.control.object_map, est.pixel_noise, est.depth_noise)
 
 
 def build_cbf(scenario: Scenario):
@@ -198,6 +210,9 @@ class ControlCore:
         self.occluder_ids = tuple(t.id for t in scenario.occluders)
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.tracker = build_tracker(scenario)
+        self.object_map = build_object_map(scenario)
+        self._pose: CameraPose | None = None  # camera pose of the last frame
+        self._pose_is_odometry = False  # the map is anchored in a dead-reckoned frame (no robot/state yet)
         self.cbf = build_cbf(
             scenario
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
@@ -237,13 +252,21 @@ class ControlCore:
         if self.mpc_runner is not None:
             self.mpc_runner.close()
 
-    def on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def on_frame(
+        self,
+        records: Sequence[TagRecord],
+        capture_ns: int,
+        now_ns: int,
+        camera_pose: CameraPose | None = None,
+    ) -> ControlOutput:
         """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
 
+        ``camera_pose``: the camera's world pose at the capture (``CameraPoseTrack.at(capture_ns)``); None:
+        dead-reckoned from the last one with the last command (flag ``camera_pose_dead_reckoned``).
         Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
         """
         try:
-            return self._on_frame(records, int(capture_ns), int(now_ns))
+            return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose)
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
             diag = {
                 "t": capture_ns * 1e-9,
@@ -260,7 +283,34 @@ class ControlCore:
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
-    def _on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def _frame_pose(self, capture_ns: int, given: CameraPose | None, flags: list[str]) -> CameraPose:
+        """The pose the map uses for this frame (see on_frame); re-anchors a dead-reckoned map once a real
+        pose arrives (x_world = R_real R_odo^T (x_odo - p_odo) + p_real)."""
+        last = self._pose
+        if given is not None:
+            if self._pose_is_odometry and last is not None:
+                odo = self._dead_reckon(last, capture_ns)
+                R = given.R_wc @ odo.R_wc.T
+                self.object_map.reanchor(R, given.p_wc - R @ odo.p_wc)
+            self._pose_is_odometry = False
+            pose = given
+        else:
+            flags.append("camera_pose_dead_reckoned")
+            if last is None:
+                self._pose_is_odometry = True
+                pose = CameraPose(np.eye(3), np.zeros(3), capture_ns, -1)
+            else:
+                pose = self._dead_reckon(last, capture_ns)
+        self._pose = pose
+        return pose
+
+    def _dead_reckon(self, last: CameraPose, capture_ns: int) -> CameraPose:
+        R, p = advance(last.R_wc, last.p_wc, self._last_twist, (capture_ns - last.t_ns) * 1e-9)
+        return CameraPose(R, p, capture_ns, -1)
+
+    def _on_frame(
+        self, records: Sequence[TagRecord], capture_ns: int, now_ns: int, camera_pose: CameraPose | None
+    ) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
         diag = {
@@ -289,23 +339,48 @@ class ControlCore:
             self.tracker = build_tracker(self.scenario)
             self._estimate(t, meas)
 
-        target = self.tracker.get(self.target_id)
-        if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
-            self._mpc_due_s = None  # re-plan as soon as the target is back
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
-        if self.target_id not in meas:
+        # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
+        pose = self._frame_pose(capture_ns, camera_pose, flags)
+        diag["camera_pose_stamp_ns"] = int(pose.source_ns)
+        for tag_id, eta in meas.items():
+            self.object_map.observe(tag_id, eta, pose, t)
+        preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
+        unseen: dict[str, str] = {}
+        diag["unseen"] = unseen
+
+        if self.target_id in meas:
+            target_eta = meas[self.target_id]
+            tr = self.tracker.get(self.target_id)
+            target_w = np.asarray(tr.w, dtype=float)
+        else:
+            pred = preds.get(self.target_id)
+            unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
+            if pred is None or pred.age_s > self.est.target_timeout_s:
+                self._mpc_due_s = None  # re-plan as soon as the target is back
+                return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
             flags.append("target_predicted")
-        target_eta = meas.get(self.target_id, np.asarray(target.eta_bar, dtype=float))
-        target_w = np.asarray(target.w, dtype=float)
+            target_eta, target_w = pred.eta_bar, pred.w  # the 3D prediction through the current pose
 
         occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j in self.occluder_ids:
-            tr = self.tracker.get(j)
-            if tr is None or (j not in meas and tr.age_s > self.est.occluder_keep_s):
+            if j in meas:
+                tr = self.tracker.get(j)
+                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
                 continue
-            if j not in meas:
+            if j not in self.object_map:
+                continue  # never seen
+            pred = preds.get(j)
+            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
+            why = self.object_map.expired(j, t)
+            if why is not None:
+                self.object_map.forget(j, t, why)
+                self.tracker.forget(j)
+                flags.append(f"occluder_forgotten:{j}")
+                continue
+            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
                 flags.append(f"occluder_predicted:{j}")
-            occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
+                occluders[j] = (pred.eta_bar, pred.w)
+        diag["known"] = self.object_map.ids()
 
         # Late frame (realtime): predict what is used to "now" with the twist being applied (eq. 5).
         lag_s = (now_ns - capture_ns) * 1e-9

@@ -208,10 +208,11 @@ class TrackedTag:
 
 
 class TagTracker:
-    """One PointEkf per corner of every tag; unseen tags are predicted, then dropped.
+    """One PointEkf per corner of every tag: the image-space state and point velocities w of seen tags.
 
-    Occluders (id != target_id) are dropped when unseen for more than spec.occluder_keep_s, the target
-    after spec.target_timeout_s (then :meth:`get` returns None and the controller must stop).
+    An unseen tag is propagated for spec.target_timeout_s, then its filters are dropped (a re-detected tag
+    starts afresh). Keeping unseen tags is the object map's job (control_host/object_map.py: 3D, world
+    frame); this tracker only supplies w while a tag is seen and bridges the target's short gaps.
     """
 
     def __init__(self, intrinsics: CameraIntrinsics, spec: EstimatorSpec | None = None, target_id: int = 0):
@@ -253,13 +254,16 @@ class TagTracker:
         self._twist = V.copy()
         self.t_s = max(self.t_s, t)
         for tid in list(self._tracks):
-            keep = self.spec.target_timeout_s if tid == self.target_id else self.spec.occluder_keep_s
-            if self.t_s - self._seen[tid] > keep:
-                del self._tracks[tid]
-                del self._seen[tid]
+            if self.t_s - self._seen[tid] > self.spec.target_timeout_s:
+                self.forget(tid)
                 continue
             for f in self._tracks[tid]:
                 f.predict(t, V)
+
+    def forget(self, tag_id: int) -> None:
+        """Drop a tag's filters (no-op if unknown)."""
+        self._tracks.pop(int(tag_id), None)
+        self._seen.pop(int(tag_id), None)
 
     def get(self, tag_id: int) -> TrackedTag | None:
         track = self._tracks.get(int(tag_id))

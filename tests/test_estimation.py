@@ -112,7 +112,7 @@ def test_dob_with_the_papers_printed_signs_diverges():
 
 
 def test_tag_tracker_keeps_then_drops_unseen_tags():
-    spec = EstimatorSpec(occluder_keep_s=0.5, target_timeout_s=0.3)
+    spec = EstimatorSpec(target_timeout_s=0.45)  # every unseen tag's image-space filters: 0.45 s
     tracker = TagTracker(INTR, spec, target_id=0)
     pts = [
         trajectory(p, W_TRUE if k == 1 else np.zeros(3), TWIST, 60)
@@ -138,7 +138,7 @@ def test_tag_tracker_keeps_then_drops_unseen_tags():
         if k == 50:  # occluder unseen 0.67 s > keep: dropped; target unseen 0.17 s: kept
             assert tracker.get(1) is None
             assert tracker.get(0) is not None
-    assert tracker.get(0) is None  # target unseen 0.5 s > 0.3 s
+    assert tracker.get(0) is None  # target unseen 0.5 s > 0.45 s
     assert tracker.ids() == []
 
 

@@ -1,0 +1,133 @@
+"""The camera's world pose as the control host knows it: from ``robot/state``, or dead-reckoned.
+
+The object map (control_host/object_map.py) anchors every tag it has seen in the world frame and
+re-projects it through the camera pose of the current frame. That pose comes from the robot's
+``robot/state`` (``camera.p``, ``camera.q``, ``camera_twist``, 100 Hz): :class:`CameraPoseTrack` keeps the
+recent states (thread-safe: the Zenoh callback adds, the control loop reads) and answers "the pose at
+the capture time t" with the latest state stamped <= t, extrapolated to t with that state's measured
+camera twist (at most :data:`MAX_EXTRAPOLATION_S`; a frame at 33 ms is answered from the 30 ms state).
+Only states at or before the capture are used, so the live service and ``sightline rerun`` (which feeds
+the recorded states) pick the same state for the same frame.
+
+When no state is recent enough the core dead-reckons from the last pose with the command it sent
+(:func:`advance`): flagged, never fatal.
+
+Frames: world z up (robot base); camera OpenCV (x right, y down, z optical axis). A pose is
+(R_wc, p_wc): x_world = R_wc x_cam + p_wc.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.tags import quat_to_matrix
+
+MAX_EXTRAPOLATION_S = 0.1  # a state older than this [s] before the capture does not give its pose
+KEEP_S = 2.0  # states kept in the track [s]
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """World pose of the camera at time ``t_ns`` and where it came from."""
+
+    R_wc: np.ndarray  # (3,3) camera axes in the world frame
+    p_wc: np.ndarray  # (3,) optical centre in the world [m]
+    t_ns: int  # time the pose is for [ns]
+    source_ns: int  # stamp of the robot/state it was extrapolated from [ns] (-1: dead-reckoned)
+
+    def to_world(self, points_cam: np.ndarray) -> np.ndarray:
+        """(N,3) camera-frame points [m] -> world [m]."""
+        return np.asarray(points_cam, dtype=float) @ self.R_wc.T + self.p_wc
+
+    def to_camera(self, points_world: np.ndarray) -> np.ndarray:
+        """(N,3) world points [m] -> camera frame [m]."""
+        return (np.asarray(points_world, dtype=float) - self.p_wc) @ self.R_wc
+
+    def vector_to_camera(self, v_world: np.ndarray) -> np.ndarray:
+        """A world-frame velocity (3,) or (N,3) [m/s] in camera axes."""
+        return np.asarray(v_world, dtype=float) @ self.R_wc
+
+
+def _rotation(omega_dt: np.ndarray) -> np.ndarray:
+    """exp([omega dt]x) (Rodrigues) for a rotation vector (3,) [rad]."""
+    th = float(np.linalg.norm(omega_dt))
+    k = np.array(
+        [[0.0, -omega_dt[2], omega_dt[1]], [omega_dt[2], 0.0, -omega_dt[0]], [-omega_dt[1], omega_dt[0], 0.0]]
+    )
+    if th < 1e-9:
+        return np.eye(3) + k
+    return np.eye(3) + np.sin(th) / th * k + (1.0 - np.cos(th)) / th**2 * (k @ k)
+
+
+def advance(R_wc: np.ndarray, p_wc: np.ndarray, twist_cam, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pose after dt_s [s] under the camera-frame twist (v [m/s], omega [rad/s]) held constant (first order
+    in the translation, exact in the rotation)."""
+    tw = np.asarray(twist_cam, dtype=float).reshape(6)
+    return R_wc @ _rotation(tw[3:] * dt_s), p_wc + R_wc @ (tw[:3] * dt_s)
+
+
+def pose_from_state(msg: dict) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """(stamp_ns, R_wc, p_wc, camera_twist) from a decoded robot/state message, or None if malformed."""
+    try:
+        cam = msg["camera"]
+        p = np.asarray(cam["p"], dtype=float).reshape(3)
+        R = quat_to_matrix(cam["q"])
+        twist = np.asarray(msg.get("camera_twist", [0.0] * 6), dtype=float).reshape(6)
+        stamp = int(msg["stamp_ns"])
+    except Exception:  # malformed state: the caller counts it
+        return None
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R)) and np.all(np.isfinite(twist))):
+        return None
+    return stamp, R, p, twist
+
+
+class CameraPoseTrack:
+    """Recent robot/state camera poses; :meth:`at` gives the pose at a capture time. Thread-safe."""
+
+    def __init__(self, keep_s: float = KEEP_S):
+        self.keep_ns = int(keep_s * 1e9)
+        self._lock = threading.Lock()
+        self._stamps: list[int] = []
+        self._states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.rejected = 0  # malformed or non-finite states
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def add_state(self, msg: dict) -> bool:
+        """Add a decoded robot/state message; False (and counted) if it carries no usable pose."""
+        got = pose_from_state(msg)
+        if got is None:
+            with self._lock:
+                self.rejected += 1
+            return False
+        stamp, R, p, twist = got
+        with self._lock:
+            i = bisect.bisect_right(self._stamps, stamp)
+            if i > 0 and self._stamps[i - 1] == stamp:
+                return True  # duplicate
+            self._stamps.insert(i, stamp)
+            self._states.insert(i, (R, p, twist))
+            cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.keep_ns)
+            if cut:
+                del self._stamps[:cut]
+                del self._states[:cut]
+        return True
+
+    def at(self, t_ns: int) -> CameraPose | None:
+        """The pose at t_ns from the latest state stamped <= t_ns (extrapolated with its twist), or None."""
+        with self._lock:
+            i = bisect.bisect_right(self._stamps, int(t_ns)) - 1
+            if i < 0:
+                return None
+            stamp = self._stamps[i]
+            R, p, twist = self._states[i]
+        dt = (int(t_ns) - stamp) * 1e-9
+        if dt > MAX_EXTRAPOLATION_S:
+            return None
+        R_t, p_t = advance(R, p, twist, dt)
+        return CameraPose(R_t, p_t, int(t_ns), stamp)
