@@ -8,7 +8,9 @@ Summary fields (units in the names): ``min_distance_px`` per occluder id and the
 ``violation_s`` (sim time during which any d_j < d_min), ``final_feature_error_px`` (RMS over the four
 target corners and the truth samples of the last second, against the desired corners),
 ``target_detected_fraction`` (frames whose feature frame contained the target / answered frames),
-``timing_ms`` for ``mpc`` and ``cbf`` (mean, min, max, std, median, p99, n), counts of frames, commands,
+``timing_ms`` for ``mpc`` and ``cbf`` (mean, min, max, std, median, p99, n), ``unseen_frames`` (per tag id
+the answered frames it was known but not detected, by reason: ``covered_by:<id>``, ``out_of_view``,
+``missed``; from the control diag's ``unseen``), counts of frames, commands,
 dropouts, watchdog trips and every flag, the robot events, and a 100 Hz ``series`` of the distances for
 the Fig. 6-style plots.
 """
@@ -76,6 +78,7 @@ class RunMonitor:
         self.flags: Counter[str] = Counter()
         self.last_control_counters: dict = {}
         self._series_h: dict[str, list[tuple[float, float]]] = {}
+        self.unseen: dict[str, Counter[str]] = {}  # per tag id: frames by reason unseen (object map)
         # robot
         self.last_state: dict = {}
         self.states = 0
@@ -161,6 +164,8 @@ class RunMonitor:
                 self.target_frames += 1
         if m.get("counters"):
             self.last_control_counters = dict(m["counters"])
+        for tag, reason in (m.get("unseen") or {}).items():
+            self.unseen.setdefault(str(tag), Counter())[str(reason)] += 1
 
     def _on_pdiag(self, m: dict) -> None:
         self.perception_diag = m
@@ -219,6 +224,7 @@ class RunMonitor:
                     "monitor_decode_errors": dict(self.decode_errors),
                     "flags": dict(sorted(self.flags.items())),
                 },
+                "unseen_frames": {k: dict(sorted(c.items())) for k, c in sorted(self.unseen.items())},
                 "sim_time_s": self.t,
                 "finished": self.finished.is_set(),
                 "watchdog": {

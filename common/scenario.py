@@ -290,7 +290,9 @@ def _build(cls, data: dict, path: str, source: str):
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source)
+            kwargs[f.name] = _convert(
+                hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source
+            )
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{path}.{f.name}" if path else f.name, "required key is missing", source)
     obj = cls(**kwargs)
@@ -310,7 +312,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not p.suffix and not p.exists():
         p = SCENARIO_DIR / f"{name_or_path}.toml"
         if not p.exists():
-            raise ScenarioError("scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})")
+            raise ScenarioError(
+                "scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})"
+            )
     try:
         text = p.read_text()
     except OSError as exc:

@@ -6,8 +6,10 @@ re-projects it through the camera pose of the current frame. That pose comes fro
 recent states (thread-safe: the Zenoh callback adds, the control loop reads) and answers "the pose at
 the capture time t" with the latest state stamped <= t, extrapolated to t with that state's measured
 camera twist (at most :data:`MAX_EXTRAPOLATION_S`; a frame at 33 ms is answered from the 30 ms state).
-Only states at or before the capture are used, so the live service and ``sightline rerun`` (which feeds
-the recorded states) pick the same state for the same frame.
+Only states at or before the capture are used. In lockstep the service waits (bounded) for the state of
+the capture's 10 ms period (:meth:`CameraPoseTrack.wait_for`), so a run does not depend on which of the
+robot's and the edge's messages arrived first; the diag records the state used (``camera_pose_stamp_ns``)
+and ``sightline rerun`` uses that same state.
 
 When no state is recent enough the core dead-reckons from the last pose with the command it sent
 (:func:`advance`): flagged, never fatal.
@@ -28,6 +30,7 @@ from common.tags import quat_to_matrix
 
 MAX_EXTRAPOLATION_S = 0.1  # a state older than this [s] before the capture does not give its pose
 KEEP_S = 2.0  # states kept in the track [s]
+STATE_PERIOD_NS = 10_000_000  # robot/state comes every 10 ms of sim time (docs/protocol.md)
 
 
 @dataclass(frozen=True)
@@ -90,7 +93,7 @@ class CameraPoseTrack:
 
     def __init__(self, keep_s: float = KEEP_S):
         self.keep_ns = int(keep_s * 1e9)
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._stamps: list[int] = []
         self._states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.rejected = 0  # malformed or non-finite states
@@ -116,12 +119,26 @@ class CameraPoseTrack:
             if cut:
                 del self._stamps[:cut]
                 del self._states[:cut]
+            self._lock.notify_all()
         return True
 
-    def at(self, t_ns: int) -> CameraPose | None:
-        """The pose at t_ns from the latest state stamped <= t_ns (extrapolated with its twist), or None."""
+    def wait_for(self, t_ns: int, timeout_s: float) -> bool:
+        """Block until a state stamped in (t_ns - one state period, ...] is in the track; False on timeout."""
+        with self._lock:
+            return self._lock.wait_for(
+                lambda: bool(self._stamps) and self._stamps[-1] > int(t_ns) - STATE_PERIOD_NS, timeout_s
+            )
+
+    def at(self, t_ns: int, source_ns: int | None = None) -> CameraPose | None:
+        """The pose at t_ns from the latest state stamped <= t_ns (extrapolated with its twist), or None.
+
+        ``source_ns``: use the state with exactly that stamp instead (a rerun repeating the live choice).
+        """
         with self._lock:
             i = bisect.bisect_right(self._stamps, int(t_ns)) - 1
+            if source_ns is not None:
+                j = bisect.bisect_left(self._stamps, int(source_ns))
+                i = j if j < len(self._stamps) and self._stamps[j] == int(source_ns) else -1
             if i < 0:
                 return None
             stamp = self._stamps[i]

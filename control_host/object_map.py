@@ -135,7 +135,9 @@ class _Object:
 class ObjectMap:
     """Every tag ever seen, in the world frame; predictions and unseen reasons per frame."""
 
-    def __init__(self, intrinsics: CameraIntrinsics, spec: ObjectMapSpec, pixel_noise: float, depth_noise: float):
+    def __init__(
+        self, intrinsics: CameraIntrinsics, spec: ObjectMapSpec, pixel_noise: float, depth_noise: float
+    ):
         self.intr = intrinsics
         self.spec = spec
         self.pixel_noise = float(pixel_noise)  # [px]
@@ -187,7 +189,9 @@ class ObjectMap:
         uv = self.intr.project_unchecked(cam)
         r_px = 0.0
         if widen_unseen and sigma > 0.0:
-            r_px = min(self.spec.uncertainty_sigmas * sigma * self.intr.fx / float(cam[:, 2].min()), MAX_INFLATION_PX)
+            r_px = min(
+                self.spec.uncertainty_sigmas * sigma * self.intr.fx / float(cam[:, 2].min()), MAX_INFLATION_PX
+            )
             uv = widen(uv, r_px)
         return cam, uv, w, moving, r_px
 

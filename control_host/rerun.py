@@ -1,9 +1,10 @@
 """``sightline rerun FILE``: feed a recording's feature frames through a fresh control core, offline.
 
-Deterministic: frames go to a new :class:`ControlCore` (EKF, MPC synchronous, CBF-QP) in recorded
-order with the recorded timing (each frame's ``now`` is the ``stamp_ns`` of the recorded control/diag
-that answered it, i.e. exactly what the live core was given; without diag: the capture time in
-lockstep, the receive time in realtime). Frames the live service never handed to its core (realtime:
+Deterministic: frames go to a new :class:`ControlCore` (EKF, object map, MPC synchronous, CBF-QP) in
+recorded order with the recorded timing (each frame's ``now`` is the ``stamp_ns`` of the recorded
+control/diag that answered it, i.e. exactly what the live core was given; without diag: the capture time
+in lockstep, the receive time in realtime) and the camera pose the live service gave it (from the
+recorded robot/state messages stamped up to the frame's capture, the rule of control_host/camera_pose.py). Frames the live service never handed to its core (realtime:
 superseded by a newer one) are skipped the same way. The new commands are compared with the recorded
 control/cmd of the same frame (``frame_stamp_ns``): max and RMS difference per twist component and the
 overall ``max_abs_diff`` [m/s, rad/s].
@@ -78,8 +79,8 @@ def apply_sets(scenario, assignments: Sequence[str]):
 
 
 def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]:
-    """Recorded commands {frame_stamp_ns: twist (6,)} (first answer per frame, idle zeros excluded)
-    and {frame_stamp_ns: now_ns} from the diags."""
+    """Recorded commands {frame_stamp_ns: twist (6,)} (first answer per frame, idle zeros excluded),
+    {frame_stamp_ns: now_ns} and {frame_stamp_ns: robot/state stamp of the camera pose used} from the diags."""
     cmds: dict[int, np.ndarray] = {}
     for _m, msg in reader.decoded("/control/cmd"):
         fs = msg.get("frame_stamp_ns")
@@ -87,11 +88,24 @@ def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]
             continue
         cmds[int(fs)] = np.asarray(msg.get("twist"), dtype=float).reshape(6)
     nows: dict[int, int] = {}
+    pose_sources: dict[int, int] = {}
     for _m, msg in reader.decoded("/control/diag"):
         fs = msg.get("frame_stamp_ns")
         if fs is not None and int(fs) not in nows:
             nows[int(fs)] = int(msg.get("stamp_ns", fs))
-    return cmds, nows
+            if isinstance(msg.get("camera_pose_stamp_ns"), int):
+                pose_sources[int(fs)] = msg["camera_pose_stamp_ns"]
+    return cmds, nows, pose_sources
+
+
+def _states(reader: BagReader) -> list[tuple[int, dict]]:
+    """The recorded robot/state messages, sorted by stamp: (stamp_ns, message)."""
+    out = []
+    for _m, msg in reader.decoded("/robot/state"):
+        if isinstance(msg.get("stamp_ns"), int):
+            out.append((msg["stamp_ns"], msg))
+    out.sort(key=lambda x: x[0])
+    return out
 
 
 def rerun_bag(
@@ -108,6 +122,7 @@ def rerun_bag(
     from tqdm import tqdm
 
     from common.features_wire import FrameDecoder
+    from control_host.camera_pose import CameraPoseTrack
     from control_host.core import ControlCore
 
     base = scenario or bag_scenario(reader)
@@ -115,9 +130,12 @@ def rerun_bag(
     rec_controller = recorded_controller(reader)
     controller = controller or rec_controller or "hierarchical"
     clock = clock_of(reader)
-    cmds, nows = _recorded(reader)
+    cmds, nows, pose_sources = _recorded(reader)
     key = reader.key_for("/perception/features")
     frames = list(reader.messages([key])) if key else []
+    states = _states(reader)
+    poses = CameraPoseTrack()
+    next_state = 0
     core = ControlCore(sc, controller, mpc_threaded=False)
     decoder = FrameDecoder(known_ids=set(core.sizes))
     new: dict[int, np.ndarray] = {}
@@ -137,8 +155,13 @@ def rerun_bag(
                 skipped += 1  # the live service never gave this frame to its core
                 continue
             last_cap = cap
+            while next_state < len(states) and states[next_state][0] <= cap:  # states up to the capture
+                poses.add_state(states[next_state][1])
+                next_state += 1
             now = nows.get(cap, cap if clock == "lockstep" else m.log_time_ns)
-            out = core.on_frame(records, cap, now)
+            src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
+            pose = None if src == -1 else poses.at(cap, src)
+            out = core.on_frame(records, cap, now, pose)
             if out.publish:
                 new[cap] = np.asarray(out.twist, dtype=float)
             else:

@@ -1,7 +1,8 @@
 """``sightline control``: the control host service, a thin Zenoh adapter around :class:`ControlCore`.
 
 perception/features (72-byte records + 16-byte attachment) -> ControlCore.on_frame -> control/cmd and
-control/diag. Every start draws a random session id; ``seq`` grows by one per command. A frame that
+control/diag. robot/state (100 Hz) feeds a CameraPoseTrack: each frame gets the camera pose at its capture
+time (the object map's anchor, control_host/object_map.py). Every start draws a random session id; ``seq`` grows by one per command. A frame that
 cannot be decoded is counted by reason (``bad_length``, ``non_finite``, ``unknown_id``, ...), logged
 (rate-limited) and not answered: an undecodable frame never turns into a command.
 
@@ -28,9 +29,11 @@ from common.features_wire import FrameDecoder, decode_attachment
 from common.procs import stop_on_signals
 from common.scenario import load_scenario
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from control_host.camera_pose import CameraPoseTrack
 from control_host.core import CONTROLLERS, ControlCore
 
 log = logging.getLogger("sightline.control")
+STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +75,8 @@ class ControlNode:
         )
         self.diag_pub = session.declare_publisher(keys.control_diag)
         self.sub, self._miss_listener = self._subscribe(keys.perception_features)
+        self.poses = CameraPoseTrack()
+        self.state_sub = session.declare_subscriber(keys.robot_state, self._on_state)
         self.token = session.liveliness().declare_token(keys.liveliness("control"))
 
     def _subscribe(self, key: str):
@@ -90,6 +95,15 @@ class ControlNode:
         except Exception as exc:  # older zenoh or unstable API missing: the seq gaps still count misses
             log.info("advanced subscriber unavailable (%s); using a plain subscriber", exc)
             return self.session.declare_subscriber(key, on_sample), None
+
+    def _on_state(self, sample) -> None:
+        """robot/state -> camera pose track (malformed states are counted there, never raised)."""
+        try:
+            msg = protocol.unpack(sample.payload.to_bytes())
+        except DecodeError:
+            self.poses.rejected += 1
+            return
+        self.poses.add_state(msg)
 
     def _on_miss(self, miss) -> None:
         self.zenoh_missed += int(miss.nb)
@@ -136,7 +150,9 @@ class ControlNode:
             return
         _frame_seq, capture_ns, records = decoded
         now_ns = capture_ns if self.clock == "lockstep" else time.time_ns()
-        out = self.core.on_frame(records, capture_ns, now_ns)
+        if self.clock == "lockstep" and len(self.poses):  # this capture's state, whatever arrived first
+            self.poses.wait_for(capture_ns, STATE_WAIT_S)
+        out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
@@ -178,12 +194,13 @@ class ControlNode:
             "missed": self.frames_missed,
             "superseded": self.superseded,
             "zenoh_missed": self.zenoh_missed,
+            "states_rejected": self.poses.rejected,
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
         }
         self.diag_pub.put(protocol.pack(body))
 
     def close(self) -> None:
-        for ent in (self._miss_listener, self.sub, self.token, self.cmd_pub, self.diag_pub):
+        for ent in (self._miss_listener, self.sub, self.state_sub, self.token, self.cmd_pub, self.diag_pub):
             try:
                 if ent is not None:
                     ent.undeclare()
