@@ -1,4 +1,6 @@
-"""``sightline experiments``: the paper's four scenarios x the four controllers (Section V).
+"""``sightline experiments``: the paper's four scenarios (Section V) and the two object-permanence ones
+(``four-static``: an occluder hidden behind a nearer one; ``leave-reenter``: an occluder leaves the view
+and comes back) x the four controllers.
 
 Each run is a full ``sightline run`` (separate processes over Zenoh). Outputs in ``-o DIR``:
 
@@ -18,7 +20,7 @@ from pathlib import Path
 
 from common.launch import CONTROLLERS, RunOptions, run_loop
 
-SCENARIOS = ("one-static", "two-static", "three-static", "dynamic")
+SCENARIOS = ("one-static", "two-static", "three-static", "dynamic", "four-static", "leave-reenter")
 PAPER_NOTE = (
     "Paper (Fig. 6, hardware): MPC alone reaches 12.87 px (one-static), 7.43 / 11.25 px (two-static) and 0 px "
     "(three-static, object 3) against d_min = 20 px; the hierarchical controller stays at or above ~20 px "
