@@ -33,11 +33,14 @@ def observe(pose: CameraPose, world: np.ndarray, rng, pixel_noise=0.5, depth_noi
     return np.column_stack((uv, z))
 
 
-def pose_at(t: float, speed=np.array([0.0, -0.02, 0.0])) -> CameraPose:
-    """Camera translating at ``speed`` [m/s, world] from (0.45, 0.08, 0.5) and yawing slowly."""
+CAMERA_SPEED = np.array([0.0, -0.02, 0.0])  # [m/s, world]
+
+
+def pose_at(t: float) -> CameraPose:
+    """Camera translating at CAMERA_SPEED from (0.45, 0.08, 0.5) [m] and yawing at 0.02 rad/s."""
     yaw = 0.02 * t
     Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-    return CameraPose(Rz @ R0, np.array([0.45, 0.08, 0.5]) + speed * t, int(t * 1e9), int(t * 1e9))
+    return CameraPose(Rz @ R0, np.array([0.45, 0.08, 0.5]) + CAMERA_SPEED * t, int(t * 1e9), int(t * 1e9))
 
 
 def test_a_static_occluder_unseen_5s_while_the_camera_moves_10cm_reprojects_within_2px():
@@ -119,7 +122,9 @@ def test_widen_pushes_every_edge_out_by_r():
     sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     for poly in (sq, sq[::-1]):  # both windings
         out = widen(poly, 2.0)
-        assert np.allclose(np.sort(out[:, 0]), [-2, -2, 12, 12]) and np.allclose(np.sort(out[:, 1]), [-2, -2, 12, 12])
+        assert np.allclose(np.sort(out[:, 0]), [-2, -2, 12, 12]) and np.allclose(
+            np.sort(out[:, 1]), [-2, -2, 12, 12]
+        )
 
 
 def test_pose_track_uses_the_latest_state_at_or_before_the_capture_and_extrapolates():
