@@ -42,6 +42,7 @@ from common.scenario import ObjectMapSpec
 from control_host.camera_pose import CameraPose
 
 TAG_CELLS = 8.0  # a tag36h11 black square is 8 cells wide; its white quiet zone is one more cell
+REANCHOR_STD = 0.05  # std [m] (and [m/s]) added to every anchor when the map moves into the world frame
 MAX_INFLATION_PX = 200.0  # widening cap: beyond this the prediction says nothing useful [px]
 OUT_OF_VIEW = "out_of_view"
 MISSED = "missed"
@@ -123,9 +124,10 @@ class _Object:
         sigma_v = float(np.sqrt(max(np.linalg.eigvalsh(self.kf.P[3:, 3:]).max(), 0.0)))
         return bool(np.linalg.norm(self.velocity()) > max(self.spec.static_speed, 3.0 * sigma_v))
 
-    def corners_at(self, t_s: float) -> tuple[np.ndarray, float]:
-        """World corners (4,3) [m] at t_s and the position std [m] (0 for a static tag)."""
-        if not self.moving():
+    def corners_at(self, t_s: float, always_propagate: bool = False) -> tuple[np.ndarray, float]:
+        """World corners (4,3) [m] at t_s and the position std [m] (0 for a static tag). A static tag stays
+        put (a noisy speed must not walk it away) unless ``always_propagate`` (the target: its best guess)."""
+        if not (always_propagate or self.moving()):
             return self.kf.x[:3, 0] + self.offsets, 0.0
         x, P = self._predict_to(t_s)
         sigma = float(np.sqrt(max(np.linalg.eigvalsh(P[:3, :3]).max(), 0.0)))
@@ -173,16 +175,21 @@ class ObjectMap:
             self.forgotten.append((t_s, int(tag_id), why))
 
     def reanchor(self, R: np.ndarray, p: np.ndarray) -> None:
-        """Move every object by x -> R x + p (the map's frame changed: dead-reckoned -> robot/state)."""
+        """Move every object by x -> R x + p (the map's frame changed: dead-reckoned -> robot/state).
+
+        The dead-reckoned anchors carry the odometry's drift, so their covariance is widened by
+        ``REANCHOR_STD``: the next detections in the true frame take over at once."""
         for obj in self._objects.values():
             obj.kf.x[:3, 0] = R @ obj.kf.x[:3, 0] + p
             obj.kf.x[3:, 0] = R @ obj.kf.x[3:, 0]
+            obj.kf.P = obj.kf.P + np.diag([REANCHOR_STD**2] * 3 + [(REANCHOR_STD / 1.0) ** 2] * 3)
             obj.offsets = obj.offsets @ R.T
+            obj.n_seen = 1  # the offsets' running mean restarts too
 
     def _project(self, obj: _Object, pose: CameraPose, t_s: float, widen_unseen: bool):
-        world, sigma = obj.corners_at(t_s)
+        world, sigma = obj.corners_at(t_s, always_propagate=not widen_unseen)
         cam = pose.to_camera(world)
-        moving = obj.moving()
+        moving = obj.moving() or not widen_unseen
         w = np.tile(pose.vector_to_camera(obj.velocity()) if moving else np.zeros(3), (4, 1))
         if np.any(cam[:, 2] <= 1e-3):
             return cam, None, w, moving, 0.0
@@ -200,7 +207,8 @@ class ObjectMap:
     ) -> dict[int, Prediction]:
         """Predictions at t_s for every known tag not in ``seen`` ({id: measured eta_bar (4,3)}), with its
         reason unseen (counts ``missed`` frames for :meth:`expired`). Tags in ``exact`` (the target) are
-        never widened: their polygon is what the features are regulated on, not a keep-out zone."""
+        always propagated with their velocity estimate and never widened: their polygon is what the
+        features are regulated on, not a keep-out zone."""
         out: dict[int, Prediction] = {}
         projected = {}
         for j, obj in self._objects.items():

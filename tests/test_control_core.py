@@ -156,3 +156,43 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
     assert b.publish and not np.allclose(a.twist, b.twist)
     # first order: the prediction moves the features by the image velocity of the last command
     assert np.linalg.norm(a.twist - b.twist) < 0.2 * np.linalg.norm(a.twist)
+
+
+def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
+    """Without robot/state the map runs in a dead-reckoned frame (flagged); when poses arrive it is moved
+    into the world frame: the anchored tag centres then match the scenario's within 1 cm. A target hidden
+    for a few frames is predicted in 3D through the camera motion, within 2 px of its true image."""
+    from control_host.camera_pose import CameraPoseTrack
+
+    sim = Simulation(SCENARIO)
+    pipe = EdgePipeline.from_scenario(SCENARIO, "synthetic")
+    core = ControlCore(SCENARIO, "hierarchical")
+    track = CameraPoseTrack()
+    track.add_state(sim.state_message())
+
+    def on_step(s):
+        if s.steps % 10 == 0:
+            track.add_state(s.state_message())
+
+    for k in range(40):
+        fr = pipe.process(sim.world_message())
+        recs = list(fr.records)
+        pose = track.at(fr.capture_ns) if k >= 20 else None
+        hide = 30 <= k < 36
+        out = core.on_frame(
+            [r for r in recs if not (hide and r.tag_id == 0)], fr.capture_ns, fr.capture_ns, pose
+        )
+        assert ("camera_pose_dead_reckoned" in out.flags) == (k < 20)
+        if hide:
+            assert "target_predicted" in out.flags and out.diag["unseen"] == {"0": "missed"}
+            uv, _z, _d = sim.image_truth()
+            pred = core.object_map.predict({}, core._pose, fr.capture_ns * 1e-9, exact=(0,))[0]
+            assert np.abs(pred.eta_bar[:, :2] - uv[0]).max() < 1.0
+        sim.set_command(out.twist)
+        sim.camera_period_step(on_step)
+    core.close()
+    moved = np.linalg.norm(track.at(sim.stamp_ns()).p_wc - core.object_map._objects[1].kf.x[:3, 0])
+    assert moved > 0.2  # sanity: the tag is well away from the camera
+    for tag in SCENARIO.occluders:
+        anchored = core.object_map._objects[tag.id].kf.x[:3, 0]
+        assert np.linalg.norm(anchored - np.asarray(tag.position)) < 0.01, tag.id
