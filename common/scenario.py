@@ -8,6 +8,7 @@ comments; documented for users in docs/scenarios.md. Shipped scenarios live in `
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import tomllib
@@ -298,6 +299,23 @@ def _build(cls, data: dict, path: str, source: str):
     obj = cls(**kwargs)
     _check(obj, path, source)
     return obj
+
+
+# keys that older versions wrote and that mean nothing now: dropped from *recorded* scenarios (bag metadata),
+# still rejected in scenario files (a user setting one must learn that it is gone)
+RETIRED_KEYS = (("control", "estimator", "occluder_keep_s"),)  # replaced by [control.object_map] (issue 16)
+
+
+def drop_retired_keys(data: dict) -> dict:
+    """A copy of a parsed scenario mapping without the :data:`RETIRED_KEYS` (for recorded scenarios)."""
+    out = copy.deepcopy(data)
+    for path in RETIRED_KEYS:
+        node = out
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(path[-1], None)
+    return out
 
 
 def scenario_from_dict(data: dict, source: str = "") -> Scenario:

@@ -27,3 +27,21 @@ def test_wrong_type_named():
     with pytest.raises(ScenarioError) as e:
         scenario_from_dict({"name": "x", "duration_s": "long"})
     assert e.value.key == "duration_s"
+
+
+def test_retired_occluder_keep_s_is_rejected_in_files_and_dropped_from_recorded_scenarios(tmp_path):
+    import dataclasses
+    import json
+
+    from common.scenario import drop_retired_keys, load_scenario
+
+    f = tmp_path / "old.toml"
+    f.write_text('name = "x"\n[control.estimator]\noccluder_keep_s = 1.0\n')
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(f)
+    assert exc.value.key == "control.estimator.occluder_keep_s"
+    data = json.loads(json.dumps(dataclasses.asdict(load_scenario("one-static"))))
+    data.pop("source")
+    data["control"]["estimator"]["occluder_keep_s"] = 1.0  # as bags recorded before issue 16 hold it
+    assert scenario_from_dict(drop_retired_keys(data)).control == load_scenario("one-static").control
+    assert "occluder_keep_s" in data["control"]["estimator"]  # the input is not modified

@@ -102,9 +102,10 @@ class BagReader:
         md = self.metadata.get(SCENARIO_METADATA)
         if not md or "json" not in md:
             return None
-        from common.scenario import scenario_from_dict
+        from common.scenario import drop_retired_keys, scenario_from_dict
 
-        return scenario_from_dict(json.loads(md["json"]), source=f"{self.path}#{SCENARIO_METADATA}")
+        data = drop_retired_keys(json.loads(md["json"]))  # recorded by an older version
+        return scenario_from_dict(data, source=f"{self.path}#{SCENARIO_METADATA}")
 
     def key_for(self, suffix: str) -> str | None:
         """The recorded key ending with ``suffix`` (e.g. ``/control/cmd``), or None."""
