@@ -79,6 +79,7 @@ class RunMonitor:
         self.last_control_counters: dict = {}
         self._series_h: dict[str, list[tuple[float, float]]] = {}
         self.unseen: dict[str, Counter[str]] = {}  # per tag id: frames by reason unseen (object map)
+        self.dead_reckoned_frames = 0  # frames whose camera pose was dead-reckoned (no robot/state)
         # robot
         self.last_state: dict = {}
         self.states = 0
@@ -164,6 +165,8 @@ class RunMonitor:
                 self.target_frames += 1
         if m.get("counters"):
             self.last_control_counters = dict(m["counters"])
+        if m.get("camera_pose_stamp_ns") == -1:
+            self.dead_reckoned_frames += 1
         for tag, reason in (m.get("unseen") or {}).items():
             self.unseen.setdefault(str(tag), Counter())[str(reason)] += 1
 
@@ -215,6 +218,7 @@ class RunMonitor:
                     "frames": self.diag_frames,
                     "frames_answered": self.answered_frames,
                     "frames_with_target": self.target_frames,
+                    "frames_pose_dead_reckoned": self.dead_reckoned_frames,
                     "commands": int(self.last_control_counters.get("commands", 0)),
                     "commands_accepted": int(counters.get("accepted", 0)),
                     "commands_rejected": {k[9:]: v for k, v in counters.items() if k.startswith("rejected_")},

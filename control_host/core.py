@@ -262,7 +262,7 @@ class ControlCore:
         """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
 
         ``camera_pose``: the camera's world pose at the capture (``CameraPoseTrack.at(capture_ns)``); None:
-        dead-reckoned from the last one with the last command (flag ``camera_pose_dead_reckoned``).
+        dead-reckoned from the last one with the last command (diag ``camera_pose_stamp_ns`` = -1).
         Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
         """
         try:
@@ -294,8 +294,7 @@ class ControlCore:
                 self.object_map.reanchor(R, given.p_wc - R @ odo.p_wc)
             self._pose_is_odometry = False
             pose = given
-        else:
-            flags.append("camera_pose_dead_reckoned")
+        else:  # not a command flag (the command is as valid): the diag says it (camera_pose_stamp_ns -1)
             if last is None:
                 self._pose_is_odometry = True
                 pose = CameraPose(np.eye(3), np.zeros(3), capture_ns, -1)

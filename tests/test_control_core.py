@@ -159,7 +159,7 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
 
 
 def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
-    """Without robot/state the map runs in a dead-reckoned frame (flagged); when poses arrive it is moved
+    """Without robot/state the map runs in a dead-reckoned frame (diag says so); when poses arrive it is moved
     into the world frame: the anchored tag centres then match the scenario's within 1 cm. A target hidden
     for a few frames is predicted in 3D through the camera motion, within 2 px of its true image."""
     from control_host.camera_pose import CameraPoseTrack
@@ -182,7 +182,7 @@ def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
         out = core.on_frame(
             [r for r in recs if not (hide and r.tag_id == 0)], fr.capture_ns, fr.capture_ns, pose
         )
-        assert ("camera_pose_dead_reckoned" in out.flags) == (k < 20)
+        assert (out.diag["camera_pose_stamp_ns"] == -1) == (k < 20)
         if hide:
             assert "target_predicted" in out.flags and out.diag["unseen"] == {"0": "missed"}
             uv, _z, _d = sim.image_truth()

@@ -57,7 +57,7 @@ def test_four_static_keeps_the_hidden_occluder_out_of_the_target(tmp_path_factor
     covered = s["unseen_frames"]["3"].get("covered_by:1", 0)
     assert covered >= 0.6 * s["counts"]["frames_answered"], _report(s)
     assert not any(f.startswith("occluder_forgotten") for f in s["counts"]["flags"]), _report(s)
-    assert s["counts"]["flags"].get("camera_pose_dead_reckoned", 0) == 0, _report(s)
+    assert s["counts"]["frames_pose_dead_reckoned"] == 0, _report(s)  # every pose from robot/state
     assert s["target_detected_fraction"] >= 0.99, _report(s)
 
 
