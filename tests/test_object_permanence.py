@@ -3,8 +3,8 @@
 * ``four-static``: occluder 3 hides behind the nearer occluder 1 from ~1.2 s and, still hidden, drifts
   toward the target. The hierarchy keeps every occluder, the hidden one included, at >= d_min - 1 px by
   ground truth, with synthetic and with rendered perception (real rendering + AprilTag detection + PnP).
-  With the old rule (an unseen occluder dropped after 1 s) the target slides under occluder 3: 13.7 px
-  and 3.5 s of violation, so the margin assertion fails there.
+  With the old rule (an unseen occluder dropped after 1 s) the target slides under occluder 3 (this test
+  run on the code before the object map: 11.5 px, 4.65 s of violation), so the margin assertion fails.
 * ``leave-reenter``: occluder 2 leaves the view while the camera centres the target and re-enters as it
   follows; it is kept (``out_of_view``) all the while and detected again.
 """
@@ -38,6 +38,21 @@ def _run(tmp_path_factory, scenario: str, perception: str) -> dict:
         assert not {n: v["pid"] for n, v in s["services"].items() if pid_alive(v["pid"])}
         _RUNS[key] = s
     return _RUNS[key]
+
+
+@pytest.mark.parametrize("name", ["four-static", "leave-reenter"])
+def test_every_tag_is_seen_at_the_start(name):
+    """Object permanence needs a first sighting: at t = 0 every tag is in view, uncovered (the synthetic
+    edge reports it) and farther than d_min from the target."""
+    from common.scenario import load_scenario
+    from perception_edge.synthetic import synthetic_records
+    from robot_sim.sim import Simulation
+
+    sc = load_scenario(name)
+    sim = Simulation(sc)
+    seen = {r.tag_id for r in synthetic_records(sim.world_message(), sc.perception)}
+    assert seen == {t.id for t in sc.tags}
+    assert min(sim.image_truth()[2]) > sc.control.d_min_px
 
 
 def _report(s: dict) -> str:
