@@ -64,6 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
     parser.add_argument(
+        "--images",
+        action="store_true",
+        help="rendered perception: the edge publishes its frames (JPEG, half size) and the recording keeps them",
+    )
+    parser.add_argument(
         "--record-args",
         default="",
         metavar="ARGS",
@@ -101,7 +106,10 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         timeout_s=args.timeout,
         log_dir=args.log_dir,
         progress=False if args.no_progress else None,
-        extra_args={"record": shlex.split(args.record_args)} if args.record_args else {},
+        extra_args={
+            **({"perception": ["--publish-images"]} if args.images else {}),
+            **({"record": shlex.split(args.record_args)} if args.record_args else {}),
+        },
     )
 
 
