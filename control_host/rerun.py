@@ -140,7 +140,7 @@ def rerun_bag(
     poses = CameraPoseTrack()
     next_state = 0
     core = ControlCore(sc, controller, mpc_threaded=False)
-    decoder = FrameDecoder(known_ids=set(core.sizes))
+    decoder = FrameDecoder(known_ids=set(core.sizes), allow_duplicates=True)  # as control_host/service.py
     new: dict[int, np.ndarray] = {}
     sent: list[tuple[int, dict]] = []  # (receive time of the frame [ns], control/cmd message)
     skipped = dropped = 0
