@@ -84,5 +84,7 @@ def test_leave_reenter_keeps_the_occluder_while_out_of_view(tmp_path_factory):
     out = s["unseen_frames"]["2"].get("out_of_view", 0)
     assert 90 <= out <= s["counts"]["frames_answered"] - 90, _report(s)  # out for >= 3 s, back for >= 3 s
     assert "occluder_forgotten:2" not in s["counts"]["flags"], _report(s)
-    assert s["counts"]["flags"]["occluder_predicted:2"] == out, _report(s)  # avoided at its re-projection
+    # avoided at its re-projection in every frame it was unseen (out of view, or a missed detection at
+    # the image border)
+    assert s["counts"]["flags"]["occluder_predicted:2"] == sum(s["unseen_frames"]["2"].values()), _report(s)
     assert s["final_feature_error_px"] <= 5.0, _report(s)
