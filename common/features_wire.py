@@ -33,6 +33,9 @@ RECORD = struct.Struct("<IQ8f3f4f")
 RECORD_SIZE = RECORD.size  # 72 [bytes]
 ATTACHMENT = struct.Struct("<QQ")
 ATTACHMENT_SIZE = ATTACHMENT.size  # 16 [bytes]
+# the same + the edge's publish time (rig model: glass-to-features latency made visible to the host)
+ATTACHMENT_PUBLISHED = struct.Struct("<QQQ")
+ATTACHMENT_PUBLISHED_SIZE = ATTACHMENT_PUBLISHED.size  # 24 [bytes]
 MAX_TAG_ID = 586  # tag36h11 has ids 0..586
 QUAT_NORM_TOL = 1e-3  # |norm(q) - 1| above this is a corrupt quaternion
 MAX_RECORDS = 1024  # a frame with more records than this is rejected (bad_length)
@@ -156,11 +159,16 @@ def decode_frame(payload, known_ids: Iterable[int] | None = None) -> list[TagRec
     return out
 
 
-def encode_attachment(seq: int, capture_ns: int) -> bytes:
-    """16-byte sample attachment (frame_seq, capture_time_ns)."""
+def encode_attachment(seq: int, capture_ns: int, published_ns: int | None = None) -> bytes:
+    """Sample attachment: 16 bytes (frame_seq, capture_time_ns), or 24 with the edge's publish time
+    ``published_ns`` (same clock as the capture time) appended."""
     if not (0 <= int(seq) < 2**64 and 0 <= int(capture_ns) < 2**64):
         raise InvalidArgumentError("attachment", f"seq={seq}, capture_ns={capture_ns} must fit uint64")
-    return ATTACHMENT.pack(int(seq), int(capture_ns))
+    if published_ns is None:
+        return ATTACHMENT.pack(int(seq), int(capture_ns))
+    if not int(capture_ns) <= int(published_ns) < 2**64:
+        raise InvalidArgumentError("attachment", f"published_ns={published_ns} must be >= capture_ns={capture_ns}")
+    return ATTACHMENT_PUBLISHED.pack(int(seq), int(capture_ns), int(published_ns))
 
 
 def decode_attachment(b) -> tuple[int, int]:
@@ -171,10 +179,28 @@ def decode_attachment(b) -> tuple[int, int]:
         data = bytes(b)
     except Exception:
         raise DecodeError("bad_attachment", f"of type {type(b).__name__}") from None
+    if len(data) == ATTACHMENT_PUBLISHED_SIZE:
+        seq, capture_ns, published_ns = ATTACHMENT_PUBLISHED.unpack(data)
+        if published_ns < capture_ns:
+            raise DecodeError("bad_attachment", f"published {published_ns} before capture {capture_ns}")
+        return seq, capture_ns
     if len(data) != ATTACHMENT_SIZE:
-        raise DecodeError("bad_attachment", f"{len(data)} bytes, expected {ATTACHMENT_SIZE}")
+        raise DecodeError(
+            "bad_attachment", f"{len(data)} bytes, expected {ATTACHMENT_SIZE} or {ATTACHMENT_PUBLISHED_SIZE}"
+        )
     seq, capture_ns = ATTACHMENT.unpack(data)
     return seq, capture_ns
+
+
+def attachment_published_ns(b) -> int | None:
+    """The edge's publish time [ns] of a 24-byte attachment, None for a 16-byte one (or a bad one)."""
+    try:
+        data = bytes(b)
+    except Exception:
+        return None
+    if len(data) != ATTACHMENT_PUBLISHED_SIZE:
+        return None
+    return ATTACHMENT_PUBLISHED.unpack(data)[2]
 
 
 def corner_depths(record: TagRecord, size_m: float) -> np.ndarray:

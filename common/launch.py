@@ -12,6 +12,7 @@ written (see common/monitor.py for the fields).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import logging
@@ -26,11 +27,13 @@ from pathlib import Path
 from common.keys import Keys
 from common.monitor import RunMonitor
 from common.procs import ProcessGroup, sightline_command
-from common.scenario import load_scenario
+from common.rig import RIG_PRESETS
+from common.scenario import scenario_for_run
 from common.transport import build_config, free_tcp_port
 
 log = logging.getLogger("sightline.run")
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
+TRANSPORTS = ("zenoh", "inproc")
 LOOPBACK = "tcp/127.0.0.1:{}"
 
 
@@ -54,6 +57,9 @@ class RunOptions:
     log_dir: str | None = None
     progress: bool | None = None  # None: only on a terminal
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # per-service extra CLI args
+    seed: int | None = None  # run seed (overrides the scenario's; every random draw follows from it)
+    rig: str | None = None  # replace the scenario's [rig] by a preset (hardware | ideal)
+    transport: str = "zenoh"  # zenoh: separate processes; inproc: one process, lockstep only (common/inproc.py)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,6 +83,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit of the run [s]")
     parser.add_argument("--log-dir", metavar="DIR", help="service logs (default: a temporary directory)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--seed", type=int, metavar="N", help="run seed (overrides the scenario's seed)")
+    parser.add_argument("--rig", choices=RIG_PRESETS, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default="zenoh",
+        help="zenoh: services as processes over Zenoh; inproc: the same code in one process (lockstep)",
+    )
 
 
 def _options_from_args(args: argparse.Namespace) -> RunOptions:
@@ -94,6 +108,9 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         timeout_s=args.timeout,
         log_dir=args.log_dir,
         progress=False if args.no_progress else None,
+        seed=args.seed,
+        rig=args.rig,
+        transport=args.transport,
     )
 
 
@@ -128,9 +145,13 @@ def _wait_alive(session, keys: Keys, services: list[str], timeout_s: float, pg: 
 
 def run_loop(opts: RunOptions) -> dict:
     """Run one scenario end to end; returns the summary (also written to ``opts.summary``)."""
+    if opts.transport == "inproc":
+        from common.inproc import run_inproc
+
+        return run_inproc(opts)
     import zenoh
 
-    scenario = load_scenario(opts.scenario)
+    scenario = scenario_for_run(opts.scenario, opts.seed, opts.rig)
     scen_arg = scenario.source or opts.scenario
     duration = opts.duration or scenario.duration_s
     keys = Keys(opts.robot_id)
@@ -140,10 +161,13 @@ def run_loop(opts: RunOptions) -> dict:
         names.remove("record")
     ports = {n: free_tcp_port() for n in names}
     log_dir = Path(opts.log_dir or tempfile.mkdtemp(prefix="sightline-run-"))
-    common_args = ["--scenario", scen_arg, "--clock", opts.clock]
+    run_args = (["--seed", str(opts.seed)] if opts.seed is not None else []) + (
+        ["--rig", opts.rig] if opts.rig else []
+    )
+    common_args = ["--scenario", scen_arg, "--clock", opts.clock, *run_args]
     argv = {
         "perception": sightline_command(
-            "perception", ["--scenario", scen_arg, "--pipeline", opts.perception]
+            "perception", [*common_args, "--pipeline", opts.perception]
         ),
         "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
         "robot": sightline_command(
@@ -171,7 +195,15 @@ def run_loop(opts: RunOptions) -> dict:
         )
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     wall_limit = opts.timeout_s or (120.0 + 20.0 * duration * (4.0 if opts.perception == "rendered" else 1.0))
-    extra: dict = {"ended_by": None, "services": {}, "log_dir": str(log_dir), "recording": None}
+    extra: dict = {
+        "ended_by": None,
+        "services": {},
+        "log_dir": str(log_dir),
+        "recording": None,
+        "transport": "zenoh",
+        "seed": scenario.seed,
+        "rig": dataclasses.asdict(scenario.rig),
+    }
     conf = build_config(
         "peer",
         [LOOPBACK.format(p) for n, p in ports.items() if n != "monitor"],

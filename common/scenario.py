@@ -18,6 +18,7 @@ from pathlib import Path
 
 from common.camera import CameraIntrinsics
 from common.errors import ScenarioError
+from common.rig import RigSpec, rig_preset, rig_problems, rig_with_preset
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
 MOTION_TYPES = ("static", "linear", "drag")
@@ -144,6 +145,7 @@ class Scenario:
     occluders: tuple[TagSpec, ...] = ()
     control: ControlSpec = field(default_factory=ControlSpec)
     perception: PerceptionSpec = field(default_factory=PerceptionSpec)
+    rig: RigSpec = field(default_factory=RigSpec)  # the hardware's imperfections (common/rig.py)
     source: str = ""  # file it was loaded from (not a TOML key)
 
     @property
@@ -156,6 +158,32 @@ class Scenario:
 
     def replace(self, **changes) -> Scenario:
         return dataclasses.replace(self, **changes)
+
+    def with_seed(self, seed: int) -> Scenario:
+        """This scenario with run seed ``seed``; every random draw of a run follows from it: the rig's
+        streams (common/rig.py), the edge's noise and each dragged tag's motion seed (derived per tag id)."""
+        import numpy as np
+
+        def reseed(tag: TagSpec) -> TagSpec:
+            if tag.motion.type != "drag":
+                return tag
+            derived = int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xD7A6, tag.id]).generate_state(1)[0])
+            return dataclasses.replace(tag, motion=dataclasses.replace(tag.motion, seed=derived))
+
+        return dataclasses.replace(
+            self,
+            seed=int(seed),
+            target=reseed(self.target),
+            occluders=tuple(reseed(t) for t in self.occluders),
+        )
+
+    def with_rig(self, preset: str) -> Scenario:
+        """This scenario with the whole ``[rig]`` replaced by a preset (``hardware`` or ``ideal``)."""
+        return dataclasses.replace(self, rig=rig_preset(preset))
+
+    @property
+    def moving_occluders(self) -> bool:
+        return any(t.motion.type != "static" for t in self.occluders)
 
 
 # --- checks beyond types: (dotted key relative to the section, predicate, message) -------------------
@@ -217,6 +245,9 @@ def _check(obj, path: str, source: str) -> None:
             bad("d_min_px", "must be > 0")
         if len(obj.desired_px) != 4 or any(len(c) != 2 for c in obj.desired_px):
             bad("desired_px", "needs 4 corners [[u, v], ...] (TL TR BR BL) [px]")
+    elif isinstance(obj, RigSpec):
+        for key, msg in rig_problems(obj):
+            bad(key, msg)
     elif isinstance(obj, Scenario):
         if obj.duration_s <= 0:
             bad("duration_s", "must be > 0")
@@ -276,7 +307,7 @@ def _build(cls, data: dict, path: str, source: str):
             kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{path}.{f.name}" if path else f.name, "required key is missing", source)
-    obj = cls(**kwargs)
+    obj = rig_with_preset(kwargs) if cls is RigSpec else cls(**kwargs)
     _check(obj, path, source)
     return obj
 
@@ -303,6 +334,16 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError("toml", str(exc), str(p)) from None
     return scenario_from_dict(data, str(p))
+
+
+def scenario_for_run(name_or_path: str | Path, seed: int | None = None, rig: str | None = None) -> Scenario:
+    """The scenario a run uses: loaded, with ``--seed`` (run seed) and ``--rig`` (preset) applied."""
+    sc = load_scenario(name_or_path)
+    if seed is not None:
+        sc = sc.with_seed(seed)
+    if rig is not None:
+        sc = sc.with_rig(rig)
+    return sc
 
 
 def list_scenarios() -> list[str]:

@@ -25,6 +25,7 @@ MPC result a frame sees depends on wall-clock solve time).
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections.abc import Sequence
@@ -32,9 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.camera import feature_rates
 from common.features_wire import TagRecord, corner_depths
+from common.rig import controller_intrinsics, mpc_solve_s
 from common.scenario import Scenario
+from control_host.command_timeline import CommandTimeline
 from control_host.ibvs import Ibvs
 
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
@@ -83,6 +85,16 @@ def build_mpc(scenario: Scenario, deterministic: bool = True):
     caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
     overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
     return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
+
+
+def believed_scenario(scenario: Scenario) -> Scenario:
+    """The scenario as the controller knows it: the camera intrinsics with the rig's seeded calibration
+    error (common/rig.py); everything else as given."""
+    intr = controller_intrinsics(scenario.intrinsics, scenario.rig, scenario.seed)
+    if intr is scenario.intrinsics or intr == scenario.intrinsics:
+        return scenario
+    cam = dataclasses.replace(scenario.camera, fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
+    return scenario.replace(camera=cam)
 
 
 @dataclass(frozen=True)
@@ -187,6 +199,7 @@ class ControlCore:
     def __init__(self, scenario: Scenario, controller: str = "hierarchical", mpc_threaded: bool = False):
         if controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+        scenario = believed_scenario(scenario)  # the controller's calibration, not the truth (rig model)
         self.scenario = scenario
         self.controller = controller
         self.intrinsics = scenario.intrinsics
@@ -218,6 +231,17 @@ class ControlCore:
         self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
         self._v_mpc = ZERO6.copy()
         self.frames = 0
+        # delay compensation (command_timeline.py): what the commands already sent do to the camera
+        rig = scenario.rig
+        self.command_latency_s = rig.command_latency_s
+        self.timeline = CommandTimeline(rig.command_latency_s, 1.0 / scenario.robot.gain)
+        self.mpc_threaded = mpc_threaded
+        # lockstep: the plan of a solve started at t_n exists at t_n + this (Table I or the rig's value);
+        # realtime: an estimate of the real solve time (a high percentile of the recent ones) [s]
+        self.mpc_solve_s = mpc_solve_s(rig, len(scenario.occluders), scenario.moving_occluders)
+        self._solve_times: list[float] = []
+        self._mpc_held: list[tuple[float, MpcOutcome]] = []  # lockstep: (exists at [s], outcome), in order
+        self._last_t: float | None = None  # capture time of the previous frame [s]
 
     # -- public ---------------------------------------------------------------------------------------
     @property
@@ -256,7 +280,10 @@ class ControlCore:
             )
 
     def _estimate(self, t: float, meas: dict[int, np.ndarray]) -> None:
-        self.tracker.predict_all(t, self._last_twist)
+        # Remark 1 with the twist the camera really had since the last frame (commands act late and the
+        # velocity loop lags), not the last command
+        t_prev = t - self.frame_period_s if self._last_t is None else self._last_t
+        self.tracker.predict_all(t, self.timeline.mean_twist(t_prev, t))
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
@@ -281,13 +308,14 @@ class ControlCore:
         if bad:
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
 
-        # Remark 1: propagate with the command actually sent over the last period, then correct.
+        # Remark 1: propagate with the twist applied over the last period, then correct.
         try:
             self._estimate(t, meas)
         except Exception as exc:  # a diverged filter must not stop the loop: restart it from this frame
             flags.append(f"estimator_reset:{type(exc).__name__}")
             self.tracker = build_tracker(self.scenario)
             self._estimate(t, meas)
+        self._last_t = t
 
         target = self.tracker.get(self.target_id)
         if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
@@ -307,17 +335,23 @@ class ControlCore:
                 flags.append(f"occluder_predicted:{j}")
             occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
 
-        # Late frame (realtime): predict what is used to "now" with the twist being applied (eq. 5).
-        lag_s = (now_ns - capture_ns) * 1e-9
+        # Delay compensation: the features are from t (capture); the command computed now acts at
+        # t_now + command latency, the MPC's plan only from the frame after its solve: predict to those
+        # instants with the twist being applied meanwhile (eq. 5, command_timeline.py).
+        t_now = now_ns * 1e-9
+        lag_s = t_now - t
         diag["latency_ms"] = 1e3 * lag_s
-        if lag_s > 1e-3:
-            target_eta = self._predict(target_eta, target_w, lag_s)
-            occluders = {j: (self._predict(eta, w, lag_s), w) for j, (eta, w) in occluders.items()}
+        t_act = t_now + self.command_latency_s
+        seen_now = (target_eta, occluders)
+        target_eta, occluders = self._predict_all(target_eta, target_w, occluders, t, t_act)
+        diag["predicted_ms"] = 1e3 * (t_act - t)
 
         # Nominal input.
         mpc_ms = None
         if self.mpc_runner is not None:
-            mpc_ms = self._update_mpc(t, target_eta, target_w, occluders, flags, diag)
+            t_plan = t_act + self._plan_wait_s()
+            m_eta, m_occ = self._predict_all(seen_now[0], target_w, seen_now[1], t, t_plan)
+            mpc_ms = self._update_mpc(t, t_now, m_eta, target_w, m_occ, flags, diag)
             v_nom = self._v_mpc
         else:
             step = self.ibvs.step(target_eta)
@@ -367,14 +401,35 @@ class ControlCore:
             meas[rec.tag_id] = np.column_stack((corners, depth))
         return meas, bad
 
-    def _update_mpc(self, t, target_eta, target_w, occluders, flags, diag) -> float | None:
+    def _plan_wait_s(self) -> float:
+        """From now until the plan of a solve started now is first used: the first frame after it exists."""
+        solve = self.mpc_solve_s
+        if self.mpc_threaded and self._solve_times:
+            solve = float(np.percentile(self._solve_times, 80))
+        return math.ceil(solve / self.frame_period_s - 1e-6) * self.frame_period_s
+
+    def _poll_mpc(self, t_now: float) -> MpcOutcome | None:
+        """The newest plan that exists at ``t_now`` (lockstep: held for the rig's solve time)."""
+        result = self.mpc_runner.poll()
+        if self.mpc_threaded:
+            if result is not None:
+                self._solve_times = (self._solve_times + [result.solve_time_s])[-20:]
+            return result
+        if result is not None:
+            self._mpc_held.append((t_now + self.mpc_solve_s, result))
+        out = None
+        while self._mpc_held and t_now >= self._mpc_held[0][0] - 1e-9:
+            out = self._mpc_held.pop(0)[1]  # the newest plan that exists by now wins
+        return out
+
+    def _update_mpc(self, t, t_now, target_eta, target_w, occluders, flags, diag) -> float | None:
         """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""
         if self._mpc_due_s is None or t >= self._mpc_due_s - 0.5 * self.frame_period_s:
             self._mpc_due_s = t + self.scenario.control.mpc.dt
             self.mpc_runner.submit(
                 MpcRequest(t, target_eta.copy(), target_w.copy(), dict(occluders), self.desired)
             )
-        result = self.mpc_runner.poll()
+        result = self._poll_mpc(t_now)
         if result is None:
             return None
         if result.error:
@@ -390,10 +445,16 @@ class ControlCore:
         diag["mpc_iterations"] = result.iterations
         return 1e3 * result.solve_time_s
 
-    def _predict(self, eta: np.ndarray, w: np.ndarray, dt_s: float) -> np.ndarray:
-        """eta_bar after dt_s [s] under the last command (first order in dt, eq. 5); unchanged if implausible."""
-        ahead = eta + dt_s * feature_rates(eta, self._last_twist, w, self.intrinsics)
-        return ahead if np.all(np.isfinite(ahead)) and np.all(ahead[:, 2] > 0.0) else eta
+    def _predict_all(self, target_eta, target_w, occluders, t0: float, t1: float):
+        """Target and occluder eta_bar from t0 to t1 under the modelled twist, in one stacked call."""
+        if t1 <= t0 + 1e-6:
+            return target_eta, dict(occluders)
+        ids = list(occluders)
+        eta = np.vstack([target_eta] + [occluders[j][0] for j in ids])
+        w = np.vstack([target_w] + [occluders[j][1] for j in ids])
+        ahead = self.timeline.predict(eta, w, t0, t1, self.intrinsics)
+        out = {j: (ahead[4 * (k + 1) : 4 * (k + 2)], occluders[j][1]) for k, j in enumerate(ids)}
+        return ahead[:4], out
 
     def _dropped(self, reason: str, diag: dict) -> ControlOutput:
         diag.update(flags=[reason], v_mpc=_vec(ZERO6), v_cbf=_vec(ZERO6), mpc_ms=None, cbf_ms=None)
@@ -406,6 +467,7 @@ class ControlCore:
             flags.append("nonfinite_output")
         command = self._into_robot_limits(command, flags)
         self._last_twist = command.copy()
+        self.timeline.record(diag["stamp_ns"] * 1e-9, command)
         v_nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
         v_cbf = np.where(np.isfinite(v_cbf), v_cbf, 0.0)
         diag.update(

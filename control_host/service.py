@@ -24,9 +24,10 @@ import numpy as np
 
 from common import protocol
 from common.errors import DecodeError
-from common.features_wire import FrameDecoder, decode_attachment
+from common.features_wire import FrameDecoder, attachment_published_ns, decode_attachment
 from common.procs import stop_on_signals
-from common.scenario import load_scenario
+from common.rig import RIG_PRESETS
+from common.scenario import scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.core import CONTROLLERS, ControlCore
 
@@ -40,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time"
     )
+    parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
     add_zenoh_args(parser)
 
 
@@ -79,7 +82,7 @@ class ControlNode:
 
         def on_sample(sample) -> None:
             att = sample.attachment
-            self._q.put((sample.payload.to_bytes(), None if att is None else att.to_bytes()))
+            self._q.put((sample.payload.to_bytes(), None if att is None else att.to_bytes(), time.time_ns()))
 
         try:
             import zenoh.ext as zext
@@ -114,7 +117,7 @@ class ControlNode:
                     item = newer
             self.handle(*item)
 
-    def handle(self, payload: bytes, attachment: bytes | None) -> None:
+    def handle(self, payload: bytes, attachment: bytes | None, received_wall_ns: int | None = None) -> None:
         self.frames_in += 1
         try:  # the frame sequence counts misses even when the payload itself is rejected
             self._count_gap(decode_attachment(attachment)[0])
@@ -135,12 +138,23 @@ class ControlNode:
             )
             return
         _frame_seq, capture_ns, records = decoded
-        now_ns = capture_ns if self.clock == "lockstep" else time.time_ns()
+        published_ns = attachment_published_ns(attachment)
+        if self.clock == "lockstep":
+            # sim time: the frame reaches the host when the edge published it (rig latency), at once
+            now_ns = received_ns = capture_ns if published_ns is None else published_ns
+        else:
+            received_ns = received_wall_ns or time.time_ns()
+            now_ns = time.time_ns()
         out = self.core.on_frame(records, capture_ns, now_ns)
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
-            self._send(out.twist, now_ns, capture_ns, list(out.flags))
+            sent_ns = now_ns if self.clock == "lockstep" else time.time_ns()
+            self._send(out.twist, sent_ns, capture_ns, list(out.flags))
+            # latency breakdown (monitor: latency_ms): capture -> published -> received -> command
+            out.diag["published_ns"] = published_ns
+            out.diag["received_ns"] = int(received_ns)
+            out.diag["command_ns"] = int(sent_ns)
         self._publish_diag(out.diag)
 
     def _count_gap(self, frame_seq: int) -> None:
@@ -195,7 +209,7 @@ class ControlNode:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig)
     core = ControlCore(scenario, args.controller, mpc_threaded=(args.clock == "realtime"))
     core.prebuild()  # before the liveliness token: the launcher starts the robot once we are ready
     set_low_latency_runtime()

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.features_wire import TagRecord
+from common.rig import FeatureNoise, RigSpec
 from common.scenario import PerceptionSpec, Scenario
 from perception_edge.synthetic import synthetic_records
 from perception_edge.world import WorldView, parse_world
@@ -40,6 +41,7 @@ class EdgePipeline:
         spec: PerceptionSpec | None = None,
         known_sizes: Mapping[int, float] | None = None,
         seed: int = 0,
+        rig: RigSpec | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -47,6 +49,8 @@ class EdgePipeline:
         self.spec = spec or PerceptionSpec()
         self.known_sizes = None if known_sizes is None else {int(k): float(v) for k, v in known_sizes.items()}
         self.rng = np.random.default_rng(seed)
+        # the rig's corner and depth noise, on top of what the detector (or the synthetic truth) gives
+        self.rig_noise = FeatureNoise(rig, seed) if rig is not None else None
         self.renderer = None
         self.detector = None
         if mode == "rendered":
@@ -61,7 +65,10 @@ class EdgePipeline:
         cls, scenario: Scenario, mode: str = "rendered", seed: int | None = None
     ) -> EdgePipeline:
         sizes = {t.id: t.size_m for t in scenario.tags}
-        return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed)
+        return cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed, scenario.rig)
+
+    def _rig(self, records) -> tuple[TagRecord, ...]:
+        return tuple(records) if self.rig_noise is None else self.rig_noise.apply(records)
 
     def process(self, world) -> FrameResult:
         """World message (bytes, map or WorldView) -> records. Raises DecodeError if malformed."""
@@ -70,12 +77,12 @@ class EdgePipeline:
         if self.mode == "synthetic":
             t0 = time.perf_counter()
             recs = synthetic_records(view, self.spec, self.rng, known)
-            return FrameResult(view.stamp_ns, view.seq, tuple(recs), 0.0, time.perf_counter() - t0)
+            return FrameResult(view.stamp_ns, view.seq, self._rig(recs), 0.0, time.perf_counter() - t0)
         t0 = time.perf_counter()
         image = self.renderer.render(view)
         t1 = time.perf_counter()
         sizes = self.known_sizes if self.known_sizes is not None else {t.tag_id: t.size_m for t in view.tags}
         dets = self.detector.detect(image, view.intrinsics, sizes)
         t2 = time.perf_counter()
-        recs = tuple(d.to_record(view.stamp_ns) for d in dets)
+        recs = self._rig(d.to_record(view.stamp_ns) for d in dets)
         return FrameResult(view.stamp_ns, view.seq, recs, t1 - t0, t2 - t1)

@@ -24,8 +24,10 @@ from common.errors import DecodeError, TransportError
 from common.features_wire import encode_attachment, encode_frame
 from common.procs import stop_on_signals
 from common.protocol import now_ns, pack
-from common.scenario import Scenario, load_scenario
+from common.rig import RIG_PRESETS, EdgeLatency
+from common.scenario import Scenario, scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from perception_edge.delay import DelayedPublisher
 from perception_edge.pipeline import MODES, EdgePipeline
 
 ZENOH_MODES = ("peer", "client", "router")
@@ -36,10 +38,19 @@ DIAG_WINDOW = 300  # frames kept for the time medians
 class PerceptionService:
     """Runs an :class:`EdgePipeline` on a Zenoh session (already open). ``start()``, ``close()``."""
 
-    def __init__(self, session, keys, pipeline: EdgePipeline, diag_period_s: float = 1.0):
+    def __init__(
+        self,
+        session,
+        keys,
+        pipeline: EdgePipeline,
+        diag_period_s: float = 1.0,
+        delay: DelayedPublisher | None = None,
+    ):
         import zenoh
 
         self.session, self.keys, self.pipeline = session, keys, pipeline
+        # rig model: the frame's features go out at capture + glass-to-features latency (perception_edge/delay.py)
+        self.delay = delay or DelayedPublisher(None, "realtime")
         self.diag_period_s = diag_period_s
         self._cond = threading.Condition()
         self._pending: bytes | None = None
@@ -99,9 +110,12 @@ class PerceptionService:
             log.exception("processing a world message failed")
             self._reject("internal_error", repr(exc))
             return
-        self._pub.put(
-            encode_frame(result.records), attachment=encode_attachment(self.frames, result.capture_ns)
-        )
+        payload, seq, capture_ns = encode_frame(result.records), self.frames, result.capture_ns
+
+        def send(published_ns: int) -> None:
+            self._pub.put(payload, attachment=encode_attachment(seq, capture_ns, max(published_ns, capture_ns)))
+
+        self.delay.submit(capture_ns, send)
         self.frames += 1
         self._last_stamp_ns = result.capture_ns
         self._detect_ms.append(result.detect_s * 1e3)
@@ -131,6 +145,7 @@ class PerceptionService:
             "frames_dropped": self.frames_dropped,
             "malformed": dict(self.malformed),
             "decode_errors": sum(self.malformed.values()),
+            "publish_late_ms_max": self.delay.max_late_ms,
             "detector": self._detector_counts(),
         }
 
@@ -162,6 +177,7 @@ class PerceptionService:
 
     def close(self) -> None:
         self._stop.set()
+        self.delay.close()
         with self._cond:
             self._cond.notify()
         for entity in (self._sub, self._token):
@@ -205,7 +221,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME|FILE",
         help="tag ids/sizes and [perception] settings (default: every tag of the world message, default settings)",
     )
-    parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="lockstep: the rig's latency only stamps the features; realtime: they really wait",
+    )
     parser.add_argument("--diag-period", type=float, default=1.0, help="perception/diag period [s]")
     parser.add_argument(
         "--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)"
@@ -221,7 +244,7 @@ def make_pipeline(mode: str, scenario: Scenario | None, seed: int | None) -> Edg
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    scenario = load_scenario(args.scenario) if args.scenario else None
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig) if args.scenario else None
     if args.pipeline == "rendered":
         import cv2
 
@@ -236,7 +259,10 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(config_from_args(args))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, ...
         raise TransportError(f"cannot open the Zenoh session: {exc}") from None
-    service = PerceptionService(session, keys, pipeline, args.diag_period).start()
+    delay = DelayedPublisher(
+        EdgeLatency(scenario.rig, scenario.seed) if scenario is not None else None, args.clock
+    )
+    service = PerceptionService(session, keys, pipeline, args.diag_period, delay).start()
     log.info("perception (%s) up: %s -> %s", args.pipeline, keys.robot_world, keys.perception_features)
     try:
         while not stop.wait(0.5):

@@ -27,7 +27,8 @@ import time
 from common import protocol
 from common.errors import DecodeError
 from common.procs import stop_on_signals
-from common.scenario import load_scenario
+from common.rig import RIG_PRESETS
+from common.scenario import scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from robot_sim.sim import STEP_NS, Simulation
 
@@ -61,6 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="wait up to S s of wall time for a subscriber of robot/world before starting",
     )
+    parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
     add_zenoh_args(parser)
 
 
@@ -82,7 +85,6 @@ class RobotNode:
         self.events_pub = session.declare_publisher(keys.robot_events)
         self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
         self.token = session.liveliness().declare_token(keys.liveliness("robot"))
-        self._answered_stamp: int | None = None
 
     # Zenoh thread: only enqueue
     def _on_cmd(self, sample) -> None:
@@ -119,9 +121,7 @@ class RobotNode:
                 payload = self.commands.get_nowait()
             except queue.Empty:
                 return
-            cmd, _ = self.sim.handle_command(payload)
-            if cmd is not None:
-                self._answered_stamp = cmd.frame_stamp_ns
+            self.sim.receive_command(payload)
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
@@ -155,7 +155,7 @@ class RobotNode:
                 except DecodeError:
                     sim.handle_command(payload)  # counted as malformed
                     continue
-                sim.handle_command(msg)
+                sim.receive_command(msg)  # takes effect command_latency after its stamp (rig model)
                 if msg.get("frame_stamp_ns") == stamp:  # answered (even if the robot rejected it)
                     answered = True
                     break
@@ -202,7 +202,7 @@ class RobotNode:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig)
     if args.duration is not None:
         if not args.duration > 0:
             raise SystemExit("sightline robot: --duration must be > 0")

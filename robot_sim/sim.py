@@ -14,6 +14,7 @@ stamps (``stamp_ns``) are the sim time in the lockstep clock, wall-clock ``time.
 
 from __future__ import annotations
 
+import bisect
 import os
 import tempfile
 import time
@@ -22,6 +23,9 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from common import protocol
+from common.errors import DecodeError
+from common.rig import mount_error, twist_through_mount
 from common.scenario import Scenario
 from common.tags import matrix_to_quat
 from robot_sim.controller import ControllerGains, VelocityController
@@ -79,6 +83,13 @@ class Simulation:
         self._kin_step = -1
         self._target_index = self.world.ids.index(0)
         self.duration_ns = int(round(scenario.duration_s * 1e9))
+        # rig model (common/rig.py): a command stamped t reaches the robot at t + command latency, and the
+        # robot realises it in the camera frame it *believes* (hand-eye calibration error)
+        self.command_latency_ns = int(round(scenario.rig.command_latency_s * 1e9))
+        self.mount_error = mount_error(scenario.rig, scenario.seed)
+        self._in_flight: list[tuple[int, int, dict]] = []  # (due stamp_ns, arrival order, message)
+        self._arrivals = 0
+        self.last_applied: dict | None = None  # {seq, stamp_ns, frame_stamp_ns, applied_ns} of the last command
 
     # --- clocks --------------------------------------------------------------------------------
     @property
@@ -125,11 +136,47 @@ class Simulation:
             return None, reason
         self.last_command = cmd
         self._apply(np.asarray(cmd.twist), self.time_s)
+        self.last_applied = {
+            "seq": cmd.seq,
+            "stamp_ns": cmd.stamp_ns,
+            "frame_stamp_ns": cmd.frame_stamp_ns,
+            "applied_ns": self.stamp_ns(),
+        }
         return cmd, None
+
+    def receive_command(self, payload: bytes | dict) -> None:
+        """A control/cmd message arrived: it takes effect ``command_latency`` after its stamp (at once if
+        that has passed, or if it has no usable stamp: then it is validated, and rejected, right now)."""
+        msg = payload
+        if not isinstance(msg, dict):
+            try:
+                msg = protocol.unpack(payload)
+            except DecodeError:
+                self.handle_command(payload)  # counted as malformed
+                return
+        stamp = msg.get("stamp_ns") if isinstance(msg, dict) else None
+        if not isinstance(msg, dict):
+            self.handle_command(payload)  # not a command map: rejected (bad_field) and counted
+            return
+        if self.command_latency_ns == 0 or not isinstance(stamp, int) or isinstance(stamp, bool):
+            self.handle_command(msg)
+            return
+        due = stamp + self.command_latency_ns
+        if due <= self.stamp_ns():
+            self.handle_command(msg)
+            return
+        self._arrivals += 1
+        bisect.insort(self._in_flight, (due, self._arrivals, msg), key=lambda e: (e[0], e[1]))
+
+    def _deliver_due(self) -> None:
+        now = self.stamp_ns()
+        while self._in_flight and self._in_flight[0][0] <= now:
+            due, _, msg = self._in_flight.pop(0)
+            self.handle_command(msg, now_ns=due)
 
     def _apply(self, twist: np.ndarray, t_s: float) -> None:
         self.watchdog.feed(t_s)
-        self.controller.track(twist)
+        self.controller.track(twist_through_mount(twist, self.mount_error))
 
     def count_dropout(self) -> None:
         self.dropouts += 1
@@ -143,6 +190,8 @@ class Simulation:
         """Advance n physics steps of 1 ms (watchdog checked every step)."""
         m, d, ctl, wd = self.model, self.data, self.controller, self.watchdog
         for _ in range(n):
+            if self._in_flight:
+                self._deliver_due()
             if wd.state == WATCHDOG_OK:
                 if wd.expired(self.time_s):
                     ctl.brake()
@@ -246,6 +295,7 @@ class Simulation:
             "applied_twist": ctl.twist_cam.tolist() if tracking else [0.0] * 6,
             "watchdog": self.watchdog.state,
             "counters": self.counters(),
+            "last_command": self.last_applied,
         }
 
 
