@@ -16,7 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
-from common.launch import CONTROLLERS, RunOptions, run_loop
+from common.launch import CONTROLLERS, TRANSPORTS, RunOptions, run_loop
+from common.rig import RIG_PRESETS
 
 SCENARIOS = ("one-static", "two-static", "three-static", "dynamic")
 PAPER_NOTE = (
@@ -31,13 +32,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("-o", "--output", default="runs/experiments", metavar="DIR", help="output directory")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), metavar="NAME")
-    parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    parser.add_argument(
+        "--controllers",
+        nargs="+",
+        default=None,
+        choices=CONTROLLERS,
+        help="default: all four; with --seeds: hierarchical and mpc",
+    )
     parser.add_argument(
         "--reuse", action="store_true", help="keep summaries already in DIR instead of re-running"
     )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        metavar="N",
+        help="Monte Carlo: every scenario x controller over run seeds 0..N-1",
+    )
+    parser.add_argument("--jobs", type=int, default=1, metavar="J", help="Monte Carlo: runs in parallel")
+    parser.add_argument("--seed-base", type=int, default=0, metavar="S", help="Monte Carlo: first seed")
+    parser.add_argument("--rig", choices=RIG_PRESETS, help="replace every scenario's [rig] by a preset")
+    parser.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default=None,
+        help="inproc (default with --seeds: one process per run, no Zenoh) or zenoh (separate services)",
+    )
 
 
-def run_matrix(scenarios, controllers, out: Path, perception: str, clock: str, reuse: bool = False) -> dict:
+def run_matrix(
+    scenarios,
+    controllers,
+    out: Path,
+    perception: str,
+    clock: str,
+    reuse: bool = False,
+    rig=None,
+    transport="zenoh",
+) -> dict:
     """Run every (scenario, controller); returns {(scenario, controller): summary}."""
     out.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -54,6 +85,8 @@ def run_matrix(scenarios, controllers, out: Path, perception: str, clock: str, r
                 clock=clock,
                 summary=str(path),
                 log_dir=str(out / "logs" / f"{sc}_{ctl}"),
+                rig=rig,
+                transport=transport,
             )
             results[(sc, ctl)] = run_loop(opts)
             s = results[(sc, ctl)]
@@ -151,8 +184,46 @@ def write_reports(results: dict, out: Path) -> dict[str, Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
     out = Path(args.output)
-    results = run_matrix(args.scenarios, args.controllers, out, args.perception, args.clock, args.reuse)
+    if args.seeds:
+        from common.montecarlo import MC_CONTROLLERS, run_montecarlo
+        from common.montecarlo import write_reports as write_mc
+
+        if args.clock != "lockstep":
+            raise SystemExit("sightline experiments --seeds: Monte Carlo runs the lockstep clock")
+        mc = run_montecarlo(
+            args.scenarios,
+            args.controllers or list(MC_CONTROLLERS),
+            args.seeds,
+            args.jobs,
+            out,
+            args.perception,
+            args.rig,
+            args.transport or "inproc",
+            args.reuse,
+            args.seed_base,
+        )
+        command = (
+            "sightline " + " ".join(sys.argv[1:])
+            if sys.argv[1:2] == ["experiments"]
+            else "sightline experiments"
+        )
+        paths = write_mc(mc, out, command)
+        print(paths["table"].read_text())
+        print("wrote: " + ", ".join(str(p) for p in paths.values()))
+        return 0
+    results = run_matrix(
+        args.scenarios,
+        args.controllers or list(CONTROLLERS),
+        out,
+        args.perception,
+        args.clock,
+        args.reuse,
+        args.rig,
+        args.transport or "zenoh",
+    )
     paths = write_reports(results, out)
     print((out / "outcomes.md").read_text())
     print((out / "timing.md").read_text())

@@ -167,7 +167,9 @@ def encode_attachment(seq: int, capture_ns: int, published_ns: int | None = None
     if published_ns is None:
         return ATTACHMENT.pack(int(seq), int(capture_ns))
     if not int(capture_ns) <= int(published_ns) < 2**64:
-        raise InvalidArgumentError("attachment", f"published_ns={published_ns} must be >= capture_ns={capture_ns}")
+        raise InvalidArgumentError(
+            "attachment", f"published_ns={published_ns} must be >= capture_ns={capture_ns}"
+        )
     return ATTACHMENT_PUBLISHED.pack(int(seq), int(capture_ns), int(published_ns))
 
 

@@ -140,7 +140,9 @@ def run_inproc(opts) -> dict:
     robot = RobotNode(bus, keys, sim, lockstep_timeout_s=0.05)  # answers are queued before it looks
     ended_by = "finished"
     try:
-        robot.event("started", {"scenario": scenario.name, "clock": "lockstep", "duration_s": scenario.duration_s})
+        robot.event(
+            "started", {"scenario": scenario.name, "clock": "lockstep", "duration_s": scenario.duration_s}
+        )
         robot.spin("lockstep")
     except KeyboardInterrupt:
         ended_by = "interrupted"

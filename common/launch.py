@@ -59,7 +59,9 @@ class RunOptions:
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # per-service extra CLI args
     seed: int | None = None  # run seed (overrides the scenario's; every random draw follows from it)
     rig: str | None = None  # replace the scenario's [rig] by a preset (hardware | ideal)
-    transport: str = "zenoh"  # zenoh: separate processes; inproc: one process, lockstep only (common/inproc.py)
+    transport: str = (
+        "zenoh"  # zenoh: separate processes; inproc: one process, lockstep only (common/inproc.py)
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -166,9 +168,7 @@ def run_loop(opts: RunOptions) -> dict:
     )
     common_args = ["--scenario", scen_arg, "--clock", opts.clock, *run_args]
     argv = {
-        "perception": sightline_command(
-            "perception", [*common_args, "--pipeline", opts.perception]
-        ),
+        "perception": sightline_command("perception", [*common_args, "--pipeline", opts.perception]),
         "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
         "robot": sightline_command(
             "robot",

@@ -10,7 +10,9 @@ target corners and the truth samples of the last second, against the desired cor
 ``target_detected_fraction`` (frames whose feature frame contained the target / answered frames),
 ``timing_ms`` for ``mpc`` and ``cbf`` (mean, min, max, std, median, p99, n), counts of frames, commands,
 dropouts, watchdog trips and every flag, the robot events, and a 100 Hz ``series`` of the distances for
-the Fig. 6-style plots.
+the Fig. 6-style plots. ``cbf_changed_fraction``: answered frames in which the CBF-QP changed the nominal
+twist; ``latency_ms``: p50/p99 of each stage capture -> features published -> received at the host ->
+command published -> applied by the robot; ``final_camera_speed_mps``: |v| of the camera at the end.
 """
 
 from __future__ import annotations
@@ -27,6 +29,22 @@ from common.keys import Keys
 from common.scenario import Scenario
 
 SERIES_DT_S = 0.01  # decimation of the stored distance series [s]
+CBF_CHANGED_TOL = 1e-6  # |V_cbf - V_nominal| above this counts as "the CBF changed the command" [m/s, rad/s]
+# latency_ms stages: capture -> features published (edge), published -> received (host), received ->
+# command published (control), command -> applied (robot)
+LATENCY_STAGES = (
+    "capture_to_published",
+    "published_to_received",
+    "received_to_command",
+    "command_to_applied",
+)
+
+
+def _p50_p99(values: list[float]) -> dict:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"p50": None, "p99": None, "n": 0}
+    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
 
 
 def timing_stats(values_ms: list[float]) -> dict:
@@ -43,6 +61,13 @@ def timing_stats(values_ms: list[float]) -> dict:
         "p99": float(np.percentile(a, 99)),
         "n": int(a.size),
     }
+
+
+def _speed(twist) -> float | None:
+    """|v| [m/s] of a (6,) camera twist, None if missing."""
+    if not twist or len(twist) < 3:
+        return None
+    return float(np.linalg.norm(np.asarray(twist[:3], dtype=float)))
 
 
 class RunMonitor:
@@ -76,6 +101,10 @@ class RunMonitor:
         self.flags: Counter[str] = Counter()
         self.last_control_counters: dict = {}
         self._series_h: dict[str, list[tuple[float, float]]] = {}
+        self.cbf_changed = 0  # answered frames whose command the CBF-QP changed (|V_cbf - V_nom| > tol)
+        # latency breakdown [ms] (realtime: wall clock; lockstep: the rig model's sim-time stamps)
+        self._lat: dict[str, list[float]] = {k: [] for k in LATENCY_STAGES}
+        self._applied_seen: set[int] = set()
         # robot
         self.last_state: dict = {}
         self.states = 0
@@ -133,6 +162,12 @@ class RunMonitor:
     def _on_state(self, m: dict) -> None:
         self.states += 1
         self.last_state = m
+        lc = m.get("last_command")
+        if isinstance(lc, dict) and lc.get("seq") is not None and lc.get("applied_ns") is not None:
+            key = int(lc["seq"])
+            if key not in self._applied_seen:
+                self._applied_seen.add(key)
+                self._lat["command_to_applied"].append(1e-6 * (int(lc["applied_ns"]) - int(lc["stamp_ns"])))
         self.t = max(self.t, float(m.get("t", 0.0)))
         wd = m.get("watchdog")
         if wd == "stopped" and self.watchdog_stopped_t is None and self.watchdog_trip_t is not None:
@@ -155,8 +190,21 @@ class RunMonitor:
             self.mpc_ms.append(float(m["mpc_ms"]))
         if m.get("cbf_ms") is not None:
             self.cbf_ms.append(float(m["cbf_ms"]))
+        if m.get("published_ns") is not None and m.get("frame_stamp_ns") is not None:
+            cap, pub = int(m["frame_stamp_ns"]), int(m["published_ns"])
+            self._lat["capture_to_published"].append(1e-6 * (pub - cap))
+            if m.get("received_ns") is not None:
+                self._lat["published_to_received"].append(1e-6 * (int(m["received_ns"]) - pub))
+                if m.get("command_ns") is not None:
+                    self._lat["received_to_command"].append(
+                        1e-6 * (int(m["command_ns"]) - int(m["received_ns"]))
+                    )
         if "seen" in m:
             self.answered_frames += 1
+            vn, vc = m.get("v_nominal"), m.get("v_cbf")
+            if vn is not None and vc is not None and len(vn) == len(vc) == 6:
+                if max(abs(float(a) - float(b)) for a, b in zip(vn, vc, strict=True)) > CBF_CHANGED_TOL:
+                    self.cbf_changed += 1
             if int(self.target_key) in (int(i) for i in m["seen"]):
                 self.target_frames += 1
         if m.get("counters"):
@@ -215,10 +263,16 @@ class RunMonitor:
                     "commands_rejected": {k[9:]: v for k, v in counters.items() if k.startswith("rejected_")},
                     "dropouts": int(counters.get("dropouts", 0)),
                     "watchdog_trips": int(counters.get("watchdog_trips", 0)),
+                    "realtime_slipped_ms": counters.get("realtime_slipped_ms"),
                     "control": self.last_control_counters,
                     "monitor_decode_errors": dict(self.decode_errors),
                     "flags": dict(sorted(self.flags.items())),
                 },
+                "cbf_changed_fraction": (self.cbf_changed / self.answered_frames)
+                if self.answered_frames
+                else 0.0,
+                "latency_ms": {k: _p50_p99(v) for k, v in self._lat.items()},
+                "final_camera_speed_mps": _speed(self.last_state.get("camera_twist")),
                 "sim_time_s": self.t,
                 "finished": self.finished.is_set(),
                 "watchdog": {

@@ -167,7 +167,9 @@ class Scenario:
         def reseed(tag: TagSpec) -> TagSpec:
             if tag.motion.type != "drag":
                 return tag
-            derived = int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xD7A6, tag.id]).generate_state(1)[0])
+            derived = int(
+                np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xD7A6, tag.id]).generate_state(1)[0]
+            )
             return dataclasses.replace(tag, motion=dataclasses.replace(tag.motion, seed=derived))
 
         return dataclasses.replace(
@@ -304,7 +306,9 @@ def _build(cls, data: dict, path: str, source: str):
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source)
+            kwargs[f.name] = _convert(
+                hints[f.name], data[f.name], f"{path}.{f.name}" if path else f.name, source
+            )
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{path}.{f.name}" if path else f.name, "required key is missing", source)
     obj = rig_with_preset(kwargs) if cls is RigSpec else cls(**kwargs)
@@ -324,7 +328,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not p.suffix and not p.exists():
         p = SCENARIO_DIR / f"{name_or_path}.toml"
         if not p.exists():
-            raise ScenarioError("scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})")
+            raise ScenarioError(
+                "scenario", f"no shipped scenario {str(name_or_path)!r} (have: {', '.join(list_scenarios())})"
+            )
     try:
         text = p.read_text()
     except OSError as exc:

@@ -42,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time"
     )
     parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
-    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
+    )
     add_zenoh_args(parser)
 
 

@@ -113,7 +113,9 @@ class PerceptionService:
         payload, seq, capture_ns = encode_frame(result.records), self.frames, result.capture_ns
 
         def send(published_ns: int) -> None:
-            self._pub.put(payload, attachment=encode_attachment(seq, capture_ns, max(published_ns, capture_ns)))
+            self._pub.put(
+                payload, attachment=encode_attachment(seq, capture_ns, max(published_ns, capture_ns))
+            )
 
         self.delay.submit(capture_ns, send)
         self.frames += 1
@@ -222,7 +224,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="tag ids/sizes and [perception] settings (default: every tag of the world message, default settings)",
     )
     parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
-    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
+    )
     parser.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),

@@ -10,7 +10,7 @@ Clocks:
   one camera period. No answer in time -> count a dropout and advance anyway with what the robot has
   (the watchdog runs on sim time, so three missing answers stop the robot as in real time).
 - ``realtime``: the sim is paced by the wall clock; commands are applied as they arrive.
-Every stamp is sim time in lockstep, ``time.time_ns()`` in realtime.
+Every stamp is sim time in lockstep; in realtime the wall-clock instant the sim time stands for.
 
 At the end of the scenario (``--duration`` or the scenario's ``duration_s`` of sim time) the service
 publishes a ``finished`` event and exits 0; SIGTERM/SIGINT end it cleanly (event ``stopped``).
@@ -36,6 +36,9 @@ log = logging.getLogger("sightline.robot")
 TRUTH_EVERY = 2  # physics steps between truth messages (500 Hz)
 STATE_EVERY = 10  # physics steps between state messages (100 Hz)
 MAX_QUEUE = 256  # commands buffered between the Zenoh thread and the sim loop
+# realtime: a sim further behind the wall clock than this skips the difference (counted as a slip), so its
+# stamps never lag the wall clock by more (a starved process must not make every frame look stale)
+MAX_BEHIND_NS = 50_000_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,7 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="wait up to S s of wall time for a subscriber of robot/world before starting",
     )
     parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
-    parser.add_argument("--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
+    )
     add_zenoh_args(parser)
 
 
@@ -169,10 +174,16 @@ class RobotNode:
     def spin_realtime(self) -> None:
         sim = self.sim
         t0 = time.monotonic_ns() - sim.time_ns
+        sim.start_wall_clock()
         self._publish_tick(sim)
         while not sim.finished and not self.stop.is_set():
             self._drain()
             behind = time.monotonic_ns() - t0 - sim.time_ns
+            if behind > MAX_BEHIND_NS:  # starved: skip the lost wall time instead of living in the past
+                slip = behind - STEP_NS
+                t0 += slip
+                sim.slip_wall_clock(slip)
+                behind = STEP_NS
             if behind < STEP_NS:
                 time.sleep(max(STEP_NS - behind, 0) * 1e-9)
                 continue

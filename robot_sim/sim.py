@@ -9,7 +9,9 @@ Usable without Zenoh (tests, benchmarks, offline experiments); robot_sim/service
 
 Time: the sim clock counts physics steps of 1 ms; ``time_ns`` = steps * 1e6. Frame k is due at
 round(k * 1e9 / rate_hz) ns of sim time; ``camera_period_step`` steps until the next one. Message
-stamps (``stamp_ns``) are the sim time in the lockstep clock, wall-clock ``time.time_ns()`` in realtime.
+stamps (``stamp_ns``) are the sim time in the lockstep clock; in realtime the wall-clock instant the sim
+time stands for (``start_wall_clock``). Commands take effect ``[rig] command_latency_s`` after their stamp
+(``receive_command``), realised in the camera frame the robot believes (``[rig] mount_*``).
 """
 
 from __future__ import annotations
@@ -88,8 +90,13 @@ class Simulation:
         self.command_latency_ns = int(round(scenario.rig.command_latency_s * 1e9))
         self.mount_error = mount_error(scenario.rig, scenario.seed)
         self._in_flight: list[tuple[int, int, dict]] = []  # (due stamp_ns, arrival order, message)
+        self._wall_epoch_ns: int | None = None  # realtime: wall time of sim time 0 (start_wall_clock)
+        self.realtime_slips = 0  # realtime: times the sim fell too far behind the wall clock
+        self.realtime_slipped_ns = 0
         self._arrivals = 0
-        self.last_applied: dict | None = None  # {seq, stamp_ns, frame_stamp_ns, applied_ns} of the last command
+        self.last_applied: dict | None = (
+            None  # {seq, stamp_ns, frame_stamp_ns, applied_ns} of the last command
+        )
 
     # --- clocks --------------------------------------------------------------------------------
     @property
@@ -105,7 +112,23 @@ class Simulation:
         return self.time_ns >= self.duration_ns
 
     def stamp_ns(self) -> int:
-        return self.time_ns if self.clock == "lockstep" else time.time_ns()
+        """The stamp of the current sim instant [ns]: sim time (lockstep); realtime: the wall-clock instant
+        it stands for (wall time at the start of pacing + sim time), so a robot that fell behind and
+        catches up stamps, and applies commands at, the instants they belong to."""
+        if self.clock == "lockstep":
+            return self.time_ns
+        return time.time_ns() if self._wall_epoch_ns is None else self._wall_epoch_ns + self.time_ns
+
+    def start_wall_clock(self) -> None:
+        """Realtime: from now on sim time t stands for wall time (now + t - current sim time)."""
+        self._wall_epoch_ns = time.time_ns() - self.time_ns
+
+    def slip_wall_clock(self, slip_ns: int) -> None:
+        """Realtime: the sim could not keep up; ``slip_ns`` of wall time pass without sim time (counted)."""
+        if self._wall_epoch_ns is not None:
+            self._wall_epoch_ns += int(slip_ns)
+        self.realtime_slips += 1
+        self.realtime_slipped_ns += int(slip_ns)
 
     def frame_due_ns(self, k: int) -> int:
         return int(round(k * 1e9 / self.scenario.camera.rate_hz))
@@ -158,9 +181,13 @@ class Simulation:
         if not isinstance(msg, dict):
             self.handle_command(payload)  # not a command map: rejected (bad_field) and counted
             return
-        if self.command_latency_ns == 0 or not isinstance(stamp, int) or isinstance(stamp, bool):
+        if not isinstance(stamp, int) or isinstance(stamp, bool):
             self.handle_command(msg)
             return
+        if self.command_latency_ns == 0 and self.clock == "lockstep":
+            self.handle_command(msg)
+            return
+        # realtime: never before its stamp either (a robot catching up applies it at its own instant)
         due = stamp + self.command_latency_ns
         if due <= self.stamp_ns():
             self.handle_command(msg)
@@ -278,6 +305,9 @@ class Simulation:
         c = dict(self.gate.counters)
         c["watchdog_trips"] = self.watchdog.trips
         c["dropouts"] = self.dropouts
+        if self.clock == "realtime":
+            c["realtime_slips"] = self.realtime_slips
+            c["realtime_slipped_ms"] = round(self.realtime_slipped_ns * 1e-6, 3)
         return c
 
     def state_message(self) -> dict:
