@@ -185,6 +185,7 @@ def run_loop(opts: RunOptions) -> dict:
                 opts.record,
                 "--scenario",
                 scen_arg,
+                *run_args,
                 "--meta",
                 f"controller={opts.controller}",
                 "--meta",

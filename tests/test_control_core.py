@@ -154,5 +154,5 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
     b = late.on_frame(r1, c1, c1 + 50_000_000)  # processed 50 ms after capture
     assert a.diag["latency_ms"] == 0.0 and b.diag["latency_ms"] == pytest.approx(50.0)
     assert b.publish and not np.allclose(a.twist, b.twist)
-    # first order: the prediction moves the features by the image velocity of the last command
-    assert np.linalg.norm(a.twist - b.twist) < 0.2 * np.linalg.norm(a.twist)
+    assert b.diag["predicted_ms"] == pytest.approx(50.0 + 1e3 * SCENARIO.rig.command_latency_s)
+    # how well the prediction matches the real arm: tests/test_command_timeline.py

@@ -17,6 +17,7 @@ import zenoh
 
 from common import protocol
 from common.keys import Keys
+from common.scenario import load_scenario
 from common.transport import build_config, free_tcp_port
 
 REPO = Path(__file__).resolve().parents[1]
@@ -191,9 +192,11 @@ def test_lockstep_rejects_bad_commands_and_watchdog_stops(peer):
     assert c["dropouts"] == 36 - 9  # frames 9..35 unanswered (a malformed answer is no answer)
     assert last["watchdog"] == "stopped"
     assert max(abs(v) for v in last["dq"]) < 1e-3
-    # the trip happened ~watchdog_s after the last valid command (frame 4 at t = 0.133 s)
+    # the trip happened ~watchdog_s after the last valid command (frame 4 at t = 0.133 s) took effect,
+    # the rig's command latency after its stamp
+    lat = load_scenario("one-static").rig.command_latency_s
     trip_t = next(e["t"] for e in peer.msgs["events"] if e["event"] == "watchdog_trip")
-    assert 0.133 + 0.1 <= trip_t <= 0.133 + 0.1 + 0.002
+    assert 0.133 + lat + 0.1 <= trip_t <= 0.133 + lat + 0.1 + 0.002
 
 
 def test_realtime_runs_on_wall_clock_and_stops_on_sigterm(peer):

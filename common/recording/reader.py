@@ -104,7 +104,10 @@ class BagReader:
             return None
         from common.scenario import scenario_from_dict
 
-        return scenario_from_dict(json.loads(md["json"]), source=f"{self.path}#{SCENARIO_METADATA}")
+        data = json.loads(md["json"])
+        # a bag recorded before the rig model (common/rig.py) ran the loop without its imperfections
+        data.setdefault("rig", {"preset": "ideal"})
+        return scenario_from_dict(data, source=f"{self.path}#{SCENARIO_METADATA}")
 
     def key_for(self, suffix: str) -> str | None:
         """The recorded key ending with ``suffix`` (e.g. ``/control/cmd``), or None."""

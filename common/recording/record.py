@@ -153,17 +153,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-foxglove", action="store_true", help="do not add the derived /foxglove/* JSON channels"
     )
+    parser.add_argument("--seed", type=int, default=None, help="the run's seed (stored with the scenario)")
+    parser.add_argument("--rig", default=None, help="the run's rig preset (stored with the scenario)")
     add_zenoh_args(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from common.scenario import load_scenario
+    from common.scenario import scenario_for_run
 
     keys = keys_from_args(args)
     out = Path(args.output or time.strftime("sightline-%Y%m%d-%H%M%S.mcap"))
-    scenario = load_scenario(args.scenario) if args.scenario else None
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig) if args.scenario else None
     meta = {
         "robot_id": keys.robot_id,
         "key_exprs": " ".join(args.keys),
