@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench experiments bags clean netns-tools
+.PHONY: demo test lint bench experiments montecarlo realtime-check bags clean netns-tools
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -31,6 +31,14 @@ lint: $(STAMP)
 
 experiments: $(STAMP)
 	$(BIN)/sightline experiments
+
+# the Monte Carlo of docs/results/montecarlo.md: every paper scenario x {hierarchical, mpc} x 10 seeds
+montecarlo: $(STAMP)
+	$(BIN)/sightline experiments --seeds 10 --jobs 2 -o docs/results
+
+# realtime, rendered, three-static, hierarchical, three runs in a row (tests/test_realtime_convergence.py)
+realtime-check: $(STAMP)
+	for i in 1 2 3; do uptime; $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_realtime_convergence.py || exit 1; done
 
 bags: $(STAMP)
 	$(BIN)/sightline bags regenerate
