@@ -4,16 +4,24 @@ Per frame (30 Hz), in this order:
   1. drop stale or out-of-order frames (older than ``estimator.stale_frame_s`` on arrival);
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
      from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
-  3. EKF (Remark 1): propagate every tracked tag with the *last command sent* V(k-1), then correct the
-     tags seen in this frame. Occluders are matched by tag ID; an unseen one is kept on its prediction for
+  3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame (the
+     commands sent, taking effect ``[rig] command_latency_s`` after they were sent and followed by the
+     velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame.
+     Occluders are matched by tag ID; an unseen one is kept on its prediction for
      ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
-  4. a late frame (realtime: processed after its capture) is predicted to "now" with the twist being
-     applied (eq. 5, first order); in lockstep "now" is the capture time and nothing changes;
+  4. delay compensation: the frame is from its capture instant, "now" is later (the edge's latency), the
+     command acts later still. The CBF gets the features predicted (eq. 5, the modelled twist) to
+     now + command latency; the MPC to the instant its plan is first used (now + the solve time rounded up
+     to the next frame + command latency; lockstep: the rig's solve time, Table I by default, and the plan
+     is held until then; realtime: the 80th percentile of the recent real solve times);
   5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
   6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
   7. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
+
+The controller knows the scenario "as believed": its intrinsics carry the rig's seeded calibration error
+(``believed_scenario``); the truth is only in the robot and the monitor.
 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
