@@ -4,12 +4,13 @@ and mount error (robot_sim/sim.py), the 24-byte feature attachment."""
 
 from __future__ import annotations
 
+import struct
 import time
 
 import numpy as np
 import pytest
 
-from common.errors import ScenarioError
+from common.errors import DecodeError, InvalidArgumentError, ScenarioError
 from common.features_wire import TagRecord, attachment_published_ns, decode_attachment, encode_attachment
 from common.rig import (
     IDEAL_RIG,
@@ -88,7 +89,9 @@ def test_edge_latency_jitter_and_feature_noise():
     xs = np.array([lat.next_s() for _ in range(3000)])
     assert abs(xs.mean() - 0.075) < 3e-4 and 0.0015 < xs.std() < 0.0025
     assert xs.min() >= 0.075 - 3 * 0.002 - 1e-12 and xs.max() <= 0.075 + 3 * 0.002 + 1e-12
-    rec = TagRecord.from_arrays(0, 7, [[100, 100], [200, 100], [200, 200], [100, 200]], [0, 0, 0.8], [0, 0, 0, 1])
+    rec = TagRecord.from_arrays(
+        0, 7, [[100, 100], [200, 100], [200, 200], [100, 200]], [0, 0, 0.8], [0, 0, 0, 1]
+    )
     noise = FeatureNoise(RigSpec(), 3)
     out = [noise.apply([rec])[0] for _ in range(2000)]
     dc = np.array([np.asarray(r.corners) - np.asarray(rec.corners) for r in out])
@@ -100,10 +103,14 @@ def test_edge_latency_jitter_and_feature_noise():
 
 def test_attachment_carries_the_publish_time():
     att = encode_attachment(4, 1000, 76_000_000)
-    assert len(att) == 24 and decode_attachment(att) == (4, 1000) and attachment_published_ns(att) == 76_000_000
+    assert (
+        len(att) == 24 and decode_attachment(att) == (4, 1000) and attachment_published_ns(att) == 76_000_000
+    )
     assert attachment_published_ns(encode_attachment(4, 1000)) is None
-    with pytest.raises(Exception):
+    with pytest.raises(InvalidArgumentError):
         encode_attachment(4, 1000, 999)  # published before captured
+    with pytest.raises(DecodeError):  # a corrupt 24-byte attachment that says so
+        decode_attachment(struct.pack("<QQQ", 1, 1000, 999))
 
 
 def test_delayed_publisher_stamps_in_lockstep_and_waits_in_realtime():
@@ -129,7 +136,13 @@ def test_robot_applies_a_command_command_latency_after_its_stamp():
     sc = load_scenario("one-static").replace(rig=RigSpec(command_latency_s=0.005))
     sim = Simulation(sc)
     sim.step(10)  # t = 10 ms
-    cmd = {"session": 1, "seq": 1, "stamp_ns": sim.time_ns, "frame_stamp_ns": 0, "twist": [0.05, 0, 0, 0, 0, 0]}
+    cmd = {
+        "session": 1,
+        "seq": 1,
+        "stamp_ns": sim.time_ns,
+        "frame_stamp_ns": 0,
+        "twist": [0.05, 0, 0, 0, 0, 0],
+    }
     sim.receive_command(cmd)
     assert sim.last_applied is None
     sim.step(5)  # t = 15 ms: due now, taken up by the next physics step
