@@ -322,6 +322,18 @@ def run(args: argparse.Namespace) -> int:
         f"  final feature error {_fmt(summary['final_feature_error_px'])} px; target detected "
         f"{100 * summary['target_detected_fraction']:.1f} % of frames; dropouts {summary['counts']['dropouts']}"
     )
+    lat = summary.get("latency_ms") or {}
+    if any(v.get("n") for v in lat.values()):
+        print(
+            "  latency p50/p99 [ms]: "
+            + ", ".join(f"{k.replace('_to_', '->')} {_fmt(v['p50'])}/{_fmt(v['p99'])}" for k, v in lat.items())
+        )
+    if summary.get("final_camera_speed_mps") is not None:
+        print(
+            f"  final camera speed {1e3 * summary['final_camera_speed_mps']:.1f} mm/s; watchdog trips "
+            f"{summary['counts']['watchdog_trips']}; CBF changed the command in "
+            f"{100 * summary.get('cbf_changed_fraction', 0.0):.0f} % of frames"
+        )
     if opts.summary:
         print(f"  summary: {opts.summary}")
     if summary["recording"]:
