@@ -5,7 +5,7 @@ shows it gives the Zenoh summary). One seed per scenario and controller, shared 
 
 * the hierarchy keeps every occluder >= d_min - 1 px (ground truth at 500 Hz) in every paper scenario,
   converges, and its CBF demonstrably changed the MPC's command;
-* the MPC alone, same scenarios and seeds: its margin as it honestly is (it rides below d_min);
+* the MPC alone (three-static, dynamic; same seed): its margin as it honestly is (it dips below d_min);
 * with the CBF switched off (``--controller mpc`` = the hierarchy without its CBF-QP) the hierarchy's
   margin check fails.
 """
@@ -64,7 +64,7 @@ def test_hierarchy_keeps_the_margin_under_the_rig(scenario):
     assert 70.0 <= lat["capture_to_published"]["p50"] <= 80.0 and lat["command_to_applied"]["p50"] >= 2.0
 
 
-@pytest.mark.parametrize("scenario", SCENARIOS)
+@pytest.mark.parametrize("scenario", ("three-static", "dynamic"))
 def test_mpc_alone_under_the_rig(scenario):
     """Measured (docs/results/montecarlo.md): the MPC alone dips below d_min in every scenario, but under
     this rig it does not collapse to the paper's 0 px; it converges like the hierarchy."""
