@@ -350,15 +350,14 @@ class ControlCore:
         lag_s = t_now - t
         diag["latency_ms"] = 1e3 * lag_s
         t_act = t_now + self.command_latency_s
-        seen_now = (target_eta, occluders)
         target_eta, occluders = self._predict_all(target_eta, target_w, occluders, t, t_act)
         diag["predicted_ms"] = 1e3 * (t_act - t)
 
         # Nominal input.
         mpc_ms = None
         if self.mpc_runner is not None:
-            t_plan = t_act + self._plan_wait_s()
-            m_eta, m_occ = self._predict_all(seen_now[0], target_w, seen_now[1], t, t_plan)
+            t_plan = t_act + self._plan_wait_s()  # continue from the CBF's prediction: one pass, not two
+            m_eta, m_occ = self._predict_all(target_eta, target_w, occluders, t_act, t_plan)
             mpc_ms = self._update_mpc(t, t_now, m_eta, target_w, m_occ, flags, diag)
             v_nom = self._v_mpc
         else:
