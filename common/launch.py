@@ -17,6 +17,7 @@ import importlib.util
 import json
 import logging
 import math
+import shlex
 import signal
 import sys
 import tempfile
@@ -70,6 +71,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=("rendered", "synthetic"), default="synthetic")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
+    parser.add_argument(
+        "--images",
+        action="store_true",
+        help="rendered perception: the edge publishes its frames (JPEG, half size) and the recording keeps them",
+    )
+    parser.add_argument(
+        "--record-args",
+        default="",
+        metavar="ARGS",
+        help="more `sightline record` flags, e.g. '--snapshot 3' or '--split-duration 60' (with --record)",
+    )
     parser.add_argument("--summary", metavar="FILE.json", help="write the run summary here")
     parser.add_argument("--robot-id", default="fr3", help="robot namespace sightline/<robot-id>/...")
     parser.add_argument(
@@ -113,6 +125,10 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         seed=args.seed,
         rig=args.rig,
         transport=args.transport,
+        extra_args={
+            **({"perception": ["--publish-images"]} if args.images else {}),
+            **({"record": shlex.split(args.record_args)} if args.record_args else {}),
+        },
     )
 
 
@@ -326,7 +342,9 @@ def run(args: argparse.Namespace) -> int:
     if any(v.get("n") for v in lat.values()):
         print(
             "  latency p50/p99 [ms]: "
-            + ", ".join(f"{k.replace('_to_', '->')} {_fmt(v['p50'])}/{_fmt(v['p99'])}" for k, v in lat.items())
+            + ", ".join(
+                f"{k.replace('_to_', '->')} {_fmt(v['p50'])}/{_fmt(v['p99'])}" for k, v in lat.items()
+            )
         )
     if summary.get("final_camera_speed_mps") is not None:
         print(

@@ -8,6 +8,7 @@ comments; documented for users in docs/scenarios.md. Shipped scenarios live in `
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import tomllib
@@ -16,7 +17,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.camera import CameraIntrinsics
+from common.camera import DISTORTION_LENGTHS, CameraIntrinsics
 from common.errors import ScenarioError
 from common.rig import RigSpec, rig_preset, rig_problems, rig_with_preset
 
@@ -33,9 +34,12 @@ class CameraSpec:
     width: int = 1280  # [px]
     height: int = 720  # [px]
     rate_hz: float = 30.0  # camera frame rate [Hz]
+    # lens distortion, OpenCV model (k1, k2, p1, p2[, k3, ...]) []; the renderer applies it, the edge
+    # undistorts the corners; empty or all zero: a pinhole camera
+    distortion: tuple[float, ...] = ()
 
     def intrinsics(self) -> CameraIntrinsics:
-        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+        return CameraIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.distortion)
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,9 @@ class RobotSpec:
     max_linear_speed: float = 0.5  # commands faster than this are rejected [m/s]
     max_angular_speed: float = 1.5  # [rad/s]
     gain: float = 20.0  # Cartesian velocity-error gain K (times identity) [1/s]
+    # hand-eye: T_flange_cam as (x, y, z [m], roll, pitch, yaw [deg]), R = Rz Ry Rx; empty: the built-in
+    # D435i bracket of the simulated arm (robot_sim/model.py). The sim and the FR3 driver both use it.
+    camera_mount: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -97,9 +104,19 @@ class EstimatorSpec:
     process_noise: float = 0.05  # std of point acceleration [m/s^2]
     pixel_noise: float = 0.5  # measurement std [px]
     depth_noise: float = 0.01  # measurement std [m]
-    occluder_keep_s: float = 1.0  # an unseen occluder is predicted this long, then dropped [s]
     target_timeout_s: float = 0.5  # a lost target is predicted this long, then zero velocity [s]
     stale_frame_s: float = 0.2  # frames older than this on arrival are dropped [s]
+
+
+@dataclass(frozen=True)
+class ObjectMapSpec:
+    """Object permanence (control_host/object_map.py): unseen tags kept in 3D, and when to forget them."""
+
+    forget_after_frames: int = 15  # an occluder in view, uncovered and undetected this many frames is dropped
+    moving_keep_s: float = 3.0  # an unseen moving occluder is dropped after this [s]
+    static_speed: float = 0.005  # estimated world speed below which a tag is static [m/s]
+    accel_std: float = 0.02  # white acceleration of the world constant-velocity filter [m/s^2]
+    uncertainty_sigmas: float = 2.0  # an unseen moving tag's polygon is widened by this many position stds
 
 
 @dataclass(frozen=True)
@@ -119,6 +136,7 @@ class ControlSpec:
     mpc: MpcSpec = field(default_factory=MpcSpec)
     cbf: CbfSpec = field(default_factory=CbfSpec)
     estimator: EstimatorSpec = field(default_factory=EstimatorSpec)
+    object_map: ObjectMapSpec = field(default_factory=ObjectMapSpec)
     ibvs: IbvsSpec = field(default_factory=IbvsSpec)
 
 
@@ -197,12 +215,19 @@ def _check(obj, path: str, source: str) -> None:
         for k in ("fx", "fy", "width", "height", "rate_hz"):
             if getattr(obj, k) <= 0:
                 bad(k, "must be > 0")
+        if len(obj.distortion) not in DISTORTION_LENGTHS:
+            bad(
+                "distortion",
+                f"needs {', '.join(map(str, DISTORTION_LENGTHS[1:]))} coefficients (k1, k2, p1, p2, k3, ...)",
+            )
     elif isinstance(obj, RobotSpec):
         if len(obj.q0) != 7:
             bad("q0", f"needs 7 joint angles, got {len(obj.q0)}")
         for k in ("watchdog_s", "max_linear_speed", "max_angular_speed", "gain"):
             if getattr(obj, k) <= 0:
                 bad(k, "must be > 0")
+        if len(obj.camera_mount) not in (0, 6):
+            bad("camera_mount", "needs 6 numbers: x, y, z [m], roll, pitch, yaw [deg] (or none)")
     elif isinstance(obj, MotionSpec):
         if obj.type not in MOTION_TYPES:
             bad("type", f"must be one of {', '.join(MOTION_TYPES)}, got {obj.type!r}")
@@ -242,6 +267,12 @@ def _check(obj, path: str, source: str) -> None:
             bad("W", "W and margin must be >= 0")
         if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
             bad("v_max", "needs 6 positive bounds")
+    elif isinstance(obj, ObjectMapSpec):
+        if obj.forget_after_frames < 1:
+            bad("forget_after_frames", "must be >= 1")
+        for k in ("moving_keep_s", "static_speed", "accel_std", "uncertainty_sigmas"):
+            if not getattr(obj, k) > 0:
+                bad(k, "must be > 0")
     elif isinstance(obj, ControlSpec):
         if obj.d_min_px <= 0:
             bad("d_min_px", "must be > 0")
@@ -314,6 +345,23 @@ def _build(cls, data: dict, path: str, source: str):
     obj = rig_with_preset(kwargs) if cls is RigSpec else cls(**kwargs)
     _check(obj, path, source)
     return obj
+
+
+# keys that older versions wrote and that mean nothing now: dropped from *recorded* scenarios (bag metadata),
+# still rejected in scenario files (a user setting one must learn that it is gone)
+RETIRED_KEYS = (("control", "estimator", "occluder_keep_s"),)  # replaced by [control.object_map] (issue 16)
+
+
+def drop_retired_keys(data: dict) -> dict:
+    """A copy of a parsed scenario mapping without the :data:`RETIRED_KEYS` (for recorded scenarios)."""
+    out = copy.deepcopy(data)
+    for path in RETIRED_KEYS:
+        node = out
+        for part in path[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(path[-1], None)
+    return out
 
 
 def scenario_from_dict(data: dict, source: str = "") -> Scenario:

@@ -6,9 +6,13 @@ Per frame (30 Hz), in this order:
      from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
   3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame (the
      commands sent, taking effect ``[rig] command_latency_s`` after they were sent and followed by the
-     velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame.
-     Occluders are matched by tag ID; an unseen one is kept on its prediction for
-     ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
+     velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame
+     (their point velocities w). Every detection is also anchored in the world
+     frame in the object map (control_host/object_map.py) through the frame's camera pose (robot/state,
+     control_host/camera_pose.py; dead-reckoned with V(k-1) when none is given). An unseen tag is the
+     map's re-projection through the current pose; an unseen occluder stays until the map's forget rule
+     drops it (in view, uncovered, undetected for ``forget_after_frames``; moving: ``moving_keep_s``);
+     a lost target is predicted for ``target_timeout_s``, then the output is zero;
   4. delay compensation: the frame is from its capture instant, "now" is later (the edge's latency), the
      command acts later still. The CBF gets the features predicted (eq. 5, the modelled twist) to
      now + command latency; the MPC to the instant its plan is first used (now + the solve time rounded up
@@ -22,6 +26,8 @@ Per frame (30 Hz), in this order:
 
 The controller knows the scenario "as believed": its intrinsics carry the rig's seeded calibration error
 (``believed_scenario``); the truth is only in the robot and the monitor.
+A frame in which the target's (or an occluder's) id appears twice is ambiguous: zero twist, flagged
+``duplicate_target`` (``duplicate_occluder:<id>``), counted (``duplicate_frames``), logged.
 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
@@ -33,9 +39,11 @@ MPC result a frame sees depends on wall-clock solve time).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -44,9 +52,12 @@ import numpy as np
 from common.features_wire import TagRecord, corner_depths
 from common.rig import controller_intrinsics, mpc_solve_s
 from common.scenario import Scenario
+from control_host.camera_pose import CameraPose, advance
 from control_host.command_timeline import CommandTimeline
 from control_host.ibvs import Ibvs
+from control_host.object_map import ObjectMap
 
+log = logging.getLogger("sightline.control")
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 _USES_MPC = {"hierarchical", "mpc"}
 _USES_CBF = {"hierarchical", "ibvs-cbf"}
@@ -69,6 +80,12 @@ def build_tracker(scenario: Scenario):
     from control_host.estimation import TagTracker
 
     return TagTracker(scenario.intrinsics, scenario.control.estimator, target_id=scenario.target.id)
+
+
+def build_object_map(scenario: Scenario) -> ObjectMap:
+    """ObjectMap (object permanence in the world frame) with the estimator's measurement noise."""
+    est = scenario.control.estimator
+    return ObjectMap(scenario.intrinsics, scenario.control.object_map, est.pixel_noise, est.depth_noise)
 
 
 def build_cbf(scenario: Scenario):
@@ -219,6 +236,9 @@ class ControlCore:
         self.occluder_ids = tuple(t.id for t in scenario.occluders)
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.tracker = build_tracker(scenario)
+        self.object_map = build_object_map(scenario)
+        self._pose: CameraPose | None = None  # camera pose of the last frame
+        self._pose_is_odometry = False  # the map is anchored in a dead-reckoned frame (no robot/state yet)
         self.cbf = build_cbf(
             scenario
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
@@ -250,6 +270,7 @@ class ControlCore:
         self._solve_times: list[float] = []
         self._mpc_held: list[tuple[float, MpcOutcome]] = []  # lockstep: (exists at [s], outcome), in order
         self._last_t: float | None = None  # capture time of the previous frame [s]
+        self.duplicate_frames = 0  # frames not servoed on: an id it uses appeared twice
 
     # -- public ---------------------------------------------------------------------------------------
     @property
@@ -269,13 +290,21 @@ class ControlCore:
         if self.mpc_runner is not None:
             self.mpc_runner.close()
 
-    def on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def on_frame(
+        self,
+        records: Sequence[TagRecord],
+        capture_ns: int,
+        now_ns: int,
+        camera_pose: CameraPose | None = None,
+    ) -> ControlOutput:
         """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
 
+        ``camera_pose``: the camera's world pose at the capture (``CameraPoseTrack.at(capture_ns)``); None:
+        dead-reckoned from the last one with the last command (diag ``camera_pose_stamp_ns`` = -1).
         Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
         """
         try:
-            return self._on_frame(records, int(capture_ns), int(now_ns))
+            return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose)
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
             diag = {
                 "t": capture_ns * 1e-9,
@@ -295,7 +324,33 @@ class ControlCore:
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
-    def _on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def _frame_pose(self, capture_ns: int, given: CameraPose | None, flags: list[str]) -> CameraPose:
+        """The pose the map uses for this frame (see on_frame); re-anchors a dead-reckoned map once a real
+        pose arrives (x_world = R_real R_odo^T (x_odo - p_odo) + p_real)."""
+        last = self._pose
+        if given is not None:
+            if self._pose_is_odometry and last is not None:
+                odo = self._dead_reckon(last, capture_ns)
+                R = given.R_wc @ odo.R_wc.T
+                self.object_map.reanchor(R, given.p_wc - R @ odo.p_wc)
+            self._pose_is_odometry = False
+            pose = given
+        else:  # not a command flag (the command is as valid): the diag says it (camera_pose_stamp_ns -1)
+            if last is None:
+                self._pose_is_odometry = True
+                pose = CameraPose(np.eye(3), np.zeros(3), capture_ns, -1)
+            else:
+                pose = self._dead_reckon(last, capture_ns)
+        self._pose = pose
+        return pose
+
+    def _dead_reckon(self, last: CameraPose, capture_ns: int) -> CameraPose:
+        R, p = advance(last.R_wc, last.p_wc, self._last_twist, (capture_ns - last.t_ns) * 1e-9)
+        return CameraPose(R, p, capture_ns, -1)
+
+    def _on_frame(
+        self, records: Sequence[TagRecord], capture_ns: int, now_ns: int, camera_pose: CameraPose | None
+    ) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
         diag = {
@@ -315,6 +370,7 @@ class ControlCore:
         diag["seen"] = sorted(meas)
         if bad:
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
+        hold = self._repeated_ids(records, meas, flags, diag)
 
         # Remark 1: propagate with the twist applied over the last period, then correct.
         try:
@@ -325,23 +381,51 @@ class ControlCore:
             self._estimate(t, meas)
         self._last_t = t
 
-        target = self.tracker.get(self.target_id)
-        if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
-            self._mpc_due_s = None  # re-plan as soon as the target is back
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
-        if self.target_id not in meas:
+        # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
+        pose = self._frame_pose(capture_ns, camera_pose, flags)
+        diag["camera_pose_stamp_ns"] = int(pose.source_ns)
+        for tag_id, eta in meas.items():
+            self.object_map.observe(tag_id, eta, pose, t)
+        preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
+        unseen: dict[str, str] = {}
+        diag["unseen"] = unseen
+        if hold:  # an id the control law uses appears twice: which tag is it? Hold still.
+            self._mpc_due_s = None
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
+
+        if self.target_id in meas:
+            target_eta = meas[self.target_id]
+            tr = self.tracker.get(self.target_id)
+            target_w = np.asarray(tr.w, dtype=float)
+        else:
+            pred = preds.get(self.target_id)
+            unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
+            if pred is None or pred.age_s > self.est.target_timeout_s:
+                self._mpc_due_s = None  # re-plan as soon as the target is back
+                return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
             flags.append("target_predicted")
-        target_eta = meas.get(self.target_id, np.asarray(target.eta_bar, dtype=float))
-        target_w = np.asarray(target.w, dtype=float)
+            target_eta, target_w = pred.eta_bar, pred.w  # the 3D prediction through the current pose
 
         occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j in self.occluder_ids:
-            tr = self.tracker.get(j)
-            if tr is None or (j not in meas and tr.age_s > self.est.occluder_keep_s):
+            if j in meas:
+                tr = self.tracker.get(j)
+                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
                 continue
-            if j not in meas:
+            if j not in self.object_map:
+                continue  # never seen
+            pred = preds.get(j)
+            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
+            why = self.object_map.expired(j, t)
+            if why is not None:
+                self.object_map.forget(j, t, why)
+                self.tracker.forget(j)
+                flags.append(f"occluder_forgotten:{j}")
+                continue
+            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
                 flags.append(f"occluder_predicted:{j}")
-            occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
+                occluders[j] = (pred.eta_bar, pred.w)
+        diag["known"] = self.object_map.ids()
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
         # t_now + command latency, the MPC's plan only from the frame after its solve: predict to those
@@ -428,6 +512,28 @@ class ControlCore:
         while self._mpc_held and t_now >= self._mpc_held[0][0] - 1e-9:
             out = self._mpc_held.pop(0)[1]  # the newest plan that exists by now wins
         return out
+
+    def _repeated_ids(self, records: Sequence[TagRecord], meas: dict, flags: list[str], diag: dict) -> bool:
+        """Ids reported more than once in this frame (several physical tags with one id) are ambiguous:
+        they are not measured (removed from ``meas``), flagged ``duplicate_target`` /
+        ``duplicate_occluder:<id>``, counted in ``duplicate_frames``; True if the frame must not be
+        servoed on (the target or an occluder is ambiguous)."""
+        counts = Counter(int(r.tag_id) for r in records)
+        repeated = sorted(i for i, n in counts.items() if n > 1 and i in self.sizes)
+        if not repeated:
+            return False
+        for i in repeated:
+            meas.pop(i, None)
+        diag["duplicate_ids"] = repeated
+        if self.target_id in repeated:
+            flags.append("duplicate_target")
+        flags.extend(f"duplicate_occluder:{j}" for j in repeated if j in self.occluder_ids)
+        self.duplicate_frames += 1
+        if self.duplicate_frames <= 5 or self.duplicate_frames % 100 == 0:
+            log.warning(
+                "frame with repeated tag ids %s (%d so far): holding still", repeated, self.duplicate_frames
+            )
+        return True
 
     def _update_mpc(self, t, t_now, target_eta, target_w, occluders, flags, diag) -> float | None:
         """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""

@@ -1,7 +1,8 @@
 """``sightline control``: the control host service, a thin Zenoh adapter around :class:`ControlCore`.
 
 perception/features (72-byte records + 16-byte attachment) -> ControlCore.on_frame -> control/cmd and
-control/diag. Every start draws a random session id; ``seq`` grows by one per command. A frame that
+control/diag. robot/state (100 Hz) feeds a CameraPoseTrack: each frame gets the camera pose at its capture
+time (the object map's anchor, control_host/object_map.py). Every start draws a random session id; ``seq`` grows by one per command. A frame that
 cannot be decoded is counted by reason (``bad_length``, ``non_finite``, ``unknown_id``, ...), logged
 (rate-limited) and not answered: an undecodable frame never turns into a command.
 
@@ -29,9 +30,11 @@ from common.procs import stop_on_signals
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from control_host.camera_pose import CameraPoseTrack
 from control_host.core import CONTROLLERS, ControlCore
 
 log = logging.getLogger("sightline.control")
+STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,11 +61,14 @@ class ControlNode:
         self.session_id = random.SystemRandom().randrange(1, 2**31)
         self.seq = 0
         self.known_ids = set(core.sizes)
-        self.decoder = FrameDecoder(known_ids=self.known_ids)
+        # repeated ids reach the core, which flags them and holds (ControlCore: duplicate_target)
+        self.decoder = FrameDecoder(known_ids=self.known_ids, allow_duplicates=True)
         self.frames_in = 0
         self.frames_missed = 0  # gaps in the edge's frame_seq (or Zenoh miss notifications)
         self.superseded = 0  # realtime: frames skipped because a newer one was already waiting
         self.commands = 0
+        self.dropped: dict[str, int] = {}  # frames the core dropped, by reason (stale_frame, out_of_order)
+        self._drop_warned = 0.0  # monotonic time of the last drop warning [s]
         self._last_frame_seq: int | None = None
         self._last_capture_ns: int | None = None
         self._last_frame_wall = time.monotonic()
@@ -77,6 +83,8 @@ class ControlNode:
         )
         self.diag_pub = session.declare_publisher(keys.control_diag)
         self.sub, self._miss_listener = self._subscribe(keys.perception_features)
+        self.poses = CameraPoseTrack()
+        self.state_sub = session.declare_subscriber(keys.robot_state, self._on_state)
         self.token = session.liveliness().declare_token(keys.liveliness("control"))
 
     def _subscribe(self, key: str):
@@ -95,6 +103,15 @@ class ControlNode:
         except Exception as exc:  # older zenoh or unstable API missing: the seq gaps still count misses
             log.info("advanced subscriber unavailable (%s); using a plain subscriber", exc)
             return self.session.declare_subscriber(key, on_sample), None
+
+    def _on_state(self, sample) -> None:
+        """robot/state -> camera pose track (malformed states are counted there, never raised)."""
+        try:
+            msg = protocol.unpack(sample.payload.to_bytes())
+        except DecodeError:
+            self.poses.rejected += 1
+            return
+        self.poses.add_state(msg)
 
     def _on_miss(self, miss) -> None:
         self.zenoh_missed += int(miss.nb)
@@ -147,7 +164,11 @@ class ControlNode:
         else:
             received_ns = received_wall_ns or time.time_ns()
             now_ns = time.time_ns()
-        out = self.core.on_frame(records, capture_ns, now_ns)
+        if self.clock == "lockstep" and len(self.poses):  # this capture's state, whatever arrived first
+            self.poses.wait_for(capture_ns, STATE_WAIT_S)
+        out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
+        if not out.publish:
+            self._count_drop(out.flags, (now_ns - capture_ns) * 1e-9)
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
@@ -158,6 +179,23 @@ class ControlNode:
             out.diag["received_ns"] = int(received_ns)
             out.diag["command_ns"] = int(sent_ns)
         self._publish_diag(out.diag)
+
+    def _count_drop(self, flags: tuple[str, ...], age_s: float) -> None:
+        """Count a dropped frame and warn while it happens (the first, then at most once a second)."""
+        reason = flags[0] if flags else "dropped"
+        n = self.dropped[reason] = self.dropped.get(reason, 0) + 1
+        now = time.monotonic()
+        if n > 1 and now - self._drop_warned < 1.0:
+            return
+        self._drop_warned = now
+        hint = ""
+        if reason == "stale_frame":
+            hint = (
+                f" (frame age {age_s:.3f} s > estimator.stale_frame_s {self.core.est.stale_frame_s:g} s; "
+                f"clock {self.clock}: a replay with recorded stamps needs --clock lockstep, "
+                "or replay without --keep-stamps)"
+            )
+        log.warning("dropped %d feature frame(s) as %s so far, %d answered%s", n, reason, self.commands, hint)
 
     def _count_gap(self, frame_seq: int) -> None:
         if self._last_frame_seq is not None and frame_seq > self._last_frame_seq + 1:
@@ -194,12 +232,15 @@ class ControlNode:
             "missed": self.frames_missed,
             "superseded": self.superseded,
             "zenoh_missed": self.zenoh_missed,
+            "states_rejected": self.poses.rejected,
+            "duplicate_frames": self.core.duplicate_frames,
+            **{f"dropped_{k}": v for k, v in self.dropped.items()},
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
         }
         self.diag_pub.put(protocol.pack(body))
 
     def close(self) -> None:
-        for ent in (self._miss_listener, self.sub, self.token, self.cmd_pub, self.diag_pub):
+        for ent in (self._miss_listener, self.sub, self.state_sub, self.token, self.cmd_pub, self.diag_pub):
             try:
                 if ent is not None:
                     ent.undeclare()
@@ -226,11 +267,12 @@ def run(args: argparse.Namespace) -> int:
         node.close()
         session.close()
         log.warning(
-            "control done: frames %d, commands %d, missed %d, superseded %d, rejected %s",
+            "control done: frames %d, commands %d, missed %d, superseded %d, dropped %s, rejected %s",
             node.frames_in,
             node.commands,
             node.frames_missed,
             node.superseded,
+            node.dropped,
             dict(node.decoder.rejected),
         )
     return 0

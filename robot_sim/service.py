@@ -1,4 +1,4 @@
-"""``sightline robot``: the MuJoCo FR3 service over Zenoh.
+"""``sightline robot``: the MuJoCo FR3 service over Zenoh (``--driver franka``: the real FR3, franka_service.py).
 
 Subscribes to ``control/cmd``; publishes ``robot/state`` every 10 ms of sim time (100 Hz),
 ``robot/truth`` every 2 ms (500 Hz), ``robot/world`` once per camera period, ``robot/events``; holds the
@@ -68,6 +68,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
     parser.add_argument(
         "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
+    )
+    parser.add_argument("--driver", choices=("sim", "franka"), default="sim", help="MuJoCo sim or a real FR3")
+    parser.add_argument("--robot-ip", default=None, metavar="IP", help="franka: FCI address of the FR3")
+    parser.add_argument("--dry-run", action="store_true", help="franka: connect and stream state, never move")
+    parser.add_argument(
+        "--dynamics-factor", type=float, default=0.2, help="franka: velocity/acceleration/jerk scale (0..1]"
+    )
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="franka: allow a kernel without PREEMPT_RT (not for motion)",
     )
     add_zenoh_args(parser)
 
@@ -214,6 +225,10 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario = scenario_for_run(args.scenario, args.seed, args.rig)
+    if args.driver == "franka":  # the real arm: same keys, gate and watchdog (robot_sim/franka_service.py)
+        from robot_sim.franka_service import run_franka
+
+        return run_franka(args, scenario)
     if args.duration is not None:
         if not args.duration > 0:
             raise SystemExit("sightline robot: --duration must be > 0")

@@ -156,3 +156,65 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
     assert b.publish and not np.allclose(a.twist, b.twist)
     assert b.diag["predicted_ms"] == pytest.approx(50.0 + 1e3 * SCENARIO.rig.command_latency_s)
     # how well the prediction matches the real arm: tests/test_command_timeline.py
+
+
+def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
+    """Without robot/state the map runs in a dead-reckoned frame (diag says so); when poses arrive it is moved
+    into the world frame: the anchored tag centres then match the scenario's within 1 cm. A target hidden
+    for a few frames is predicted in 3D through the camera motion, within 1 px of its true image."""
+    from control_host.camera_pose import CameraPoseTrack
+
+    sim = Simulation(SCENARIO)
+    pipe = EdgePipeline.from_scenario(SCENARIO, "synthetic")
+    core = ControlCore(SCENARIO, "hierarchical")
+    track = CameraPoseTrack()
+    track.add_state(sim.state_message())
+
+    def on_step(s):
+        if s.steps % 10 == 0:
+            track.add_state(s.state_message())
+
+    for k in range(40):
+        fr = pipe.process(sim.world_message())
+        recs = list(fr.records)
+        pose = track.at(fr.capture_ns) if k >= 20 else None
+        hide = 30 <= k < 36
+        out = core.on_frame(
+            [r for r in recs if not (hide and r.tag_id == 0)], fr.capture_ns, fr.capture_ns, pose
+        )
+        assert (out.diag["camera_pose_stamp_ns"] == -1) == (k < 20)
+        if hide:
+            assert "target_predicted" in out.flags and out.diag["unseen"] == {"0": "missed"}
+            uv, _z, _d = sim.image_truth()
+            pred = core.object_map.predict({}, core._pose, fr.capture_ns * 1e-9, exact=(0,))[0]
+            assert np.abs(pred.eta_bar[:, :2] - uv[0]).max() < 1.0
+        sim.set_command(out.twist)
+        sim.camera_period_step(on_step)
+    core.close()
+    moved = np.linalg.norm(track.at(sim.stamp_ns()).p_wc - core.object_map._objects[1].kf.x[:3, 0])
+    assert moved > 0.2  # sanity: the tag is well away from the camera
+    for tag in SCENARIO.occluders:
+        anchored = core.object_map._objects[tag.id].kf.x[:3, 0]
+        assert np.linalg.norm(anchored - np.asarray(tag.position)) < 0.01, tag.id
+
+
+@pytest.mark.parametrize("controller", ["hierarchical", "ibvs"])
+def test_repeated_target_or_occluder_id_holds_still_then_servoing_resumes(hierarchical_run, controller):
+    inputs, _ = hierarchical_run
+    core = ControlCore(SCENARIO, controller)
+    (recs, cap), (recs2, cap2), (recs3, cap3) = inputs[0], inputs[1], inputs[2]
+    assert np.linalg.norm(core.on_frame(recs, cap, cap).twist) > 0
+    target = next(r for r in recs2 if r.tag_id == SCENARIO.target.id)
+    twin = dataclasses.replace(target, corners=tuple((u + 60.0, v) for u, v in target.corners))
+    out = core.on_frame([*recs2, twin], cap2, cap2)  # a second tag with the target's id
+    assert out.publish and np.array_equal(out.twist, np.zeros(6))
+    assert "duplicate_target" in out.flags and out.diag["duplicate_ids"] == [SCENARIO.target.id]
+    assert core.duplicate_frames == 1 and np.array_equal(core.last_twist, np.zeros(6))
+    occluder = next(r for r in recs3 if r.tag_id != SCENARIO.target.id)
+    out = core.on_frame([*recs3, occluder], cap3, cap3)  # an ambiguous occluder: no safety guarantee
+    assert np.array_equal(out.twist, np.zeros(6)) and f"duplicate_occluder:{occluder.tag_id}" in out.flags
+    assert core.duplicate_frames == 2
+    (recs4, cap4) = inputs[3]
+    out = core.on_frame(recs4, cap4, cap4)  # one target again: servoing resumes
+    assert not any(f.startswith("duplicate") for f in out.flags) and np.linalg.norm(out.twist) > 0
+    core.close()

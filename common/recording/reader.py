@@ -102,9 +102,9 @@ class BagReader:
         md = self.metadata.get(SCENARIO_METADATA)
         if not md or "json" not in md:
             return None
-        from common.scenario import scenario_from_dict
+        from common.scenario import drop_retired_keys, scenario_from_dict
 
-        data = json.loads(md["json"])
+        data = drop_retired_keys(json.loads(md["json"]))  # recorded by an older version
         # a bag recorded before the rig model (common/rig.py) ran the loop without its imperfections
         data.setdefault("rig", {"preset": "ideal"})
         return scenario_from_dict(data, source=f"{self.path}#{SCENARIO_METADATA}")
