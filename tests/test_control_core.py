@@ -164,9 +164,11 @@ def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
     for a few frames is predicted in 3D through the camera motion, within 1 px of its true image."""
     from control_host.camera_pose import CameraPoseTrack
 
-    sim = Simulation(SCENARIO)
-    pipe = EdgePipeline.from_scenario(SCENARIO, "synthetic")
-    core = ControlCore(SCENARIO, "hierarchical")
+    # the map's geometry, so without the rig's calibration error and feature noise (tests/test_rig.py)
+    ideal = SCENARIO.with_rig("ideal")
+    sim = Simulation(ideal)
+    pipe = EdgePipeline.from_scenario(ideal, "synthetic")
+    core = ControlCore(ideal, "hierarchical")
     track = CameraPoseTrack()
     track.add_state(sim.state_message())
 
@@ -201,7 +203,8 @@ def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
 @pytest.mark.parametrize("controller", ["hierarchical", "ibvs"])
 def test_repeated_target_or_occluder_id_holds_still_then_servoing_resumes(hierarchical_run, controller):
     inputs, _ = hierarchical_run
-    core = ControlCore(SCENARIO, controller)
+    # ideal rig: the MPC's plan exists at once (under the hardware rig it acts after its Table I solve time)
+    core = ControlCore(SCENARIO.with_rig("ideal"), controller)
     (recs, cap), (recs2, cap2), (recs3, cap3) = inputs[0], inputs[1], inputs[2]
     assert np.linalg.norm(core.on_frame(recs, cap, cap).twist) > 0
     target = next(r for r in recs2 if r.tag_id == SCENARIO.target.id)
