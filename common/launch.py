@@ -12,6 +12,7 @@ written (see common/monitor.py for the fields).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import logging
@@ -27,11 +28,13 @@ from pathlib import Path
 from common.keys import Keys
 from common.monitor import RunMonitor
 from common.procs import ProcessGroup, sightline_command
-from common.scenario import load_scenario
+from common.rig import RIG_PRESETS
+from common.scenario import scenario_for_run
 from common.transport import build_config, free_tcp_port
 
 log = logging.getLogger("sightline.run")
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
+TRANSPORTS = ("zenoh", "inproc")
 LOOPBACK = "tcp/127.0.0.1:{}"
 
 
@@ -55,6 +58,11 @@ class RunOptions:
     log_dir: str | None = None
     progress: bool | None = None  # None: only on a terminal
     extra_args: dict[str, list[str]] = field(default_factory=dict)  # per-service extra CLI args
+    seed: int | None = None  # run seed (overrides the scenario's; every random draw follows from it)
+    rig: str | None = None  # replace the scenario's [rig] by a preset (hardware | ideal)
+    transport: str = (
+        "zenoh"  # zenoh: separate processes; inproc: one process, lockstep only (common/inproc.py)
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,6 +97,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit of the run [s]")
     parser.add_argument("--log-dir", metavar="DIR", help="service logs (default: a temporary directory)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--seed", type=int, metavar="N", help="run seed (overrides the scenario's seed)")
+    parser.add_argument("--rig", choices=RIG_PRESETS, help="replace the scenario's [rig] by a preset")
+    parser.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default="zenoh",
+        help="zenoh: services as processes over Zenoh; inproc: the same code in one process (lockstep)",
+    )
 
 
 def _options_from_args(args: argparse.Namespace) -> RunOptions:
@@ -106,6 +122,9 @@ def _options_from_args(args: argparse.Namespace) -> RunOptions:
         timeout_s=args.timeout,
         log_dir=args.log_dir,
         progress=False if args.no_progress else None,
+        seed=args.seed,
+        rig=args.rig,
+        transport=args.transport,
         extra_args={
             **({"perception": ["--publish-images"]} if args.images else {}),
             **({"record": shlex.split(args.record_args)} if args.record_args else {}),
@@ -144,9 +163,13 @@ def _wait_alive(session, keys: Keys, services: list[str], timeout_s: float, pg: 
 
 def run_loop(opts: RunOptions) -> dict:
     """Run one scenario end to end; returns the summary (also written to ``opts.summary``)."""
+    if opts.transport == "inproc":
+        from common.inproc import run_inproc
+
+        return run_inproc(opts)
     import zenoh
 
-    scenario = load_scenario(opts.scenario)
+    scenario = scenario_for_run(opts.scenario, opts.seed, opts.rig)
     scen_arg = scenario.source or opts.scenario
     duration = opts.duration or scenario.duration_s
     keys = Keys(opts.robot_id)
@@ -156,11 +179,12 @@ def run_loop(opts: RunOptions) -> dict:
         names.remove("record")
     ports = {n: free_tcp_port() for n in names}
     log_dir = Path(opts.log_dir or tempfile.mkdtemp(prefix="sightline-run-"))
-    common_args = ["--scenario", scen_arg, "--clock", opts.clock]
+    run_args = (["--seed", str(opts.seed)] if opts.seed is not None else []) + (
+        ["--rig", opts.rig] if opts.rig else []
+    )
+    common_args = ["--scenario", scen_arg, "--clock", opts.clock, *run_args]
     argv = {
-        "perception": sightline_command(
-            "perception", ["--scenario", scen_arg, "--pipeline", opts.perception]
-        ),
+        "perception": sightline_command("perception", [*common_args, "--pipeline", opts.perception]),
         "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
         "robot": sightline_command(
             "robot",
@@ -177,6 +201,7 @@ def run_loop(opts: RunOptions) -> dict:
                 opts.record,
                 "--scenario",
                 scen_arg,
+                *run_args,
                 "--meta",
                 f"controller={opts.controller}",
                 "--meta",
@@ -187,7 +212,15 @@ def run_loop(opts: RunOptions) -> dict:
         )
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     wall_limit = opts.timeout_s or (120.0 + 20.0 * duration * (4.0 if opts.perception == "rendered" else 1.0))
-    extra: dict = {"ended_by": None, "services": {}, "log_dir": str(log_dir), "recording": None}
+    extra: dict = {
+        "ended_by": None,
+        "services": {},
+        "log_dir": str(log_dir),
+        "recording": None,
+        "transport": "zenoh",
+        "seed": scenario.seed,
+        "rig": dataclasses.asdict(scenario.rig),
+    }
     conf = build_config(
         "peer",
         [LOOPBACK.format(p) for n, p in ports.items() if n != "monitor"],
@@ -305,6 +338,20 @@ def run(args: argparse.Namespace) -> int:
         f"  final feature error {_fmt(summary['final_feature_error_px'])} px; target detected "
         f"{100 * summary['target_detected_fraction']:.1f} % of frames; dropouts {summary['counts']['dropouts']}"
     )
+    lat = summary.get("latency_ms") or {}
+    if any(v.get("n") for v in lat.values()):
+        print(
+            "  latency p50/p99 [ms]: "
+            + ", ".join(
+                f"{k.replace('_to_', '->')} {_fmt(v['p50'])}/{_fmt(v['p99'])}" for k, v in lat.items()
+            )
+        )
+    if summary.get("final_camera_speed_mps") is not None:
+        print(
+            f"  final camera speed {1e3 * summary['final_camera_speed_mps']:.1f} mm/s; watchdog trips "
+            f"{summary['counts']['watchdog_trips']}; CBF changed the command in "
+            f"{100 * summary.get('cbf_changed_fraction', 0.0):.0f} % of frames"
+        )
     if opts.summary:
         print(f"  summary: {opts.summary}")
     if summary["recording"]:

@@ -18,6 +18,7 @@ import numpy as np
 from common.camera import CameraIntrinsics
 from common.errors import DecodeError
 from common.features_wire import TagRecord
+from common.rig import FeatureNoise, RigSpec
 from common.scenario import PerceptionSpec, Scenario
 from perception_edge.synthetic import synthetic_records
 from perception_edge.world import WorldView, parse_world
@@ -45,6 +46,7 @@ class EdgePipeline:
         known_sizes: Mapping[int, float] | None = None,
         seed: int = 0,
         camera: CameraIntrinsics | None = None,
+        rig: RigSpec | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -52,6 +54,8 @@ class EdgePipeline:
         self.spec = spec or PerceptionSpec()
         self.known_sizes = None if known_sizes is None else {int(k): float(v) for k, v in known_sizes.items()}
         self.rng = np.random.default_rng(seed)
+        # the rig's corner and depth noise, on top of what the detector (or the synthetic truth) gives
+        self.rig_noise = FeatureNoise(rig, seed) if rig is not None else None
         # the edge's camera model (a calibration file, the device); None: the world message's intrinsics
         self.camera = camera
         self.last_image: np.ndarray | None = None  # the last observed image (for the images key)
@@ -74,11 +78,17 @@ class EdgePipeline:
         camera: CameraIntrinsics | None = None,
     ) -> EdgePipeline:
         sizes = {t.id: t.size_m for t in scenario.tags}
-        pipe = cls(mode, scenario.perception, sizes, scenario.seed if seed is None else seed, camera)
+        pipe = cls(
+            mode, scenario.perception, sizes, scenario.seed if seed is None else seed, camera, scenario.rig
+        )
         if pipe.renderer is not None and scenario.intrinsics.distorted:
             # the lens maps take ~0.3-1.2 s to build: at start-up, not on the first (lockstep) frame
             pipe.renderer.lens(scenario.intrinsics)
         return pipe
+
+    def _rig(self, records) -> tuple[TagRecord, ...]:
+        """The rig's corner/depth noise on emulated frames (a real camera's frames bring their own)."""
+        return tuple(records) if self.rig_noise is None else self.rig_noise.apply(records)
 
     def process(self, world) -> FrameResult:
         """World message (bytes, map or WorldView) -> records. Raises DecodeError if malformed."""
@@ -87,12 +97,12 @@ class EdgePipeline:
         if self.mode == "synthetic":
             t0 = time.perf_counter()
             recs = synthetic_records(view, self.spec, self.rng, known)
-            return FrameResult(view.stamp_ns, view.seq, tuple(recs), 0.0, time.perf_counter() - t0)
+            return FrameResult(view.stamp_ns, view.seq, self._rig(recs), 0.0, time.perf_counter() - t0)
         t0 = time.perf_counter()
         image = self.renderer.render(view)
         t1 = time.perf_counter()
         sizes = self.known_sizes if self.known_sizes is not None else {t.tag_id: t.size_m for t in view.tags}
-        recs = self._detect(image, self.camera or view.intrinsics, sizes, view.stamp_ns)
+        recs = self._rig(self._detect(image, self.camera or view.intrinsics, sizes, view.stamp_ns))
         t2 = time.perf_counter()
         self.last_image, self.last_camera = image, view.intrinsics
         return FrameResult(view.stamp_ns, view.seq, recs, t1 - t0, t2 - t1)

@@ -30,8 +30,10 @@ from common.errors import DecodeError, SightlineError, TransportError
 from common.features_wire import encode_attachment, encode_frame
 from common.procs import stop_on_signals
 from common.protocol import now_ns, pack
-from common.scenario import Scenario, load_scenario
+from common.rig import RIG_PRESETS, EdgeLatency
+from common.scenario import Scenario, scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from perception_edge.delay import DelayedPublisher
 from perception_edge.images import ImageOptions, encode_image
 from perception_edge.pipeline import MODES, EdgePipeline
 from perception_edge.sources import Frame, FrameSource, SourceError, open_source, parse_source
@@ -53,10 +55,13 @@ class PerceptionService:
         source: FrameSource | None = None,
         images: ImageOptions | None = None,
         start_wait_s: float = 5.0,
+        delay: DelayedPublisher | None = None,
     ):
         import zenoh
 
         self.session, self.keys, self.pipeline = session, keys, pipeline
+        # rig model: the frame's features go out at capture + glass-to-features latency (perception_edge/delay.py)
+        self.delay = delay or DelayedPublisher(None, "realtime")
         self.diag_period_s = diag_period_s
         self.source = source  # None: frames are rendered from robot/world messages
         self.images = images
@@ -169,7 +174,15 @@ class PerceptionService:
             self._reject("internal_error", repr(exc))
             return
         seq = result.seq if isinstance(payload, Frame) else self.frames  # a camera's own frame index
-        self._pub.put(encode_frame(result.records), attachment=encode_attachment(seq, result.capture_ns))
+        data, capture_ns = encode_frame(result.records), result.capture_ns
+
+        def send(published_ns: int) -> None:
+            self._pub.put(data, attachment=encode_attachment(seq, capture_ns, max(published_ns, capture_ns)))
+
+        if isinstance(payload, Frame):  # a real camera: its latency is real, nothing to model
+            send(now_ns())
+        else:  # emulated frames: published at capture + the rig's glass-to-features latency
+            self.delay.submit(capture_ns, send)
         if self._image_pub is not None and self.frames % self.images.every == 0:
             self._publish_image(result, seq)
         self.frames += 1
@@ -216,6 +229,7 @@ class PerceptionService:
             "frames_dropped": self.frames_dropped,
             "malformed": dict(self.malformed),
             "decode_errors": sum(self.malformed.values()),
+            "publish_late_ms_max": self.delay.max_late_ms,
             "detector": self._detector_counts(),
             # frames in which one tag id was reported more than once (several physical tags)
             "duplicate_id": self._detector_counts().get("duplicate_id_frames", 0),
@@ -257,6 +271,7 @@ class PerceptionService:
 
     def close(self) -> None:
         self._stop.set()
+        self.delay.close()
         with self._cond:
             self._cond.notify()
         for entity in (self._sub, self._token):
@@ -303,7 +318,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME|FILE",
         help="tag ids/sizes and [perception] settings (default: every tag of the world message, default settings)",
     )
-    parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    parser.add_argument(
+        "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="lockstep: the rig's latency only stamps the features; realtime: they really wait",
+    )
     parser.add_argument("--diag-period", type=float, default=1.0, help="perception/diag period [s]")
     parser.add_argument(
         "--threads", type=int, default=1, help="OpenCV threads (1: leave the other core to the robot)"
@@ -370,7 +394,7 @@ def camera_model(args, scenario: Scenario | None, source: FrameSource | None) ->
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    scenario = load_scenario(args.scenario) if args.scenario else None
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig) if args.scenario else None
     kind, _ = parse_source(args.source)
     if kind != "render" and args.pipeline != "rendered":
         raise SourceError(f"--source {args.source}: a camera source needs the rendered (detecting) edge mode")
@@ -408,8 +432,11 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(config_from_args(args))
     except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, ...
         raise TransportError(f"cannot open the Zenoh session: {exc}") from None
+    delay = DelayedPublisher(
+        EdgeLatency(scenario.rig, scenario.seed) if scenario is not None else None, args.clock
+    )
     service = PerceptionService(
-        session, keys, pipeline, args.diag_period, source, images, args.start_wait
+        session, keys, pipeline, args.diag_period, source, images, args.start_wait, delay
     ).start()
     log.info("perception (%s, source %s) up: -> %s", args.pipeline, args.source, keys.perception_features)
     try:

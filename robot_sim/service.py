@@ -10,7 +10,7 @@ Clocks:
   one camera period. No answer in time -> count a dropout and advance anyway with what the robot has
   (the watchdog runs on sim time, so three missing answers stop the robot as in real time).
 - ``realtime``: the sim is paced by the wall clock; commands are applied as they arrive.
-Every stamp is sim time in lockstep, ``time.time_ns()`` in realtime.
+Every stamp is sim time in lockstep; in realtime the wall-clock instant the sim time stands for.
 
 At the end of the scenario (``--duration`` or the scenario's ``duration_s`` of sim time) the service
 publishes a ``finished`` event and exits 0; SIGTERM/SIGINT end it cleanly (event ``stopped``).
@@ -27,7 +27,8 @@ import time
 from common import protocol
 from common.errors import DecodeError
 from common.procs import stop_on_signals
-from common.scenario import load_scenario
+from common.rig import RIG_PRESETS
+from common.scenario import scenario_for_run
 from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from robot_sim.sim import STEP_NS, Simulation
 
@@ -35,6 +36,9 @@ log = logging.getLogger("sightline.robot")
 TRUTH_EVERY = 2  # physics steps between truth messages (500 Hz)
 STATE_EVERY = 10  # physics steps between state messages (100 Hz)
 MAX_QUEUE = 256  # commands buffered between the Zenoh thread and the sim loop
+# realtime: a sim further behind the wall clock than this skips the difference (counted as a slip), so its
+# stamps never lag the wall clock by more (a starved process must not make every frame look stale)
+MAX_BEHIND_NS = 50_000_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=5.0,
         metavar="S",
         help="wait up to S s of wall time for a subscriber of robot/world before starting",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    parser.add_argument(
+        "--rig", choices=RIG_PRESETS, default=None, help="replace the scenario's [rig] by a preset"
     )
     parser.add_argument("--driver", choices=("sim", "franka"), default="sim", help="MuJoCo sim or a real FR3")
     parser.add_argument("--robot-ip", default=None, metavar="IP", help="franka: FCI address of the FR3")
@@ -93,7 +101,6 @@ class RobotNode:
         self.events_pub = session.declare_publisher(keys.robot_events)
         self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
         self.token = session.liveliness().declare_token(keys.liveliness("robot"))
-        self._answered_stamp: int | None = None
 
     # Zenoh thread: only enqueue
     def _on_cmd(self, sample) -> None:
@@ -130,9 +137,7 @@ class RobotNode:
                 payload = self.commands.get_nowait()
             except queue.Empty:
                 return
-            cmd, _ = self.sim.handle_command(payload)
-            if cmd is not None:
-                self._answered_stamp = cmd.frame_stamp_ns
+            self.sim.receive_command(payload)
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
@@ -166,7 +171,7 @@ class RobotNode:
                 except DecodeError:
                     sim.handle_command(payload)  # counted as malformed
                     continue
-                sim.handle_command(msg)
+                sim.receive_command(msg)  # takes effect command_latency after its stamp (rig model)
                 if msg.get("frame_stamp_ns") == stamp:  # answered (even if the robot rejected it)
                     answered = True
                     break
@@ -180,10 +185,16 @@ class RobotNode:
     def spin_realtime(self) -> None:
         sim = self.sim
         t0 = time.monotonic_ns() - sim.time_ns
+        sim.start_wall_clock()
         self._publish_tick(sim)
         while not sim.finished and not self.stop.is_set():
             self._drain()
             behind = time.monotonic_ns() - t0 - sim.time_ns
+            if behind > MAX_BEHIND_NS:  # starved: skip the lost wall time instead of living in the past
+                slip = behind - STEP_NS
+                t0 += slip
+                sim.slip_wall_clock(slip)
+                behind = STEP_NS
             if behind < STEP_NS:
                 time.sleep(max(STEP_NS - behind, 0) * 1e-9)
                 continue
@@ -213,7 +224,7 @@ class RobotNode:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_for_run(args.scenario, args.seed, args.rig)
     if args.driver == "franka":  # the real arm: same keys, gate and watchdog (robot_sim/franka_service.py)
         from robot_sim.franka_service import run_franka
 

@@ -9,11 +9,14 @@ Usable without Zenoh (tests, benchmarks, offline experiments); robot_sim/service
 
 Time: the sim clock counts physics steps of 1 ms; ``time_ns`` = steps * 1e6. Frame k is due at
 round(k * 1e9 / rate_hz) ns of sim time; ``camera_period_step`` steps until the next one. Message
-stamps (``stamp_ns``) are the sim time in the lockstep clock, wall-clock ``time.time_ns()`` in realtime.
+stamps (``stamp_ns``) are the sim time in the lockstep clock; in realtime the wall-clock instant the sim
+time stands for (``start_wall_clock``). Commands take effect ``[rig] command_latency_s`` after their stamp
+(``receive_command``), realised in the camera frame the robot believes (``[rig] mount_*``).
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 import tempfile
 import time
@@ -22,6 +25,9 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from common import protocol
+from common.errors import DecodeError
+from common.rig import mount_error, twist_through_mount
 from common.scenario import Scenario
 from common.tags import matrix_to_quat
 from robot_sim.controller import ControllerGains, VelocityController
@@ -79,6 +85,18 @@ class Simulation:
         self._kin_step = -1
         self._target_index = self.world.ids.index(0)
         self.duration_ns = int(round(scenario.duration_s * 1e9))
+        # rig model (common/rig.py): a command stamped t reaches the robot at t + command latency, and the
+        # robot realises it in the camera frame it *believes* (hand-eye calibration error)
+        self.command_latency_ns = int(round(scenario.rig.command_latency_s * 1e9))
+        self.mount_error = mount_error(scenario.rig, scenario.seed)
+        self._in_flight: list[tuple[int, int, dict]] = []  # (due stamp_ns, arrival order, message)
+        self._wall_epoch_ns: int | None = None  # realtime: wall time of sim time 0 (start_wall_clock)
+        self.realtime_slips = 0  # realtime: times the sim fell too far behind the wall clock
+        self.realtime_slipped_ns = 0
+        self._arrivals = 0
+        self.last_applied: dict | None = (
+            None  # {seq, stamp_ns, frame_stamp_ns, applied_ns} of the last command
+        )
 
     # --- clocks --------------------------------------------------------------------------------
     @property
@@ -94,7 +112,23 @@ class Simulation:
         return self.time_ns >= self.duration_ns
 
     def stamp_ns(self) -> int:
-        return self.time_ns if self.clock == "lockstep" else time.time_ns()
+        """The stamp of the current sim instant [ns]: sim time (lockstep); realtime: the wall-clock instant
+        it stands for (wall time at the start of pacing + sim time), so a robot that fell behind and
+        catches up stamps, and applies commands at, the instants they belong to."""
+        if self.clock == "lockstep":
+            return self.time_ns
+        return time.time_ns() if self._wall_epoch_ns is None else self._wall_epoch_ns + self.time_ns
+
+    def start_wall_clock(self) -> None:
+        """Realtime: from now on sim time t stands for wall time (now + t - current sim time)."""
+        self._wall_epoch_ns = time.time_ns() - self.time_ns
+
+    def slip_wall_clock(self, slip_ns: int) -> None:
+        """Realtime: the sim could not keep up; ``slip_ns`` of wall time pass without sim time (counted)."""
+        if self._wall_epoch_ns is not None:
+            self._wall_epoch_ns += int(slip_ns)
+        self.realtime_slips += 1
+        self.realtime_slipped_ns += int(slip_ns)
 
     def frame_due_ns(self, k: int) -> int:
         return int(round(k * 1e9 / self.scenario.camera.rate_hz))
@@ -125,11 +159,51 @@ class Simulation:
             return None, reason
         self.last_command = cmd
         self._apply(np.asarray(cmd.twist), self.time_s)
+        self.last_applied = {
+            "seq": cmd.seq,
+            "stamp_ns": cmd.stamp_ns,
+            "frame_stamp_ns": cmd.frame_stamp_ns,
+            "applied_ns": self.stamp_ns(),
+        }
         return cmd, None
+
+    def receive_command(self, payload: bytes | dict) -> None:
+        """A control/cmd message arrived: it takes effect ``command_latency`` after its stamp (at once if
+        that has passed, or if it has no usable stamp: then it is validated, and rejected, right now)."""
+        msg = payload
+        if not isinstance(msg, dict):
+            try:
+                msg = protocol.unpack(payload)
+            except DecodeError:
+                self.handle_command(payload)  # counted as malformed
+                return
+        stamp = msg.get("stamp_ns") if isinstance(msg, dict) else None
+        if not isinstance(msg, dict):
+            self.handle_command(payload)  # not a command map: rejected (bad_field) and counted
+            return
+        if not isinstance(stamp, int) or isinstance(stamp, bool):
+            self.handle_command(msg)
+            return
+        if self.command_latency_ns == 0 and self.clock == "lockstep":
+            self.handle_command(msg)
+            return
+        # realtime: never before its stamp either (a robot catching up applies it at its own instant)
+        due = stamp + self.command_latency_ns
+        if due <= self.stamp_ns():
+            self.handle_command(msg)
+            return
+        self._arrivals += 1
+        bisect.insort(self._in_flight, (due, self._arrivals, msg), key=lambda e: (e[0], e[1]))
+
+    def _deliver_due(self) -> None:
+        now = self.stamp_ns()
+        while self._in_flight and self._in_flight[0][0] <= now:
+            due, _, msg = self._in_flight.pop(0)
+            self.handle_command(msg, now_ns=due)
 
     def _apply(self, twist: np.ndarray, t_s: float) -> None:
         self.watchdog.feed(t_s)
-        self.controller.track(twist)
+        self.controller.track(twist_through_mount(twist, self.mount_error))
 
     def count_dropout(self) -> None:
         self.dropouts += 1
@@ -143,6 +217,8 @@ class Simulation:
         """Advance n physics steps of 1 ms (watchdog checked every step)."""
         m, d, ctl, wd = self.model, self.data, self.controller, self.watchdog
         for _ in range(n):
+            if self._in_flight:
+                self._deliver_due()
             if wd.state == WATCHDOG_OK:
                 if wd.expired(self.time_s):
                     ctl.brake()
@@ -229,6 +305,9 @@ class Simulation:
         c = dict(self.gate.counters)
         c["watchdog_trips"] = self.watchdog.trips
         c["dropouts"] = self.dropouts
+        if self.clock == "realtime":
+            c["realtime_slips"] = self.realtime_slips
+            c["realtime_slipped_ms"] = round(self.realtime_slipped_ns * 1e-6, 3)
         return c
 
     def state_message(self) -> dict:
@@ -246,6 +325,7 @@ class Simulation:
             "applied_twist": ctl.twist_cam.tolist() if tracking else [0.0] * 6,
             "watchdog": self.watchdog.state,
             "counters": self.counters(),
+            "last_command": self.last_applied,
         }
 
 

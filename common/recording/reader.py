@@ -105,6 +105,8 @@ class BagReader:
         from common.scenario import drop_retired_keys, scenario_from_dict
 
         data = drop_retired_keys(json.loads(md["json"]))  # recorded by an older version
+        # a bag recorded before the rig model (common/rig.py) ran the loop without its imperfections
+        data.setdefault("rig", {"preset": "ideal"})
         return scenario_from_dict(data, source=f"{self.path}#{SCENARIO_METADATA}")
 
     def key_for(self, suffix: str) -> str | None:
