@@ -18,6 +18,7 @@ by a process that died (their names carry the owner's pid).
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import shutil
@@ -104,6 +105,7 @@ class NetnsLab:
             for i, role in enumerate(self.roles)
         }
         self._up = False
+        self._rules: dict[str, list[IngressRule]] = {}  # role -> its ingress rules, in order
 
     # ------------------------------------------------------------ lifecycle
     def __enter__(self) -> NetnsLab:
@@ -164,41 +166,114 @@ class NetnsLab:
         any previous rule). ``match`` is an nft expression, e.g. ``udp dport 7448`` or ``ip saddr 10.0.0.2``;
         percent 100 cuts the link.
         """
-        self.set_ingress_rules(role, [(m, percent) for m in ([match] if isinstance(match, str) else match)])
+        matches = [match] if isinstance(match, str) else match
+        self.set_ingress_rules(role, [IngressRule(m, percent) for m in matches])
 
-    def set_ingress_rules(self, role: str, rules: Sequence[tuple[str, float]]) -> None:
-        """Replace ``role``'s ingress table by drop rules ``(nft match, percent)``, evaluated in order."""
+    def set_ingress_rules(self, role: str, rules: Sequence[IngressRule | tuple[str, float]]) -> None:
+        """Replace ``role``'s ingress table by ``rules``, evaluated in order (counters start at 0).
+
+        Each rule counts the packets it matched and, separately, the packets it dropped (see
+        :meth:`ingress_counts`): the proof that an impairment applied to the traffic it was meant for.
+        """
         reason = nft_unavailable_reason()
         if reason:
             raise NetnsError(["nft"], reason)
-        lines = []
-        for match, percent in rules:
-            if not 0.0 <= percent <= 100.0:
-                raise ValueError(f"percent must be in [0, 100], got {percent}")
-            # numgen random mod 10000 < N: loss in steps of 0.01 %
-            threshold = int(round(percent * 100))
-            drop = "drop" if threshold >= 10000 else f"numgen random mod 10000 < {threshold} drop"
-            lines.append(f"    {match} counter {drop}\n")
-        self.clear_ingress_drop(role)
-        rules = "".join(lines)
+        rules = [r if isinstance(r, IngressRule) else IngressRule(*r) for r in rules]
+        body = "".join(f"    {r.nft()}\n" for r in rules)
         script = (
             f"table netdev {self._table()} {{\n"
             f"  chain ingress {{ type filter hook ingress device eth0 priority 0; policy accept;\n"
-            f"{rules}  }}\n}}\n"
+            f"{body}  }}\n}}\n"
         )
+        self.clear_ingress_drop(role)
         self.ns_run(role, ["nft", "-f", "-"], input_text=script)
+        self._rules[role] = rules
 
     def clear_ingress_drop(self, role: str) -> None:
         if shutil.which("nft") is not None:
             self.ns_run(role, ["nft", "delete", "table", "netdev", self._table()], check=False)
+        self._rules.pop(role, None)
+
+    def ingress_counts(self, role: str) -> list[RuleCount]:
+        """Packets each ingress rule of ``role`` matched and dropped so far ([] without rules)."""
+        rules = self._rules.get(role)
+        if not rules:
+            return []
+        p = self.ns_run(role, ["nft", "-j", "list", "table", "netdev", self._table()], check=False)
+        if p.returncode != 0:
+            return []
+        listed = [x["rule"]["expr"] for x in json.loads(p.stdout)["nftables"] if "rule" in x]
+        listed = [e for e in listed if any("counter" in x for x in e)]  # not the accept_rest lines
+        if len(listed) != len(rules):
+            raise NetnsError(["nft", "list"], f"{len(listed)} rules listed, {len(rules)} set")
+        out = []
+        for rule, expr in zip(rules, listed, strict=True):
+            # the first counter sits after the match (packets matched), the last before the drop
+            counters = [e["counter"]["packets"] for e in expr if "counter" in e]
+            out.append(RuleCount(rule, int(counters[0]), int(counters[-1]) if rule.drop_pct > 0 else 0))
+        return out
 
     def dropped_packets(self, role: str) -> int | None:
-        """Packets the ingress rule of ``role`` has dropped so far (None without a rule)."""
-        p = self.ns_run(role, ["nft", "list", "table", "netdev", self._table()], check=False)
-        if p.returncode != 0:
-            return None
-        counts = [int(x) for x in re.findall(r"counter packets (\d+)", p.stdout)]
-        return sum(counts) if counts else None
+        """Packets the ingress rules of ``role`` have dropped so far (None without a rule)."""
+        counts = self.ingress_counts(role)
+        return sum(c.dropped for c in counts) if counts else None
+
+
+@dataclass(frozen=True)
+class IngressRule:
+    """One nftables rule on a host's netdev ingress: drop ``drop_pct`` % of the packets matching ``match``.
+
+    ``match`` is an nft expression (``udp dport 7448``, ``ip saddr 10.0.0.2``); ``name`` says what the
+    rule is for (an nft comment, and the key of its counters in reports); with ``accept_rest`` the
+    packets it matches but does not drop are accepted at once, so later rules never see them.
+    """
+
+    match: str
+    drop_pct: float  # [%], in steps of 0.01 %; 0 only counts, 100 cuts
+    name: str = ""
+    accept_rest: bool = False
+
+    def __post_init__(self):
+        if not 0.0 <= self.drop_pct <= 100.0:
+            raise ValueError(f"drop_pct must be in [0, 100], got {self.drop_pct}")
+        if '"' in self.name:
+            raise ValueError(f"rule name must not contain quotes: {self.name!r}")
+
+    def nft(self) -> str:
+        threshold = int(round(self.drop_pct * 100))  # numgen random mod 10000 < N: N / 100 %
+        if threshold >= 10000:
+            verdict = "counter drop"
+        elif threshold > 0:
+            verdict = f"numgen random mod 10000 < {threshold} counter drop"
+        else:
+            verdict = ""
+        comment = f' comment "{self.name}"' if self.name else ""
+        text = f"{self.match} counter {verdict}{comment}".replace("  ", " ")
+        if self.accept_rest:
+            text += f"\n    {self.match} accept"
+        return text
+
+
+@dataclass(frozen=True)
+class RuleCount:
+    """What one ingress rule did: packets that matched it and packets it dropped."""
+
+    rule: IngressRule
+    matched: int  # [packets]
+    dropped: int  # [packets]
+
+    @property
+    def dropped_pct(self) -> float | None:
+        return round(100.0 * self.dropped / self.matched, 2) if self.matched else None
+
+    def as_dict(self) -> dict:
+        return {
+            "match": self.rule.match,
+            "drop_pct": self.rule.drop_pct,
+            "matched_packets": self.matched,
+            "dropped_packets": self.dropped,
+            "dropped_pct": self.dropped_pct,
+        }
 
 
 def _ns_pids(ns: str) -> list[int]:

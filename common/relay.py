@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import json
 import random
 import selectors
 import signal
 import socket
+import statistics
 import sys
 import threading
 import time
@@ -65,7 +67,8 @@ class UdpRelay:
         self.sel = selectors.DefaultSelector()
         self.sel.register(self.sock, selectors.EVENT_READ, None)
         self._up: dict[tuple[str, int], socket.socket] = {}  # client address -> its upstream socket
-        self._heap: list[tuple[float, int, socket.socket, bytes]] = []
+        self._heap: list[tuple[float, int, socket.socket, bytes, float]] = []  # (due, n, sock, data, arrived)
+        self.held_s: list[float] = []  # per forwarded datagram: arrival -> sent on [s] (the delay it added)
         self._n = 0
         self.cut = False
         self.stats = {"forwarded": 0, "dropped": 0, "duplicated": 0, "reordered": 0, "returned": 0}
@@ -86,7 +89,7 @@ class UdpRelay:
             self.stats["duplicated"] += 1
         for t in copies:
             self._n += 1
-            heapq.heappush(self._heap, (t, self._n, sock, data))
+            heapq.heappush(self._heap, (t, self._n, sock, data, now))
 
     def _upstream_for(self, client: tuple[str, int]) -> socket.socket:
         up = self._up.get(client)
@@ -101,10 +104,11 @@ class UdpRelay:
         while not self._stop.is_set():
             now = time.monotonic()
             while self._heap and self._heap[0][0] <= now:
-                _, _, sock, data = heapq.heappop(self._heap)
+                _, _, sock, data, arrived = heapq.heappop(self._heap)
                 try:
                     sock.send(data)
                     self.stats["forwarded"] += 1
+                    self.held_s.append(time.monotonic() - arrived)
                 except OSError:
                     self.stats["dropped"] += 1
             timeout = 0.05 if not self._heap else max(0.0, self._heap[0][0] - time.monotonic())
@@ -120,6 +124,10 @@ class UdpRelay:
                         self.stats["returned"] += 1
                 except OSError:
                     continue
+
+    def report(self) -> dict:
+        """Counters plus the delay the relay really added: hold time per forwarded datagram [ms]."""
+        return {**self.stats, "held_ms": held_stats_ms(self.held_s)}
 
     def stop(self) -> None:
         self._stop.set()
@@ -190,6 +198,37 @@ class TcpRelay:
         self.server.close()
 
 
+def held_stats_ms(held_s: list[float]) -> dict:
+    """min / p10 / p50 / p90 / max of hold times given in [s], in [ms] (None when nothing was held)."""
+    if not held_s:
+        return {"n": 0, "min": None, "p10": None, "p50": None, "p90": None, "max": None}
+    ms = sorted(1e3 * h for h in held_s)
+    q = statistics.quantiles(ms, n=10, method="inclusive") if len(ms) > 1 else [ms[0]] * 9
+    return {
+        "n": len(ms),
+        "min": round(ms[0], 3),
+        "p10": round(q[0], 3),
+        "p50": round(statistics.median(ms), 3),
+        "p90": round(q[8], 3),
+        "max": round(ms[-1], 3),
+    }
+
+
+def read_report(log_path) -> dict | None:
+    """The ``relay stats`` line a relay process printed on exit (its :meth:`UdpRelay.report`), or None."""
+    try:
+        lines = open(log_path).read().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("relay stats "):
+            try:
+                return json.loads(line[len("relay stats ") :])
+            except ValueError:
+                return None
+    return None
+
+
 def start_in_thread(relay) -> threading.Thread:
     """Run a relay's ``serve`` loop in a daemon thread (tests); stop it with ``relay.stop()``."""
     t = threading.Thread(target=relay.serve, daemon=True)
@@ -227,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         relay.close()
         if isinstance(relay, UdpRelay):
-            print(f"relay stats {relay.stats}", flush=True)
+            print(f"relay stats {json.dumps(relay.report())}", flush=True)
     return 0
 
 

@@ -13,11 +13,20 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from common.netns import NetnsLab, list_lab_namespaces, netns_unavailable_reason, nft_unavailable_reason
+from common.netns import (
+    IngressRule,
+    NetnsLab,
+    list_lab_namespaces,
+    netns_unavailable_reason,
+    nft_unavailable_reason,
+)
+from common.netproof import check_delay, check_jitter, check_loss
+from common.relay import read_report as read_relay_report
 from common.scenario import load_scenario
 
 pytestmark = pytest.mark.netns
@@ -29,20 +38,36 @@ needs_nft = pytest.mark.skipif(_NFT is not None, reason=f"no loss injection: {_N
 
 SENDER = textwrap.dedent(
     """
-    import struct, sys, time, zenoh
+    import json, os, struct, sys, time, zenoh
     from common.transport import build_config
-    conf = build_config("peer", sys.argv[1].split(","), [])
-    conf.insert_json5("transport/unicast/max_links", "2")
+    endpoints, n, ready, go = sys.argv[1].split(","), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    conf = build_config("peer", endpoints, [])
+    conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
                                   reliability=zenoh.Reliability.BEST_EFFORT)
-        deadline = time.monotonic() + 20.0  # wait for the UDP link, else best effort falls back to TCP
-        while len(s.info.links()) < 2 and time.monotonic() < deadline:
+        want_udp = sum(e.startswith("udp/") for e in endpoints)
+        def links():
+            return [(str(lk.dst), str(lk.reliability)) for lk in s.info.links()]
+        def udp_up():
+            return sum(lk.reliability == zenoh.Reliability.BEST_EFFORT for lk in s.info.links()) >= want_udp
+        deadline = time.monotonic() + 20.0
+        while not (len(links()) >= len(endpoints) and udp_up()) and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.5)
-        for i in range(int(sys.argv[2])):
+        if not udp_up():  # never send over a fallback link: the test would measure the wrong path
+            sys.exit(f"the UDP link did not come up in 20 s; links: {links()}")
+        time.sleep(0.3)
+        open(ready, "w").write(json.dumps(links()))
+        deadline = time.monotonic() + 30.0
+        while not os.path.exists(go):  # the test sets the impairment now that the links are up
+            if time.monotonic() > deadline:
+                sys.exit("no go from the test")
+            time.sleep(0.01)
+        for i in range(n):
             pub.put(bytes(288), attachment=struct.pack("<QQ", i, time.time_ns()))
             time.sleep(0.01)
+        if not udp_up():
+            sys.exit(f"the UDP link went down while sending; links: {links()}")
         time.sleep(0.3)
     """
 )
@@ -57,48 +82,83 @@ def lab():
     assert not [ns for ns in list_lab_namespaces() if ns.startswith(f"sightline{lab.owner}-")]
 
 
-def _probe_frames(lab: NetnsLab, tmp_path, n: int, relay_args: list[str] | None) -> list:
-    """Send n frames edge -> probe in the control host (via a relay when given); returns probe rows."""
+@dataclass(frozen=True)
+class ProbeRun:
+    """What one edge -> control-host run of ``n`` frames gave: probe rows, nft counters, relay stats."""
+
+    rows: list  # [(frame_seq, capture_ns, receive_ns)] as the probe in the control host got them
+    counts: dict  # nft rule name -> RuleCount, at the end of the run
+    relay: dict | None  # the relay's exit report (forwarded, held_ms, ...)
+    links: list  # the sender's links when it started sending: [(destination locator, reliability)]
+    n: int
+
+    @property
+    def frames_lost_pct(self) -> float:
+        return 100.0 * (self.n - len({r[0] for r in self.rows})) / self.n
+
+    def latency_ms(self) -> np.ndarray:
+        return np.array([r[2] - r[1] for r in self.rows]) / 1e6
+
+
+def _probe_frames(
+    lab: NetnsLab,
+    tmp_path,
+    n: int,
+    relay_args: list[str] | None = None,
+    links: tuple[str, ...] = ("tcp", "udp"),
+    rules: list[IngressRule] | None = None,
+) -> ProbeRun:
+    """Send n frames edge -> probe in the control host, over ``links`` (via a relay when given).
+
+    ``rules`` (nft, control host ingress) are set once the sender's links are up (a lost handshake
+    would leave the UDP link down for ~10 s: Zenoh retries the endpoint with back-off) and stay for
+    the frames; their counters are read after the last frame.
+    """
     from common.procs import ProcessGroup
 
     c, b = lab.ip("control"), lab.bridge_ip
-    out = tmp_path / "rows.json"
+    out, ready, go = tmp_path / "rows.json", tmp_path / "ready", tmp_path / "go"
+    listen = {"tcp": f"tcp/{c}:7457?rel=1", "udp": f"udp/{c}:7458?rel=0"}
     spec = {
-        "listen": [f"tcp/{c}:7457?rel=1", f"udp/{c}:7458?rel=0"],
+        "listen": [listen[x] for x in links],
         "key": "sightline/fr3/perception/features",
         "alive": "sightline/fr3/alive/netprobe",
         "out": str(out),
     }
-    endpoints = [
-        f"tcp/{c}:7457?rel=1",
-        f"udp/{b}:17458?rel=0" if relay_args is not None else f"udp/{c}:7458?rel=0",
-    ]
+    via = {"tcp": listen["tcp"], "udp": f"udp/{b}:17458?rel=0" if relay_args is not None else listen["udp"]}
+    endpoints = [via[x] for x in links]
+    counts: dict = {}
     with ProcessGroup(tmp_path / "logs") as pg:
         probe = pg.spawn(
             "probe",
             lab.exec_argv("control", [sys.executable, "-m", "common.netcheck", "--probe", json.dumps(spec)]),
         )
         if relay_args is not None:
-            pg.spawn(
-                "relay",
-                [
-                    sys.executable,
-                    "-m",
-                    "common.relay",
-                    "--listen",
-                    f"{b}:17458",
-                    "--upstream",
-                    f"{c}:7458",
-                    *relay_args,
-                ],
-            )
+            relay_argv = [sys.executable, "-m", "common.relay", "--listen", f"{b}:17458", "--upstream"]
+            pg.spawn("relay", [*relay_argv, f"{c}:7458", *relay_args])
         time.sleep(1.0)
         sender = pg.spawn(
-            "sender", lab.exec_argv("edge", [sys.executable, "-c", SENDER, ",".join(endpoints), n])
+            "sender",
+            lab.exec_argv("edge", [sys.executable, "-c", SENDER, ",".join(endpoints), n, ready, go]),
         )
-        sender.popen.wait(timeout=60)
+        try:
+            deadline = time.monotonic() + 40.0
+            while not ready.exists():
+                assert sender.alive(), f"sender exited {sender.returncode()}: {sender.log_tail(3)}"
+                assert time.monotonic() < deadline, "the sender's links did not come up"
+                time.sleep(0.05)
+            if rules:
+                lab.set_ingress_rules("control", rules)
+            go.touch()
+            assert sender.popen.wait(timeout=60) == 0, sender.log_tail(3)
+            counts = {c.rule.name: c for c in lab.ingress_counts("control")}
+        finally:
+            lab.clear_ingress_drop("control")
         probe.stop()
-    return json.loads(out.read_text())
+        if relay_args is not None:
+            pg["relay"].stop()
+    relay = read_relay_report(tmp_path / "logs" / "relay.log") if relay_args is not None else None
+    return ProbeRun(json.loads(out.read_text()), counts, relay, json.loads(ready.read_text()), n)
 
 
 def test_lab_is_removed_even_when_the_body_fails():
@@ -137,36 +197,73 @@ def test_hosts_are_isolated_except_over_the_veth_links(lab):
 
 
 @needs_netns
+@needs_nft  # the counters on the two ports show which link carried the frames
 def test_features_cross_namespaces_over_zenoh_udp(lab, tmp_path):
-    rows = _probe_frames(lab, tmp_path, 100, relay_args=None)
-    seqs = {r[0] for r in rows}
-    assert len(seqs) >= 95
-    lat_ms = np.array([r[2] - r[1] for r in rows]) / 1e6
-    assert np.median(lat_ms) < 10.0
+    """The deploy/ topology (TCP + UDP link): best-effort frames travel on the UDP link, not TCP."""
+    rules = [IngressRule("udp dport 7458", 0.0, "udp"), IngressRule("tcp dport 7457", 0.0, "tcp")]
+    run = _probe_frames(lab, tmp_path, 100, rules=rules)
+    assert len({r[0] for r in run.rows}) >= 95
+    assert np.median(run.latency_ms()) < 10.0
+    assert run.counts["udp"].matched >= 100, run.counts  # one datagram per frame
+    assert run.counts["tcp"].matched < 20, run.counts  # keep-alives and acks only, no frames
 
 
 @needs_netns
 def test_relay_adds_delay_and_jitter(lab, tmp_path):
-    rows = _probe_frames(lab, tmp_path, 150, relay_args=["--delay-ms", "20", "--jitter-ms", "5"])
-    lat_ms = np.array([r[2] - r[1] for r in rows]) / 1e6
-    assert len(rows) >= 140
+    run = _probe_frames(lab, tmp_path, 150, relay_args=["--delay-ms", "20", "--jitter-ms", "5"])
+    lat_ms = run.latency_ms()
+    assert len(run.rows) >= 140
     assert lat_ms.min() >= 14.5  # 20 - 5 ms, minus nothing: the relay never sends early
     assert 18.0 <= np.median(lat_ms) <= 30.0
     assert np.percentile(lat_ms, 90) - np.percentile(lat_ms, 10) >= 4.0  # it jitters
+    # the proof netcheck reports: the relay's own hold times, and the frames arrived through it
+    held = run.relay["held_ms"]
+    assert held["min"] >= 14.9 and 18.0 <= held["p50"] <= 25.0, held
+    assert run.relay["forwarded"] >= len(run.rows), run.relay
+    for check in (
+        check_delay(20.0, held["p50"], float(np.median(lat_ms))),
+        check_jitter(5.0, held["p10"], held["p90"]),
+    ):
+        assert check.ok, check.line
+
+
+def _pinned_loss_rules(lab: NetnsLab, port: int, percent: float) -> list[IngressRule]:
+    """Loss on ``udp dport port`` at the control host; everything else from the edge is dropped, so a
+    frame that reaches the host crossed the loss rule (the edge has one UDP link and no other)."""
+    return [
+        IngressRule(f"udp dport {port}", percent, "feature-loss", accept_rest=True),
+        IngressRule(f"ip saddr {lab.ip('edge')}", 100.0, "edge-other"),
+    ]
 
 
 @needs_netns
 @needs_nft
 def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
-    lab.set_ingress_drop("control", 30.0, "udp dport 7458")
-    try:
-        rows = _probe_frames(lab, tmp_path, 200, relay_args=None)
-        dropped = lab.dropped_packets("control")
-    finally:
-        lab.clear_ingress_drop("control")
-    got = len({r[0] for r in rows}) / 200
-    assert 0.55 <= got <= 0.85, got
-    assert dropped is not None and dropped >= 30
+    # one link only (UDP, no TCP to fall back on), loss switched on once it is up (the handshake is
+    # not resent: before, 3 runs in 4 saw the UDP link stay down and the frames go over TCP, ~99 % arrived)
+    run = _probe_frames(lab, tmp_path, 200, links=("udp",), rules=_pinned_loss_rules(lab, 7458, 30.0))
+    assert [rel for _, rel in run.links] == ["Reliability.BEST_EFFORT"], run.links
+    loss = run.counts["feature-loss"]
+    assert run.counts["edge-other"].matched == 0, run.counts  # nothing came by another path
+    assert loss.matched >= 200, loss  # every frame crossed the rule
+    assert 15.0 <= run.frames_lost_pct <= 45.0, run.frames_lost_pct  # 30 % +- 5 sigma of 200 frames
+    # each lost frame is one dropped datagram (the few others dropped: keep-alives)
+    frames_lost = round(run.frames_lost_pct * run.n / 100)
+    assert frames_lost <= loss.dropped <= frames_lost + 3, (frames_lost, loss)
+    check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
+    assert check.ok, check.line
+
+
+@needs_netns
+@needs_nft
+def test_loss_on_a_port_the_frames_do_not_use_is_reported_as_not_applied(lab, tmp_path):
+    """The proof fails a run whose impairment missed the feature path (here: the wrong port)."""
+    rules = [IngressRule("udp dport 7459", 30.0, "feature-loss")]
+    run = _probe_frames(lab, tmp_path, 100, links=("udp",), rules=rules)
+    loss = run.counts["feature-loss"]
+    assert loss.matched == 0 and run.frames_lost_pct <= 2.0
+    check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
+    assert not check.ok and "not applied" in check.line, check.line
 
 
 # ---------------------------------------------------------------- the loop across namespaced hosts
