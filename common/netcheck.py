@@ -44,8 +44,19 @@ from pathlib import Path
 import numpy as np
 
 from common.keys import Keys
-from common.netns import NetnsError, NetnsLab, netns_unavailable_reason, nft_unavailable_reason
+from common.netns import IngressRule, NetnsError, NetnsLab, netns_unavailable_reason, nft_unavailable_reason
+from common.netproof import (
+    Check,
+    check_cut,
+    check_delay,
+    check_jitter,
+    check_loss,
+    check_path,
+    check_relay_count,
+    failures,
+)
 from common.procs import ProcessGroup, sightline_command
+from common.relay import read_report as read_relay_report
 from common.scenario import load_scenario
 
 log = logging.getLogger("sightline.netcheck")
@@ -361,17 +372,10 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     )
     relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
     zf = ["--robot-id", opts.robot_id]
-    impaired = bool(
-        opts.loss_pct
-        or opts.delay_ms
-        or opts.jitter_ms
-        or opts.reorder_pct
-        or opts.duplicate_pct
-        or opts.cut_after_s is not None
-    )
+    impaired = _impaired(opts)
     tcp_too = not impaired  # the deploy/ topology (TCP + UDP edge -> control) when nothing is impaired
     # impaired: everything from the edge to the control host goes through the relays (src = bridge)
-    rules: list[tuple[str, float]] = [(f"ip saddr {E}", 100.0)] if (impaired and use_nft) else []
+    rules = [IngressRule(f"ip saddr {E}", 100.0, "edge-direct")] if (impaired and use_nft) else []
     probe_out = work / "probe.json"
     scen = ["--scenario", str(scen_file)]
     argv = {
@@ -500,6 +504,8 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "control_restarted_at_s": None,
     }
     cut_ns = killed_ns = None
+    loss_on_ns = time.time_ns()
+    nft_counts: dict = {}
     try:
         with ProcessGroup(work, env=env) as pg:
             for name in ("relay0", "relay1", "probe", "control"):
@@ -520,8 +526,10 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                 dead = "; ".join(f"{d.name} exited {d.returncode()}: {d.log_tail(3)}" for d in pg.dead())
                 raise RuntimeError(f"no liveliness from {missing} (logs in {work}) {dead}")
             if opts.loss_pct and use_nft:  # after the links are up: the run is impaired, the set-up is not
-                rules.append((f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", opts.loss_pct))
+                ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
+                rules.append(IngressRule(ports, opts.loss_pct, "feature-loss"))
                 lab.set_ingress_rules("control", rules)
+            loss_on_ns = time.time_ns()  # frames captured from now on cross the loss rule
             pg.spawn("robot", argv["robot"])
             killed_at = None
             while True:
@@ -567,13 +575,17 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
             }
             pg["probe"].stop()
     finally:
+        # what the rules did (the rules in force at the end: loss, or the cut once it was made)
+        nft_counts = {c.rule.name: c for c in lab.ingress_counts("control")}
         lab.clear_ingress_drop("control")
         summary = monitor.summary({"wall_time_s": time.monotonic() - t0, "duration_s": duration})
         watch.close()
         monitor.close()
         session.close()
     rows = json.loads(probe_out.read_text()) if probe_out.exists() else []
-    relayed = {name: _relay_forwarded(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
+    relays = {name: read_relay_report(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
+    relayed = {name: (r or {}).get("forwarded") for name, r in relays.items()}
+    proof, checks = _prove(opts, loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, rules)
     if opts.clock == "lockstep":  # capture stamps are sim time: keep the counts, not the latencies
         rows = [(seq, 0, 0) for seq, _, _ in rows]
         watch.cmd_latency_ns.clear()
@@ -594,7 +606,13 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
             "reorder_pct": opts.reorder_pct,
             "duplicate_pct": opts.duplicate_pct,
             "cut_after_s": opts.cut_after_s,
+            # what each impairment did, as its injector and the receiving host counted it
+            "proof": proof,
+            "checks": [c.as_dict() for c in checks],
         },
+        "impairment_applied": not failures(checks),
+        "impairment_failures": failures(checks),
+        "nft_dropped_packets": proof.get("nft_dropped_packets"),
         **probe_report(rows),
         "capture_to_command_ms": _ms_stats(watch.cmd_latency_ns),
         **(
@@ -627,6 +645,90 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     return report
 
 
+def _impaired(opts: NetcheckOptions) -> bool:
+    """Whether the feature link is impaired in this run (a control-host kill is not a link impairment)."""
+    return bool(
+        opts.loss_pct
+        or opts.delay_ms
+        or opts.jitter_ms
+        or opts.reorder_pct
+        or opts.duplicate_pct
+        or opts.cut_after_s is not None
+    )
+
+
+def _prove(
+    opts: NetcheckOptions,
+    loss_method: str,
+    rows: list,
+    loss_on_ns: int,
+    cut_ns: int | None,
+    info: dict,
+    nft_counts: dict,
+    relays: dict,
+    rules: list,
+) -> tuple[dict, list[Check]]:
+    """What each requested impairment did (counters of nftables and the relays, the probe's frames)
+    and the checks that it is visible (common.netproof). ``rows`` are the probe's (seq, capture, recv)."""
+    to_probe = relays.get("probe") or {}
+    held = to_probe.get("held_ms") or {}
+    proof: dict = {
+        "nft": {name: c.as_dict() for name, c in nft_counts.items()},
+        # packets the impairment's own rules dropped (not the edge-direct block, which only pins the path)
+        "nft_dropped_packets": (
+            sum(c.dropped for name, c in nft_counts.items() if name != "edge-direct")
+            if len(nft_counts) > 1
+            else None
+        ),
+        "edge_direct_dropped_packets": nft_counts["edge-direct"].dropped
+        if "edge-direct" in nft_counts
+        else None,
+        "relay": relays,
+        "relay_held_ms": held or None,
+    }
+    checks: list[Check] = []
+    if not _impaired(opts):
+        return proof, checks
+    if not info.get("udp_link", True):
+        checks.append(
+            Check("link", False, "the edge's UDP feature link did not come up: nothing was impaired")
+        )
+    if opts.loss_pct:
+        # frames captured once the loss rule was in force (the set-up is not impaired)
+        after = [r for r in rows if r[1] >= loss_on_ns] if opts.clock == "realtime" else rows
+        lost = probe_report(after).get("frames_lost_pct")
+        proof["frames_lost_pct_while_impaired"] = lost
+        if loss_method.startswith("nftables"):
+            c = nft_counts.get("feature-loss")
+            dropped, pct = (c.dropped, c.dropped_pct) if c else (None, None)
+            checks.append(check_loss(opts.loss_pct, lost, dropped, pct, "nftables rule"))
+        else:
+            n = to_probe.get("forwarded", 0) + to_probe.get("dropped", 0)
+            dropped = to_probe.get("dropped")
+            pct = round(100.0 * dropped / n, 2) if dropped is not None and n else None
+            checks.append(check_loss(opts.loss_pct, lost, dropped, pct, "relay"))
+    if opts.delay_ms:
+        latencies = [recv - cap for _, cap, recv in rows] if opts.clock == "realtime" else []
+        p50 = round(float(np.median(latencies)) / 1e6, 3) if latencies else None
+        checks.append(check_delay(opts.delay_ms, held.get("p50"), p50))
+    if opts.jitter_ms:
+        checks.append(check_jitter(opts.jitter_ms, held.get("p10"), held.get("p90")))
+    for name, pct in (("reorder", opts.reorder_pct), ("duplicate", opts.duplicate_pct)):
+        if pct:
+            key = "reordered" if name == "reorder" else "duplicated"
+            checks.append(check_relay_count(name, pct, to_probe.get(key), to_probe.get("forwarded")))
+    if cut_ns is not None:
+        # frames the relay had queued before the cut may still land within its delay
+        grace_ns = int((opts.delay_ms + opts.jitter_ms + 50.0) * 1e6)
+        after_cut = sum(1 for _, _, recv in rows if recv > cut_ns + grace_ns)
+        proof["frames_after_cut"] = after_cut
+        cut = nft_counts.get("cut")
+        checks.append(check_cut(after_cut, cut.dropped if cut else None, info.get("cut_method", "")))
+    if relays.get("probe") is not None or rules:
+        checks.append(check_path(to_probe.get("forwarded"), len({r[0] for r in rows})))
+    return proof, checks
+
+
 def _cut_details(watch: _Watch, cut_ns: int) -> dict:
     """Speed at the cut and when the robot's watchdog went stopping/stopped after it [ms]."""
     before = [s for s in watch.states if s[0] < cut_ns]
@@ -644,16 +746,6 @@ def _cut_details(watch: _Watch, cut_ns: int) -> dict:
     }
 
 
-def _relay_forwarded(log_path: Path) -> int | None:
-    try:
-        for line in reversed(log_path.read_text().splitlines()):
-            if line.startswith("relay stats "):
-                return int(json.loads(line[12:].replace("'", '"'))["forwarded"])
-    except (OSError, ValueError, KeyError):
-        pass
-    return None
-
-
 def _accepted(monitor) -> int:
     return int((monitor.last_state.get("counters") or {}).get("accepted", 0))
 
@@ -665,9 +757,10 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
     ``ip netns exec nft`` calls take 10-50 ms on a loaded machine).
     """
     if use_nft:
+        ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
         lab.set_ingress_rules(
             "control",
-            [(f"ip saddr {edge_ip}", 100.0), (f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}", 100.0)],
+            [IngressRule(f"ip saddr {edge_ip}", 100.0, "edge-direct"), IngressRule(ports, 100.0, "cut")],
         )
     else:
         for name in ("relay0", "relay1"):
@@ -737,7 +830,22 @@ def run(args: argparse.Namespace) -> int:
         if report["robot_stop_after_cut_ms"] is not None or opts.cut_after_s is not None:
             print(f"  robot stopped {report['robot_stop_after_cut_ms']} ms after the cut")
         print(f"  min distance [px]: {report['min_distance_px']} (d_min {report['d_min_px']})")
-    return 0 if report["ended_by"] == "finished" else 1
+        for check in report["impairment"]["checks"]:
+            print(f"  {'ok' if check['ok'] else 'FAILED'}: {check['line']}")
+    return exit_code(report)
+
+
+def exit_code(report: dict) -> int:
+    """0 when the run finished and every requested impairment was visible; else 1, with the reason on
+    stderr (a run whose impairment did not apply proves nothing about the loop under impairment)."""
+    code = 0
+    if report["ended_by"] != "finished":
+        print(f"netcheck: FAILED: the run ended by {report['ended_by']}", file=sys.stderr)
+        code = 1
+    for line in report["impairment_failures"]:
+        print(f"netcheck: FAILED: impairment not applied: {line}", file=sys.stderr)
+        code = 1
+    return code
 
 
 if __name__ == "__main__":

@@ -285,6 +285,7 @@ def test_three_static_hierarchical_across_three_hosts(lab, tmp_path):
         assert d >= r["d_min_px"] - 1.0, (oid, d)
     assert r["final_feature_error_px"] <= 5.0
     assert r["frames_lost"] == 0 and r["dropouts"] == 0
+    assert r["impairment_applied"] and r["impairment"]["checks"] == []  # nothing asked, nothing to prove
 
 
 @needs_netns
@@ -295,6 +296,12 @@ def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
     assert r["udp_link"] and r["direct_path_blocked"]
     assert r["impairment"]["loss_method"] == "nftables netdev ingress"
     assert 4.0 <= r["frames_lost_pct"] <= 18.0, r["frames_lost_pct"]  # the loss really happened
+    # ... and the proof says so: the loss rule dropped ~10 % of what it matched, nothing bypassed it
+    assert r["impairment_applied"], r["impairment_failures"]
+    loss = r["impairment"]["proof"]["nft"]["feature-loss"]
+    assert loss["matched_packets"] >= 1.8 * r["frames_received"], loss  # to the control and the probe
+    assert 5.0 <= loss["dropped_pct"] <= 15.0 and r["nft_dropped_packets"] == loss["dropped_packets"], loss
+    assert [c["impairment"] for c in r["impairment"]["checks"]] == ["loss", "path"]
     for oid, d in r["min_distance_px"].items():
         assert d >= r["d_min_px"] - 2.0, (oid, d)
 
@@ -308,6 +315,10 @@ def test_twenty_ms_delay_with_jitter_keeps_the_margin(lab, tmp_path):
     assert r["relay_forwarded"]["control"] >= 0.9 * r["frames_received"]  # every frame took the relay
     assert r["feature_latency_ms"]["p50"] >= 18.0  # the delay really happened (capture -> control host)
     assert r["capture_to_command_ms"]["p50"] >= 18.0
+    assert r["impairment_applied"], r["impairment_failures"]
+    held = r["impairment"]["proof"]["relay_held_ms"]  # the delay the relay itself added
+    assert held["min"] >= 14.9 and 18.0 <= held["p50"] <= 25.0 and held["p90"] - held["p10"] >= 4.0, held
+    assert [c["impairment"] for c in r["impairment"]["checks"]] == ["delay", "jitter", "path"]
     for oid, d in r["min_distance_px"].items():
         assert d >= r["d_min_px"] - 2.0, (oid, d)
 
@@ -317,6 +328,12 @@ def test_twenty_ms_delay_with_jitter_keeps_the_margin(lab, tmp_path):
 def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
     r = _netcheck(lab, tmp_path, cut_after_s=3.0, duration_s=4.5)
     assert r["cut_at_s"] is not None
+    assert r["impairment_applied"], r["impairment_failures"]
+    assert r["impairment"]["proof"]["frames_after_cut"] == 0
+    if r["cut_method"].startswith("nftables"):  # the cut rule dropped the frames sent after it
+        assert r["nft_dropped_packets"] > 0, r["impairment"]["proof"]["nft"]
+    else:
+        assert r["impairment"]["proof"]["relay"]["probe"]["dropped"] > 0
     assert r["robot_stop_after_cut_ms"] is not None and r["robot_stop_after_cut_ms"] <= 200.0, r
     # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
     timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
