@@ -13,9 +13,14 @@ with the deploy/ profile of its role (``-c deploy/<role>.json5``; explicit ``-l/
 With an impairment the edge reaches the control host over the UDP link only (deploy/ adds a TCP
 link next to it, as here in unimpaired runs), and nftables drops everything the edge sends to the
 control host directly: Zenoh's gossip otherwise tells the edge the control host's own locators and
-it may open a direct TCP link around the relay (seen in this harness: frames unimpaired). The
-report's ``relay_forwarded`` counts show that the frames took the impaired path. Loss is switched on once the links are
-up, so that no link handshake or declaration is lost (a RELIABLE message over UDP is not resent).
+it may open a direct TCP link around the relay (seen in this harness: frames unimpaired). Loss is
+switched on once the links are up, so that no link handshake or declaration is lost (neither is
+resent over UDP; a lost handshake leaves the UDP link down for ~10 s).
+
+Proof: ``report["impairment"]["proof"]`` holds what each injector did (nft matched/dropped packets
+per rule, the relays' counters and hold times, frames lost at the control host while impaired,
+frames after a cut) and ``["checks"]`` one common.netproof check per requested impairment;
+``impairment_applied`` is False when one did not show, and the CLI then exits 1 with the reason.
 
 Impairments of the feature link: ``--loss`` by nftables on the control host's netdev ingress (UDP
 feature ports; without nft: the relay drops instead, reported as ``loss_method``), ``--delay-ms`` /

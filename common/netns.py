@@ -8,7 +8,9 @@ talk over the veth links (each namespace has its own loopback).
 
 Impairments: the kernel here has no netem, so loss is nftables on the **netdev ingress** hook of the
 receiving host's eth0 (dropping on output makes the sender's ``sendto()`` fail with EPERM and Zenoh closes
-the link); delay/jitter/reordering/duplication are the relay's job.
+the link); delay/jitter/reordering/duplication are the relay's job. Each rule (:class:`IngressRule`)
+counts the packets it matched and those it dropped (:meth:`NetnsLab.ingress_counts`): the proof that a
+loss applied to the traffic it was meant for.
 
 Cleanup is unconditional: ``__exit__`` deletes every namespace (which destroys its veth end, hence the
 pair) and the bridge, and kills what still runs inside; :func:`cleanup_stale` removes labs left behind
