@@ -211,8 +211,14 @@ class NetnsLab:
         out = []
         for rule, expr in zip(rules, listed, strict=True):
             # the first counter sits after the match (packets matched), the last before the drop
-            counters = [e["counter"]["packets"] for e in expr if "counter" in e]
-            out.append(RuleCount(rule, int(counters[0]), int(counters[-1]) if rule.drop_pct > 0 else 0))
+            counters = [e["counter"] for e in expr if "counter" in e]
+            matched, dropped = (
+                counters[0],
+                (counters[-1] if rule.drop_pct > 0 else {"packets": 0, "bytes": 0}),
+            )
+            out.append(
+                RuleCount(rule, matched["packets"], dropped["packets"], matched["bytes"], dropped["bytes"])
+            )
         return out
 
     def dropped_packets(self, role: str) -> int | None:
@@ -258,11 +264,17 @@ class IngressRule:
 
 @dataclass(frozen=True)
 class RuleCount:
-    """What one ingress rule did: packets that matched it and packets it dropped."""
+    """What one ingress rule did: packets (and bytes) that matched it, and those it dropped.
+
+    Packets are not frames: a sender that falls behind batches queued messages into one datagram
+    (Zenoh does, express or not, when its tx thread runs late), so compare frames with bytes.
+    """
 
     rule: IngressRule
     matched: int  # [packets]
     dropped: int  # [packets]
+    matched_bytes: int = 0  # [B], IP packets as they arrived
+    dropped_bytes: int = 0  # [B]
 
     @property
     def dropped_pct(self) -> float | None:
@@ -275,6 +287,8 @@ class RuleCount:
             "matched_packets": self.matched,
             "dropped_packets": self.dropped,
             "dropped_pct": self.dropped_pct,
+            "matched_bytes": self.matched_bytes,
+            "dropped_bytes": self.dropped_bytes,
         }
 
 
