@@ -91,6 +91,7 @@ class ProbeRun:
     relay: dict | None  # the relay's exit report (forwarded, held_ms, ...)
     links: list  # the sender's links when it started sending: [(destination locator, reliability)]
     n: int
+    udp_rx: dict  # the control host's kernel UDP counters over the run (RcvbufErrors: datagrams it dropped)
 
     @property
     def frames_lost_pct(self) -> float:
@@ -149,16 +150,25 @@ def _probe_frames(
                 time.sleep(0.05)
             if rules:
                 lab.set_ingress_rules("control", rules)
+            udp_before = _udp_counters(lab, "control")
             go.touch()
             assert sender.popen.wait(timeout=60) == 0, sender.log_tail(3)
             counts = {c.rule.name: c for c in lab.ingress_counts("control")}
+            udp_rx = {k: v - udp_before[k] for k, v in _udp_counters(lab, "control").items()}
         finally:
             lab.clear_ingress_drop("control")
         probe.stop()
         if relay_args is not None:
             pg["relay"].stop()
     relay = read_relay_report(tmp_path / "logs" / "relay.log") if relay_args is not None else None
-    return ProbeRun(json.loads(out.read_text()), counts, relay, json.loads(ready.read_text()), n)
+    return ProbeRun(json.loads(out.read_text()), counts, relay, json.loads(ready.read_text()), n, udp_rx)
+
+
+def _udp_counters(lab: NetnsLab, role: str) -> dict:
+    """The kernel's UDP counters in ``role``'s namespace (/proc/net/snmp, per namespace)."""
+    lines = [x.split() for x in lab.ns_run(role, ["cat", "/proc/net/snmp"]).stdout.splitlines()]
+    names, values = [x for x in lines if x[0] == "Udp:"][:2]
+    return {k: int(v) for k, v in zip(names[1:], values[1:], strict=True)}
 
 
 def test_lab_is_removed_even_when_the_body_fails():
@@ -250,7 +260,8 @@ def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
     # the frames lost are the ones the rule dropped: the rule's byte share (datagrams may carry two
     # frames when the sender runs late under load; keep-alives are a few tens of bytes) in frames
     frames_lost = run.frames_lost_pct * run.n / 100
-    assert abs(frames_lost - run.n * loss.dropped_bytes / loss.matched_bytes) <= 2.0, (frames_lost, loss)
+    expected_lost = run.n * loss.dropped_bytes / loss.matched_bytes
+    assert abs(frames_lost - expected_lost) <= 2.0, (frames_lost, loss, run.udp_rx)
     check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
     assert check.ok, check.line
 
