@@ -44,8 +44,11 @@ SENDER = textwrap.dedent(
     conf = build_config("peer", endpoints, [])
     conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
+        # BLOCK, not the services' DROP: a sender starved of CPU (load ~10 here) otherwise drops frames in
+        # its own tx queue, and the test would count them as network loss (seen: 7 of 200)
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
-                                  reliability=zenoh.Reliability.BEST_EFFORT)
+                                  reliability=zenoh.Reliability.BEST_EFFORT,
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
         want_udp = sum(e.startswith("udp/") for e in endpoints)
         def links():
             return [(str(lk.dst), str(lk.reliability)) for lk in s.info.links()]
@@ -92,6 +95,7 @@ class ProbeRun:
     links: list  # the sender's links when it started sending: [(destination locator, reliability)]
     n: int
     udp_rx: dict  # the control host's kernel UDP counters over the run (RcvbufErrors: datagrams it dropped)
+    udp_tx: dict  # the edge's (OutDatagrams: datagrams that left it)
 
     @property
     def frames_lost_pct(self) -> float:
@@ -150,18 +154,23 @@ def _probe_frames(
                 time.sleep(0.05)
             if rules:
                 lab.set_ingress_rules("control", rules)
-            udp_before = _udp_counters(lab, "control")
+            udp_before = {r: _udp_counters(lab, r) for r in ("control", "edge")}
             go.touch()
             assert sender.popen.wait(timeout=60) == 0, sender.log_tail(3)
             counts = {c.rule.name: c for c in lab.ingress_counts("control")}
-            udp_rx = {k: v - udp_before[k] for k, v in _udp_counters(lab, "control").items()}
+            udp_rx, udp_tx = (
+                {k: v - udp_before[r][k] for k, v in _udp_counters(lab, r).items()}
+                for r in ("control", "edge")
+            )
         finally:
             lab.clear_ingress_drop("control")
         probe.stop()
         if relay_args is not None:
             pg["relay"].stop()
     relay = read_relay_report(tmp_path / "logs" / "relay.log") if relay_args is not None else None
-    return ProbeRun(json.loads(out.read_text()), counts, relay, json.loads(ready.read_text()), n, udp_rx)
+    return ProbeRun(
+        json.loads(out.read_text()), counts, relay, json.loads(ready.read_text()), n, udp_rx, udp_tx
+    )
 
 
 def _udp_counters(lab: NetnsLab, role: str) -> dict:
@@ -261,7 +270,8 @@ def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
     # frames when the sender runs late under load; keep-alives are a few tens of bytes) in frames
     frames_lost = run.frames_lost_pct * run.n / 100
     expected_lost = run.n * loss.dropped_bytes / loss.matched_bytes
-    assert abs(frames_lost - expected_lost) <= 2.0, (frames_lost, loss, run.udp_rx)
+    assert abs(frames_lost - expected_lost) <= 2.0, (frames_lost, loss, run.udp_rx, run.udp_tx)
+    assert run.udp_rx["RcvbufErrors"] == 0, run.udp_rx  # the host's kernel lost none of the others
     check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
     assert check.ok, check.line
 
