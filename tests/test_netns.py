@@ -66,12 +66,22 @@ SENDER = textwrap.dedent(
             if time.monotonic() > deadline:
                 sys.exit("no go from the test")
             time.sleep(0.01)
+        def udp_out():  # datagrams this host's kernel sent (per namespace)
+            rows = [x.split() for x in open("/proc/net/snmp") if x.startswith("Udp:")]
+            return int(rows[1][rows[0].index("OutDatagrams")])
+        out0 = udp_out()
         for i in range(n):
             pub.put(bytes(288), attachment=struct.pack("<QQ", i, time.time_ns()))
             time.sleep(0.01)
         if not udp_up():
             sys.exit(f"the UDP link went down while sending; links: {links()}")
-        time.sleep(0.3)
+        # closing the session drops what Zenoh still queues: under load its tx thread lags the puts by
+        # up to ~1 s (seen: the last 3-8 of 200 frames never left), so wait until every frame is out
+        t = time.monotonic()
+        while udp_out() - out0 < n and time.monotonic() - t < 10.0:
+            time.sleep(0.02)
+        print(f"sent {udp_out() - out0} datagrams for {n} frames; flushed {time.monotonic() - t:.2f} s after the last put")
+        time.sleep(0.1)
     """
 )
 
