@@ -75,13 +75,10 @@ SENDER = textwrap.dedent(
             time.sleep(0.01)
         if not udp_up():
             sys.exit(f"the UDP link went down while sending; links: {links()}")
-        # closing the session drops what Zenoh still queues: under load its tx thread lags the puts by
-        # up to ~1 s (seen: the last 3-8 of 200 frames never left), so wait until every frame is out
-        t = time.monotonic()
-        while udp_out() - out0 < n and time.monotonic() - t < 10.0:
-            time.sleep(0.02)
-        print(f"sent {udp_out() - out0} datagrams for {n} frames; flushed {time.monotonic() - t:.2f} s after the last put")
-        time.sleep(0.1)
+        time.sleep(0.3)
+        # under load ~12 this was 183-200 datagrams for 200 frames (none still queued: waiting 10 s
+        # more sent only keep-alives; no kernel send errors): Zenoh itself did not send the others
+        print(f"the kernel sent {udp_out() - out0} datagrams for {n} frames", flush=True)
     """
 )
 
@@ -233,8 +230,8 @@ def test_features_cross_namespaces_over_zenoh_udp(lab, tmp_path):
     run = _probe_frames(lab, tmp_path, 100, rules=rules)
     assert len({r[0] for r in run.rows}) >= 95
     assert np.median(run.latency_ms()) < 10.0
-    assert run.counts["udp"].matched >= 100, run.counts  # one datagram per frame
-    assert run.counts["tcp"].matched < 20, run.counts  # keep-alives and acks only, no frames
+    assert run.counts["udp"].matched_bytes >= 95 * (288 + 16), run.counts  # the frames
+    assert run.counts["tcp"].matched_bytes < 10 * (288 + 16), run.counts  # keep-alives and acks, no frames
 
 
 @needs_netns
@@ -256,11 +253,15 @@ def test_relay_adds_delay_and_jitter(lab, tmp_path):
         assert check.ok, check.line
 
 
+FRAME_DATAGRAM = "meta length > 300"  # [B] IP length: a frame datagram is ~346 B, keep-alives < 100 B
+
+
 def _pinned_loss_rules(lab: NetnsLab, port: int, percent: float) -> list[IngressRule]:
-    """Loss on ``udp dport port`` at the control host; everything else from the edge is dropped, so a
-    frame that reaches the host crossed the loss rule (the edge has one UDP link and no other)."""
+    """Loss on the frame datagrams to ``udp dport port`` at the control host; everything else from the edge
+    is dropped, so a frame that reaches the host crossed the loss rule (the edge has one UDP link only)."""
     return [
-        IngressRule(f"udp dport {port}", percent, "feature-loss", accept_rest=True),
+        IngressRule(f"udp dport {port} {FRAME_DATAGRAM}", percent, "feature-loss", accept_rest=True),
+        IngressRule(f"udp dport {port}", 0.0, "link-control", accept_rest=True),  # keep-alives
         IngressRule(f"ip saddr {lab.ip('edge')}", 100.0, "edge-other"),
     ]
 
@@ -274,15 +275,17 @@ def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
     assert [rel for _, rel in run.links] == ["Reliability.BEST_EFFORT"], run.links
     loss = run.counts["feature-loss"]
     assert run.counts["edge-other"].matched == 0, run.counts  # nothing came by another path
-    assert loss.matched_bytes >= run.n * (288 + 16), loss  # every frame (payload + attachment) crossed it
-    assert 15.0 <= run.frames_lost_pct <= 45.0, run.frames_lost_pct  # 30 % +- 5 sigma of 200 frames
-    # the frames lost are the ones the rule dropped: the rule's byte share (datagrams may carry two
-    # frames when the sender runs late under load; keep-alives are a few tens of bytes) in frames
-    frames_lost = run.frames_lost_pct * run.n / 100
-    expected_lost = run.n * loss.dropped_bytes / loss.matched_bytes
-    assert abs(frames_lost - expected_lost) <= 2.0, (frames_lost, loss, run.udp_rx, run.udp_tx)
-    assert run.udp_rx["RcvbufErrors"] == 0, run.udp_rx  # the host's kernel lost none of the others
-    check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
+    received = len({r[0] for r in run.rows})
+    # the frames that reached the host's ingress all crossed the rule, and every frame it let through
+    # arrived: the frames lost there are exactly the ones it dropped (one frame per datagram)
+    assert received == loss.matched - loss.dropped, (received, loss, run.udp_rx)
+    assert run.udp_rx["RcvbufErrors"] == 0, run.udp_rx
+    # the edge's Zenoh under load ~12 did not hand 0-17 of the 200 frames to its kernel (UDP
+    # OutDatagrams, no send errors): not network loss, so the fraction is of the frames on the wire
+    assert loss.matched >= 150, (loss, run.udp_tx)  # enough for 30 % +- 4 sigma below
+    lost_pct = 100.0 * (loss.matched - received) / loss.matched
+    assert 15.0 <= lost_pct <= 45.0, lost_pct
+    check = check_loss(30.0, lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
     assert check.ok, check.line
 
 
