@@ -44,8 +44,8 @@ SENDER = textwrap.dedent(
     conf = build_config("peer", endpoints, [])
     conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
-        # BLOCK, not the services' DROP: a sender starved of CPU (load ~10 here) otherwise drops frames in
-        # its own tx queue, and the test would count them as network loss (seen: 7 of 200)
+        # BLOCK, not the services' DROP: a sender starved of CPU waits rather than drops (it still left
+        # up to 17 of 200 frames unsent under load ~12: the loss test counts frames on the wire)
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
                                   reliability=zenoh.Reliability.BEST_EFFORT,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
