@@ -581,7 +581,10 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
             pg["probe"].stop()
     finally:
         # what the rules did (the rules in force at the end: loss, or the cut once it was made)
-        nft_counts = {c.rule.name: c for c in lab.ingress_counts("control")}
+        try:
+            nft_counts = {c.rule.name: c for c in lab.ingress_counts("control")}
+        except NetnsError as exc:  # never hide the run's own error; the proof then fails on no counts
+            log.warning("cannot read the nft counters: %s", exc)
         lab.clear_ingress_drop("control")
         summary = monitor.summary({"wall_time_s": time.monotonic() - t0, "duration_s": duration})
         watch.close()
