@@ -267,6 +267,7 @@ class _Watch:
         self.cmd_sessions: dict[int, tuple[int, int]] = {}  # session -> (first seq, last seq)
         self.cmd_stamps: list[tuple[int, int, int]] = []  # (session, seq, stamp_ns)
         self.zero_cmd_stamps: list[int] = []  # zero commands the control sent because frames stopped
+        self.tracking_cmd_stamps: list[int] = []  # send stamps of commands computed from a frame [ns]
 
         def on_state(sample) -> None:
             try:
@@ -289,6 +290,7 @@ class _Watch:
             with self._lock:
                 if "no_frames" not in (m.get("flags") or []):
                     self.cmd_latency_ns.append(lat)
+                    self.tracking_cmd_stamps.append(int(m["stamp_ns"]))
                 elif not any(abs(float(x)) > 0.0 for x in m.get("twist", [])):
                     self.zero_cmd_stamps.append(int(m["stamp_ns"]))
                 first, _ = self.cmd_sessions.get(sess, (seq, seq))
@@ -745,9 +747,13 @@ def _cut_details(watch: _Watch, cut_ns: int) -> dict:
         if stamp >= cut_ns and state in ("stopping", "stopped") and state not in first:
             first[state] = round((stamp - cut_ns) / 1e6, 1)
     zeros = [t for t in watch.zero_cmd_stamps if t >= cut_ns]
+    late = [t for t in watch.tracking_cmd_stamps if t >= cut_ns]
     return {
         # the control host's own reaction: zero commands once frames have stopped (target_timeout_s)
         "control_zero_after_cut_ms": round((min(zeros) - cut_ns) / 1e6, 1) if zeros else None,
+        # the last command computed from a frame received before the cut, sent after it (a control host
+        # that lags its frames keeps the robot moving this long; the watchdog counts from there)
+        "last_tracking_command_after_cut_ms": round((max(late) - cut_ns) / 1e6, 1) if late else None,
         "speed_at_cut": {"linear_m_s": before[-1][1], "angular_rad_s": before[-1][2]} if before else None,
         "watchdog_stopping_after_cut_ms": first.get("stopping"),
         "watchdog_stopped_after_cut_ms": first.get("stopped"),

@@ -368,7 +368,19 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
         assert r["nft_dropped_packets"] > 0, r["impairment"]["proof"]["nft"]
     else:
         assert r["impairment"]["proof"]["relay"]["probe"]["dropped"] > 0
-    assert r["robot_stop_after_cut_ms"] is not None and r["robot_stop_after_cut_ms"] <= 200.0, r
+    why = {  # what a slow stop comes from: commands the control sent late, or a watchdog that kept tripping
+        k: r.get(k)
+        for k in (
+            "robot_stop_after_cut_ms",
+            "last_tracking_command_after_cut_ms",
+            "watchdog_stopping_after_cut_ms",
+            "watchdog_stopped_after_cut_ms",
+            "watchdog_trips",
+            "commands_rejected",
+            "capture_to_command_ms",
+        )
+    }
+    assert r["robot_stop_after_cut_ms"] is not None and r["robot_stop_after_cut_ms"] <= 200.0, why
     # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
     timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
     assert r["control_zero_after_cut_ms"] is not None
