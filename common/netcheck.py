@@ -596,6 +596,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     relays = {name: read_relay_report(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
     relayed = {name: (r or {}).get("forwarded") for name, r in relays.items()}
     proof, checks = _prove(opts, loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, rules)
+    received_ns = [recv for _, _, recv in rows]  # wall clock at the control host, in every clock mode
     if opts.clock == "lockstep":  # capture stamps are sim time: keep the counts, not the latencies
         rows = [(seq, 0, 0) for seq, _, _ in rows]
         watch.cmd_latency_ns.clear()
@@ -634,7 +635,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "commands_lost": max(0, sent - counts.get("commands_accepted", 0) - rejected) if sent else None,
         "commands_rejected": counts.get("commands_rejected", {}),
         "robot_stop_after_cut_ms": stop_time_ms(watch.states, cut_ns) if cut_ns else None,
-        **(_cut_details(watch, cut_ns) if cut_ns else {}),
+        **(_cut_details(watch, cut_ns, received_ns) if cut_ns else {}),
         "control_sessions": len(watch.cmd_sessions),
         "control_resumed_after_kill_s": watch.resumed_after_s(killed_ns) if killed_ns else None,
         "commands_accepted": counts.get("commands_accepted"),
@@ -739,8 +740,9 @@ def _prove(
     return proof, checks
 
 
-def _cut_details(watch: _Watch, cut_ns: int) -> dict:
-    """Speed at the cut and when the robot's watchdog went stopping/stopped after it [ms]."""
+def _cut_details(watch: _Watch, cut_ns: int, received_ns: list[int]) -> dict:
+    """Speed at the cut and when the robot's watchdog went stopping/stopped after it [ms];
+    ``received_ns``: when the probe in the control host got each frame [ns, wall clock]."""
     before = [s for s in watch.states if s[0] < cut_ns]
     first = {}
     for stamp, state in watch.watchdog:
@@ -748,9 +750,16 @@ def _cut_details(watch: _Watch, cut_ns: int) -> dict:
             first[state] = round((stamp - cut_ns) / 1e6, 1)
     zeros = [t for t in watch.zero_cmd_stamps if t >= cut_ns]
     late = [t for t in watch.tracking_cmd_stamps if t >= cut_ns]
+    last_frame = max((t for t in received_ns if t <= cut_ns), default=None)
     return {
         # the control host's own reaction: zero commands once frames have stopped (target_timeout_s)
         "control_zero_after_cut_ms": round((min(zeros) - cut_ns) / 1e6, 1) if zeros else None,
+        # ... counted as the control host counts it, from the last frame it received (a starved edge
+        # under load sends at irregular intervals: that frame can be 100-250 ms before the cut)
+        "last_frame_before_cut_ms": round((cut_ns - last_frame) / 1e6, 1) if last_frame else None,
+        "control_zero_after_last_frame_ms": (
+            round((min(zeros) - last_frame) / 1e6, 1) if zeros and last_frame else None
+        ),
         # the last command computed from a frame received before the cut, sent after it (a control host
         # that lags its frames keeps the robot moving this long; the watchdog counts from there)
         "last_tracking_command_after_cut_ms": round((max(late) - cut_ns) / 1e6, 1) if late else None,

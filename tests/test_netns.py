@@ -384,8 +384,10 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
     # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
     timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
     assert r["control_zero_after_cut_ms"] is not None
-    # counted from the last frame the control received, up to one frame period (33 ms) before the cut
-    assert timeout_ms - 50.0 <= r["control_zero_after_cut_ms"] <= timeout_ms + 250.0
+    # counted, as the control host counts it, from the last frame it received: one frame period (33 ms)
+    # before the cut on a quiet machine, up to ~235 ms seen under load ~11 (the edge starved of CPU)
+    zero_ms = r["control_zero_after_last_frame_ms"]
+    assert timeout_ms - 50.0 <= zero_ms <= timeout_ms + 250.0, (zero_ms, r["last_frame_before_cut_ms"])
 
 
 @needs_netns
