@@ -5,15 +5,24 @@ Per frame (30 Hz), in this order:
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
      from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
   3. EKF (Remark 1): propagate every tracked tag with the *last command sent* V(k-1), then correct the
-     tags seen in this frame. Occluders are matched by tag ID; an unseen one is kept on its prediction for
-     ``occluder_keep_s``; a lost target is predicted for ``target_timeout_s``, then the output is zero;
+     tags seen in this frame (their point velocities w). Every detection is also anchored in the world
+     frame in the object map (control_host/object_map.py) through the frame's camera pose (robot/state,
+     control_host/camera_pose.py; dead-reckoned with V(k-1) when none is given). An unseen tag is the
+     map's re-projection through the current pose; an unseen occluder stays until the map's forget rule
+     drops it (in view, uncovered, undetected for ``forget_after_frames``; moving: ``moving_keep_s``);
+     a lost target is predicted for ``target_timeout_s``, then the output is zero;
   4. a late frame (realtime: processed after its capture) is predicted to "now" with the twist being
      applied (eq. 5, first order); in lockstep "now" is the capture time and nothing changes;
   5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
   6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
-  7. final guard: any non-finite value -> zero twist + flag; the twist is scaled into the robot's limits.
+  7. final guard: any non-finite value, or a twist outside the robot's limits -> zero twist + flag. The
+     CBF-QP keeps the limits as rows of (37), so the twist sent is the twist it certified; nothing but a
+     stop changes it after the filter.
+
+A frame in which the target's (or an occluder's) id appears twice is ambiguous: zero twist, flagged
+``duplicate_target`` (``duplicate_occluder:<id>``), counted (``duplicate_frames``), logged.
 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
@@ -25,8 +34,10 @@ MPC result a frame sees depends on wall-clock solve time).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -35,12 +46,16 @@ import numpy as np
 from common.camera import feature_rates
 from common.features_wire import TagRecord, corner_depths
 from common.scenario import Scenario
+from control_host.camera_pose import CameraPose, advance
 from control_host.ibvs import Ibvs
+from control_host.object_map import ObjectMap
 
+log = logging.getLogger("sightline.control")
 CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 _USES_MPC = {"hierarchical", "mpc"}
 _USES_CBF = {"hierarchical", "ibvs-cbf"}
 ZERO6 = np.zeros(6)
+ROBOT_LIMIT_FRACTION = 0.98  # commands stay strictly inside the robot's norm limits (it rejects beyond)
 
 
 @dataclass(frozen=True)
@@ -61,12 +76,25 @@ def build_tracker(scenario: Scenario):
     return TagTracker(scenario.intrinsics, scenario.control.estimator, target_id=scenario.target.id)
 
 
+def build_object_map(scenario: Scenario) -> ObjectMap:
+    """ObjectMap (object permanence in the world frame) with the estimator's measurement noise."""
+    est = scenario.control.estimator
+    return ObjectMap(scenario.intrinsics, scenario.control.object_map, est.pixel_noise, est.depth_noise)
+
+
 def build_cbf(scenario: Scenario):
     """CbfFilter (37) from the scenario's CBF spec and d_min."""
     from control_host.cbf import CbfFilter, CbfParams
 
-    ctl = scenario.control
-    params = CbfParams.from_spec(ctl.cbf, ctl.d_min_px, sample_period_s=1.0 / scenario.camera.rate_hz)
+    ctl, robot = scenario.control, scenario.robot
+    params = CbfParams.from_spec(
+        ctl.cbf,
+        ctl.d_min_px,
+        sample_period_s=1.0 / scenario.camera.rate_hz,
+        # the robot's limits as rows of (37), strictly inside what the robot accepts
+        linear_max=ROBOT_LIMIT_FRACTION * robot.max_linear_speed,
+        angular_max=ROBOT_LIMIT_FRACTION * robot.max_angular_speed,
+    )
     return CbfFilter(params, scenario.intrinsics)
 
 
@@ -198,6 +226,9 @@ class ControlCore:
         self.occluder_ids = tuple(t.id for t in scenario.occluders)
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.tracker = build_tracker(scenario)
+        self.object_map = build_object_map(scenario)
+        self._pose: CameraPose | None = None  # camera pose of the last frame
+        self._pose_is_odometry = False  # the map is anchored in a dead-reckoned frame (no robot/state yet)
         self.cbf = build_cbf(
             scenario
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
@@ -212,12 +243,13 @@ class ControlCore:
             else:
                 self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True), threaded=False)
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
-        self._robot_limits = (0.98 * lin, 0.98 * ang)  # stay strictly inside what the robot accepts
+        self._robot_limits = (ROBOT_LIMIT_FRACTION * lin, ROBOT_LIMIT_FRACTION * ang)
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
         self._last_capture_ns: int | None = None
         self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
         self._v_mpc = ZERO6.copy()
         self.frames = 0
+        self.duplicate_frames = 0  # frames not servoed on: an id it uses appeared twice
 
     # -- public ---------------------------------------------------------------------------------------
     @property
@@ -237,13 +269,21 @@ class ControlCore:
         if self.mpc_runner is not None:
             self.mpc_runner.close()
 
-    def on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def on_frame(
+        self,
+        records: Sequence[TagRecord],
+        capture_ns: int,
+        now_ns: int,
+        camera_pose: CameraPose | None = None,
+    ) -> ControlOutput:
         """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
 
+        ``camera_pose``: the camera's world pose at the capture (``CameraPoseTrack.at(capture_ns)``); None:
+        dead-reckoned from the last one with the last command (diag ``camera_pose_stamp_ns`` = -1).
         Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
         """
         try:
-            return self._on_frame(records, int(capture_ns), int(now_ns))
+            return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose)
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
             diag = {
                 "t": capture_ns * 1e-9,
@@ -260,7 +300,33 @@ class ControlCore:
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
-    def _on_frame(self, records: Sequence[TagRecord], capture_ns: int, now_ns: int) -> ControlOutput:
+    def _frame_pose(self, capture_ns: int, given: CameraPose | None, flags: list[str]) -> CameraPose:
+        """The pose the map uses for this frame (see on_frame); re-anchors a dead-reckoned map once a real
+        pose arrives (x_world = R_real R_odo^T (x_odo - p_odo) + p_real)."""
+        last = self._pose
+        if given is not None:
+            if self._pose_is_odometry and last is not None:
+                odo = self._dead_reckon(last, capture_ns)
+                R = given.R_wc @ odo.R_wc.T
+                self.object_map.reanchor(R, given.p_wc - R @ odo.p_wc)
+            self._pose_is_odometry = False
+            pose = given
+        else:  # not a command flag (the command is as valid): the diag says it (camera_pose_stamp_ns -1)
+            if last is None:
+                self._pose_is_odometry = True
+                pose = CameraPose(np.eye(3), np.zeros(3), capture_ns, -1)
+            else:
+                pose = self._dead_reckon(last, capture_ns)
+        self._pose = pose
+        return pose
+
+    def _dead_reckon(self, last: CameraPose, capture_ns: int) -> CameraPose:
+        R, p = advance(last.R_wc, last.p_wc, self._last_twist, (capture_ns - last.t_ns) * 1e-9)
+        return CameraPose(R, p, capture_ns, -1)
+
+    def _on_frame(
+        self, records: Sequence[TagRecord], capture_ns: int, now_ns: int, camera_pose: CameraPose | None
+    ) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
         diag = {
@@ -280,6 +346,7 @@ class ControlCore:
         diag["seen"] = sorted(meas)
         if bad:
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
+        hold = self._repeated_ids(records, meas, flags, diag)
 
         # Remark 1: propagate with the command actually sent over the last period, then correct.
         try:
@@ -289,23 +356,53 @@ class ControlCore:
             self.tracker = build_tracker(self.scenario)
             self._estimate(t, meas)
 
-        target = self.tracker.get(self.target_id)
-        if target is None or (self.target_id not in meas and target.age_s > self.est.target_timeout_s):
-            self._mpc_due_s = None  # re-plan as soon as the target is back
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
-        if self.target_id not in meas:
+        # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
+        pose = self._frame_pose(capture_ns, camera_pose, flags)
+        diag["camera_pose_stamp_ns"] = int(pose.source_ns)
+        for tag_id, eta in meas.items():
+            self.object_map.observe(tag_id, eta, pose, t)
+        preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
+        unseen: dict[str, str] = {}
+        diag["unseen"] = unseen
+        if hold:  # an id the control law uses appears twice: which tag is it? Hold still.
+            self._mpc_due_s = None
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
+
+        if self.target_id in meas:
+            target_eta = meas[self.target_id]
+            tr = self.tracker.get(self.target_id)
+            target_w = np.asarray(tr.w, dtype=float)
+        else:
+            pred = preds.get(self.target_id)
+            unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
+            if pred is None or pred.age_s > self.est.target_timeout_s:
+                self._mpc_due_s = None  # re-plan as soon as the target is back
+                return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
             flags.append("target_predicted")
-        target_eta = meas.get(self.target_id, np.asarray(target.eta_bar, dtype=float))
-        target_w = np.asarray(target.w, dtype=float)
+            target_eta, target_w = pred.eta_bar, pred.w  # the 3D prediction through the current pose
 
         occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
+        w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
         for j in self.occluder_ids:
-            tr = self.tracker.get(j)
-            if tr is None or (j not in meas and tr.age_s > self.est.occluder_keep_s):
+            if j in meas:
+                tr = self.tracker.get(j)
+                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
                 continue
-            if j not in meas:
+            if j not in self.object_map:
+                continue  # never seen
+            pred = preds.get(j)
+            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
+            why = self.object_map.expired(j, t)
+            if why is not None:
+                self.object_map.forget(j, t, why)
+                self.tracker.forget(j)
+                flags.append(f"occluder_forgotten:{j}")
+                continue
+            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
                 flags.append(f"occluder_predicted:{j}")
-            occluders[j] = (meas.get(j, np.asarray(tr.eta_bar, dtype=float)), np.asarray(tr.w, dtype=float))
+                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
+        diag["known"] = self.object_map.ids()
 
         # Late frame (realtime): predict what is used to "now" with the twist being applied (eq. 5).
         lag_s = (now_ns - capture_ns) * 1e-9
@@ -329,7 +426,21 @@ class ControlCore:
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
-            res = self.cbf.filter(v_nom, target_eta, {j: eta for j, (eta, _w) in occluders.items()})
+            from control_host.cbf import PointMotion
+
+            res = self.cbf.filter(
+                v_nom,
+                target_eta,
+                {j: eta for j, (eta, _w) in occluders.items()},
+                # measured tags: the EKF's w_hat and sigma; predicted ones (object map): none, so the
+                # estimated model uses the paper's (0, W) for them
+                target_motion=PointMotion(target_w, w_std[self.target_id])
+                if self.target_id in w_std
+                else None,
+                occluder_motion={
+                    j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
+                },
+            )
             if self.controller in _USES_CBF:  # timing of the filter only where it is in the loop
                 cbf_ms = 1e3 * float(res.solve_time_s)
             diag["h"] = {str(j): float(h) for j, h in res.h.items()}
@@ -366,6 +477,28 @@ class ControlCore:
                 continue
             meas[rec.tag_id] = np.column_stack((corners, depth))
         return meas, bad
+
+    def _repeated_ids(self, records: Sequence[TagRecord], meas: dict, flags: list[str], diag: dict) -> bool:
+        """Ids reported more than once in this frame (several physical tags with one id) are ambiguous:
+        they are not measured (removed from ``meas``), flagged ``duplicate_target`` /
+        ``duplicate_occluder:<id>``, counted in ``duplicate_frames``; True if the frame must not be
+        servoed on (the target or an occluder is ambiguous)."""
+        counts = Counter(int(r.tag_id) for r in records)
+        repeated = sorted(i for i, n in counts.items() if n > 1 and i in self.sizes)
+        if not repeated:
+            return False
+        for i in repeated:
+            meas.pop(i, None)
+        diag["duplicate_ids"] = repeated
+        if self.target_id in repeated:
+            flags.append("duplicate_target")
+        flags.extend(f"duplicate_occluder:{j}" for j in repeated if j in self.occluder_ids)
+        self.duplicate_frames += 1
+        if self.duplicate_frames <= 5 or self.duplicate_frames % 100 == 0:
+            log.warning(
+                "frame with repeated tag ids %s (%d so far): holding still", repeated, self.duplicate_frames
+            )
+        return True
 
     def _update_mpc(self, t, target_eta, target_w, occluders, flags, diag) -> float | None:
         """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""
@@ -404,7 +537,9 @@ class ControlCore:
         if not np.all(np.isfinite(command)):
             command = ZERO6.copy()
             flags.append("nonfinite_output")
-        command = self._into_robot_limits(command, flags)
+        if not self._within_robot_limits(command):
+            command = ZERO6.copy()  # only a stop may change the command after the filter
+            flags.append("robot_limit_stop")
         self._last_twist = command.copy()
         v_nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
         v_cbf = np.where(np.isfinite(v_cbf), v_cbf, 0.0)
@@ -421,10 +556,9 @@ class ControlCore:
         diag.setdefault("active", [])
         return ControlOutput(twist=command, flags=tuple(flags), diag=diag, publish=True)
 
-    def _into_robot_limits(self, twist: np.ndarray, flags: list[str]) -> np.ndarray:
+    def _within_robot_limits(self, twist: np.ndarray) -> bool:
         lin_max, ang_max = self._robot_limits
-        lin, ang = np.linalg.norm(twist[:3]), np.linalg.norm(twist[3:])
-        ratio = max(lin / lin_max, ang / ang_max, 1.0)
-        if ratio > 1.0:
-            flags.append("robot_limit_scaled")
-        return twist / ratio
+        slack = 1.0 + 1e-9  # a QP solution on a vertex of the limit polytope lies on the ball (rounding)
+        return bool(
+            np.linalg.norm(twist[:3]) <= lin_max * slack and np.linalg.norm(twist[3:]) <= ang_max * slack
+        )
