@@ -11,6 +11,8 @@ One run per (scenario, controller, perception), shared by the tests through a mo
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from common.launch import RunOptions, run_loop
@@ -59,7 +61,15 @@ def _margin_report(s: dict) -> str:
 def _assert_complete(s: dict) -> None:
     assert s["ended_by"] == "finished", _margin_report(s)
     assert s["counts"]["dropouts"] == 0, _margin_report(s)
-    assert s["counts"]["frames"] == s["counts"]["commands_accepted"] > 0
+    # every frame is answered and every command that reached the robot before the end was applied; under
+    # the rig model a frame's command acts edge latency + command latency after its capture, so the last
+    # frames' commands are still in flight when the run ends (not applied, not rejected)
+    rig = s["rig"]
+    in_flight_s = rig["edge_latency_s"] + 4.0 * rig["edge_latency_jitter_s"] + rig["command_latency_s"]
+    in_flight = math.ceil(in_flight_s * s["counts"]["frames"] / s["duration_s"])
+    assert s["counts"]["commands"] == s["counts"]["frames"] > 0
+    assert s["counts"]["commands_rejected"] == {}, _margin_report(s)
+    assert s["counts"]["frames"] - in_flight <= s["counts"]["commands_accepted"] <= s["counts"]["frames"]
     assert s["counts"]["truth_samples"] >= 500 * s["duration_s"] * 0.99  # >= 500 Hz of sim time
 
 
