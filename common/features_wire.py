@@ -47,7 +47,7 @@ DECODE_REASONS = (
     "bad_quaternion",  # |q| not 1 within QUAT_NORM_TOL
     "duplicate_id",  # the same tag id twice in one frame (unless allow_duplicates)
     "mixed_capture_time",  # records of one frame with different capture times
-    "bad_attachment",  # attachment missing or not 16 bytes
+    "bad_attachment",  # attachment missing or neither 16 nor 24 bytes
     "capture_mismatch",  # records' capture time differs from the attachment's
 )
 
@@ -208,6 +208,21 @@ def attachment_published_ns(b) -> int | None:
     if len(data) != ATTACHMENT_PUBLISHED_SIZE:
         return None
     return ATTACHMENT_PUBLISHED.unpack(data)[2]
+
+
+def attachment_fields(b) -> tuple[int, int, int | None] | None:
+    """(frame_seq, capture_time_ns, published_ns or None) of a 16- or 24-byte attachment, None if it is
+    neither (no checks beyond the size: for tools that read recorded attachments as they are; a
+    consumer that acts on a frame uses :func:`decode_attachment`)."""
+    try:
+        data = bytes(b)
+    except Exception:
+        return None
+    if len(data) == ATTACHMENT_PUBLISHED_SIZE:
+        return ATTACHMENT_PUBLISHED.unpack(data)
+    if len(data) == ATTACHMENT_SIZE:
+        return (*ATTACHMENT.unpack(data), None)
+    return None
 
 
 def corner_depths(record: TagRecord, size_m: float) -> np.ndarray:

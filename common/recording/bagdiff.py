@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
+from common.features_wire import RECORD, RECORD_SIZE, attachment_fields
 from common.recording.bag import BagMessage, BagReader
 from common.recording.format import FEATURES_SUFFIX, MSGPACK_ENCODING
 from common.recording.keymatch import key_matches
@@ -57,10 +57,13 @@ def leaves(m: BagMessage) -> Iterator[tuple[str, object]]:
                 else:
                     for j, v in enumerate(rec[lo:hi]):
                         yield f"{tag}.{name}[{j}]", v
-        if m.attachment is not None and len(m.attachment) == ATTACHMENT.size:
-            seq, cap = ATTACHMENT.unpack(m.attachment)
+        fields = attachment_fields(m.attachment) if m.attachment is not None else None
+        if fields is not None:
+            seq, cap, published = fields
             yield "attachment.frame_seq", seq
             yield "attachment.capture_time_ns", cap
+            if published is not None:
+                yield "attachment.published_ns", published
         return
     if m.encoding == MSGPACK_ENCODING:
         try:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import msgpack
 
+from common.features_wire import attachment_fields
+
 FEATURES_ENCODING = "sightline.features.v1"
 ATTACHMENT_ENCODING = "sightline.attachment.v1"
 MSGPACK_ENCODING = "msgpack"
@@ -23,7 +25,8 @@ FEATURES_SCHEMA_DOC = (
     "Concatenation of 72-byte little-endian records '<I Q 8f 3f 4f': uint32 tag_id, uint64 "
     "capture_time_ns, float32 corners[4][2] px (TL TR BR BL), float32 position[3] m (camera frame, "
     "OpenCV), float32 quaternion[4] (x,y,z,w) R_camera_tag. Empty = heartbeat. The Zenoh attachment "
-    "'<Q Q' (frame_seq, capture_time_ns) is on the companion channel '<key>#attachment'."
+    "'<Q Q' (frame_seq, capture_time_ns), or '<Q Q Q' with the edge's publish_time_ns appended, is on "
+    "the companion channel '<key>#attachment'."
 )
 ATTACHMENT_SCHEMA_DOC = (
     "The Zenoh attachment bytes of the sample with the same sequence on channel <key> (for feature "
@@ -79,9 +82,8 @@ def scenario_metadata(scenario) -> dict[str, str]:
 def stamp_of(key: str, payload: bytes, attachment: bytes | None) -> int | None:
     """The sender's own time of a message [ns]: msgpack ``stamp_ns`` or the features' capture time."""
     if key.endswith(FEATURES_SUFFIX):
-        if attachment is not None and len(attachment) == 16:
-            return int.from_bytes(attachment[8:16], "little")
-        return None
+        fields = attachment_fields(attachment) if attachment is not None else None
+        return None if fields is None else int(fields[1])
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception:  # not msgpack: no stamp of its own

@@ -19,7 +19,7 @@ import math
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
+from common.features_wire import RECORD, RECORD_SIZE, attachment_fields
 
 TRUTH_DECIMATION = 5  # /foxglove/distances gets every 5th truth sample (500 Hz -> 100 Hz)
 _NUM = {"type": "number"}
@@ -102,9 +102,8 @@ def _features(payload: bytes, attachment: bytes | None) -> dict | None:
                 "position": {"x": _finite(f[10]), "y": _finite(f[11]), "z": _finite(f[12])},
             }
         )
-    seq, capture = (
-        ATTACHMENT.unpack(attachment) if attachment and len(attachment) == ATTACHMENT.size else (None, None)
-    )
+    fields = attachment_fields(attachment) if attachment else None
+    seq, capture = (None, None) if fields is None else fields[:2]
     return {"capture_time_ns": capture, "frame_seq": seq, "tags": tags}
 
 

@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 
 from common.camera import CameraIntrinsics
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
+from common.features_wire import RECORD, RECORD_SIZE, attachment_fields
 
 IMAGE_TOPIC, ANNOTATIONS_TOPIC = "/camera/image", "/camera/annotations"
 FRAME_ID = "camera"
@@ -142,9 +142,10 @@ class ImageViews:
         if prefix not in self._space or len(payload) % RECORD_SIZE:
             return []
         cam, scale = self._space[prefix]
-        if attachment is None or len(attachment) != ATTACHMENT.size:
+        fields = attachment_fields(attachment) if attachment is not None else None
+        if fields is None:
             return []
-        _, capture_ns = ATTACHMENT.unpack(attachment)
+        capture_ns = fields[1]
         ts = _time(capture_ns)
         points, texts = [], []
         for k in range(len(payload) // RECORD_SIZE):

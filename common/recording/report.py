@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import DecodeError
-from common.features_wire import decode_frame
+from common.features_wire import attachment_fields, decode_frame
 from common.recording.bag import BagReader
 from common.recording.summary import bag_scenario, summary_from_bag
 
@@ -78,11 +78,8 @@ def feature_frames(reader: BagReader) -> list[tuple[int, dict]]:
             recs = decode_frame(m.payload)
         except DecodeError:
             continue
-        cap = (
-            int.from_bytes(m.attachment[8:16], "little")
-            if m.attachment and len(m.attachment) == 16
-            else m.publish_time_ns
-        )
+        fields = attachment_fields(m.attachment) if m.attachment else None
+        cap = m.publish_time_ns if fields is None else fields[1]
         out.append((cap, {r.tag_id: r.corners_array for r in recs}))
     return out
 

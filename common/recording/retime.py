@@ -12,7 +12,8 @@ or steps (``reanchor``), so a stamp always says "now" for the sample published n
 stamps are those of the recording divided by ``rate``. What is rewritten (and nothing else):
 
 - feature frames (:data:`FEATURES_ENCODING`): ``capture_time_ns`` of every 72-byte record and of the
-  16-byte attachment (``<Q Q`` = frame_seq, capture_time_ns);
+  attachment, 16 bytes (``<Q Q`` = frame_seq, capture_time_ns) or 24 (``<Q Q Q``, + the edge's
+  ``published_ns``, re-timed too so the host's glass-to-features latency stays the recorded one);
 - msgpack maps: the top-level integer fields of :data:`STAMP_FIELDS`. ``t`` (sim time [s]) and
   ``wall_ns`` (a diagnostic send time) are kept: they are not stamps a consumer checks.
 """
@@ -23,7 +24,7 @@ import struct
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD_SIZE
+from common.features_wire import RECORD_SIZE, attachment_fields, encode_attachment
 from common.recording.format import FEATURES_SUFFIX, MSGPACK_ENCODING
 
 STAMP_FIELDS = ("stamp_ns", "frame_stamp_ns")
@@ -79,7 +80,13 @@ class Retimer:
         return bytes(out)
 
     def _attachment(self, attachment: bytes | None) -> bytes | None:
-        if attachment is None or len(attachment) != ATTACHMENT.size:
+        fields = attachment_fields(attachment) if attachment is not None else None
+        if fields is None:
             return attachment
-        seq, s = ATTACHMENT.unpack(attachment)
-        return ATTACHMENT.pack(seq, max(0, self.stamp(s)))
+        seq, capture, published = fields
+        if published is not None and published < capture:  # malformed: replayed as recorded, rejected there
+            return attachment
+        # both times move by the same monotonic map, so published >= capture still holds
+        return encode_attachment(
+            seq, max(0, self.stamp(capture)), None if published is None else max(0, self.stamp(published))
+        )
