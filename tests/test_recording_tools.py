@@ -16,12 +16,20 @@ import zenoh
 
 from common import cli
 from common.errors import InvalidArgumentError
-from common.features_wire import ATTACHMENT, TagRecord, decode_frame, encode_attachment, encode_frame
+from common.features_wire import (
+    ATTACHMENT,
+    ATTACHMENT_PUBLISHED,
+    TagRecord,
+    attachment_fields,
+    decode_frame,
+    encode_attachment,
+    encode_frame,
+)
 from common.keys import Keys
 from common.recording.bag import BagReader, BagWriter
 from common.recording.bagdiff import diff_bags
 from common.recording.bagedit import filter_bag, merge_bags
-from common.recording.format import FEATURES_ENCODING, MSGPACK_ENCODING
+from common.recording.format import FEATURES_ENCODING, MSGPACK_ENCODING, stamp_of
 from common.recording.replay import Replayer, parse_remap, remap_key
 from common.recording.replay_control import QueryableControl, ReplayControl
 from common.recording.retime import Retimer
@@ -57,6 +65,23 @@ def test_retimer_shifts_every_stamp_by_one_offset():
     fast = Retimer(2.0)
     fast.reanchor(100, 0)
     assert fast.stamp(1_000) == 600  # rate 2: stamps advance with the replay clock
+
+
+def test_retimer_and_stamp_of_read_the_edge_attachment_with_its_publish_time():
+    """The edge sends the 24-byte attachment (capture + publish time, rig model): both stamps are re-timed
+    (the glass-to-features latency stays the recorded 75 ms), and the bag's publish_time is the capture
+    time, as for the 16-byte one."""
+    payload, _ = _frame(1_033_000_000)
+    att = encode_attachment(7, 1_033_000_000, 1_108_000_000)
+    assert len(att) == 24
+    assert stamp_of("sightline/x/perception/features", payload, att) == 1_033_000_000
+    rt = Retimer(1.0)
+    rt.reanchor(5_000_000_000_000, 1_000_000_000)
+    p2, a2 = rt.apply("sightline/x/perception/features", FEATURES_ENCODING, payload, att)
+    assert decode_frame(p2)[0].capture_ns == 5_000_033_000_000
+    assert attachment_fields(a2) == (7, 5_000_033_000_000, 5_000_108_000_000)
+    bad = ATTACHMENT_PUBLISHED.pack(7, 1_033_000_000, 1_000_000_000)  # published before capture
+    assert rt.apply("a/perception/features", FEATURES_ENCODING, payload, bad)[1] == bad  # as recorded
 
 
 def test_remap_robot_id():
