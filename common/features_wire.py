@@ -9,8 +9,9 @@ Record layout (``<I Q 8f 3f 4f``, 72 bytes, no padding), as the paper's UDP data
     float32 quaternion[4]        # R_camera_tag as (x, y, z, w), unit norm
 
 A frame is the concatenation of the records of one image; an empty frame is a valid heartbeat. Each
-Zenoh sample also carries a 16-byte attachment ``<Q Q`` = (frame_seq, capture_time_ns) so that an empty
-frame still says which image it answers.
+Zenoh sample also carries an attachment so that an empty frame still says which image it answers:
+24 bytes ``<Q Q Q`` = (frame_seq, capture_time_ns, published_ns) from the edge (the rig model's
+glass-to-features latency made visible), or 16 bytes ``<Q Q`` without the publish time (accepted).
 
 Decoding never trusts the payload: every failure raises :class:`DecodeError` whose ``reason`` is one
 of :data:`DECODE_REASONS` (a counter key). :class:`FrameDecoder` counts them for a service's diag.

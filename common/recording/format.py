@@ -30,7 +30,8 @@ FEATURES_SCHEMA_DOC = (
 )
 ATTACHMENT_SCHEMA_DOC = (
     "The Zenoh attachment bytes of the sample with the same sequence on channel <key> (for feature "
-    "frames: 16 bytes '<Q Q' = frame_seq, capture_time_ns)."
+    "frames: 24 bytes '<Q Q Q' = frame_seq, capture_time_ns, published_ns, or 16 bytes '<Q Q' without "
+    "published_ns)."
 )
 HEADER_METADATA = "sightline"
 SCENARIO_METADATA = "sightline.scenario"
