@@ -153,17 +153,25 @@ class ObjectMap:
     def __contains__(self, tag_id: int) -> bool:
         return int(tag_id) in self._objects
 
-    def _measurement_cov(self, pose: CameraPose, z: float) -> np.ndarray:
-        """World covariance (3,3) [m^2] of a centroid: pixel noise across the ray, depth noise along it."""
+    def _measurement_cov(self, pose: CameraPose, centroid_cam: np.ndarray) -> np.ndarray:
+        """World covariance (3,3) [m^2] of a centroid X = z d (d = X / z, the ray scaled to unit depth):
+        linearised, dX = dz d + z K^-1 (du, dv, 0), so the depth noise acts **along the ray** (sigma_z^2 d d^T)
+        and the pixel noise across the image axes ((sigma_px z / f)^2 in x and y). An off-axis tag's depth
+        error moves it sideways too (a tag 30 deg off-axis: half the depth error): modelling it along the
+        optical axis instead made a static tag's lateral measurements look 10 sigma apart, and the filter
+        read the depth noise as a velocity of ~0.2 m/s (a static occluder then timed out as moving)."""
+        z = max(float(centroid_cam[2]), 1e-3)
+        d = centroid_cam / z
         lateral = self.pixel_noise * z / self.intr.fx
-        cam = np.diag([lateral**2, lateral**2, self.depth_noise**2])
+        cam = self.depth_noise**2 * np.outer(d, d) + np.diag([lateral**2, lateral**2, 0.0])
         return pose.R_wc @ cam @ pose.R_wc.T + 1e-8 * np.eye(3)
 
     def observe(self, tag_id: int, eta_bar: np.ndarray, pose: CameraPose, t_s: float) -> None:
         """Fuse a detection: eta_bar (4,3) (u [px], v [px], z [m]) at t_s [s] seen from ``pose``."""
         e = np.asarray(eta_bar, dtype=float)
-        world = pose.to_world(self.intr.backproject(e[:, :2], e[:, 2]))
-        R = self._measurement_cov(pose, float(e[:, 2].mean()))
+        cam = self.intr.backproject(e[:, :2], e[:, 2])
+        world = pose.to_world(cam)
+        R = self._measurement_cov(pose, cam.mean(axis=0))
         obj = self._objects.get(int(tag_id))
         if obj is None or obj.offsets.shape != world.shape:
             self._objects[int(tag_id)] = _Object(world, R, t_s, self.spec)
