@@ -449,6 +449,11 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
                 "perception",
                 [
                     *scen,
+                    # the edge stamps each frame's publish time on the run's clock (rig latency): in
+                    # lockstep capture + latency in sim time, else the control host reads a wall-clock
+                    # publish stamp against a sim-time capture and drops every frame as stale
+                    "--clock",
+                    opts.clock,
                     "--pipeline",
                     opts.perception,
                     "-c",
