@@ -22,7 +22,8 @@ the pixel noise across the ray and the depth noise along it). While unseen:
   depth: every edge pushed out by r = k sigma f / z). Dropped after ``moving_keep_s`` unseen.
 
 **Forget rule** (occluders; the target follows ``target_timeout_s`` in the core). Every frame an unseen
-tag gets one reason: ``out_of_view`` (a predicted corner is outside the image or behind the camera),
+tag gets one reason: ``out_of_view`` (a predicted corner is behind the camera, outside the image, or
+within the tag's quiet zone + 3 sigma corner noise of its border: :meth:`ObjectMap._border_px`),
 ``covered_by:<id>`` (a nearer known tag's polygon, seen or predicted, comes within its quiet zone, one
 tag cell), else ``missed``. It is dropped only after ``forget_after_frames`` ``missed`` frames since it
 was last detected: it should be visible, nothing known covers it, and it is not there. A tag that left
@@ -232,7 +233,7 @@ class ObjectMap:
         for j, (cam, uv, w, moving, r_px) in projected.items():
             obj = self._objects[j]
             age = max(0.0, t_s - obj.last_seen_s)
-            if uv is None or not np.all(self.intr.in_image(uv)):
+            if uv is None or not np.all(self.intr.in_image(uv, self._border_px(obj, cam))):
                 reason = OUT_OF_VIEW
             else:
                 reason = self._cover(j, uv, float(cam[:, 2].mean()), obj.size_m, polys) or MISSED
@@ -243,6 +244,16 @@ class ObjectMap:
             eta = np.column_stack((uv, cam[:, 2]))
             out[j] = Prediction(eta, w, age, moving, r_px, reason)
         return out
+
+    def _border_px(self, obj: _Object, cam: np.ndarray) -> float:
+        """How far inside the image [px] a predicted tag must lie to count as "should be detected": its
+        quiet zone (one tag cell at its depth: a detector finds the tag by that white border, so a tag
+        whose border is cut by the image edge is not found) + 3 sigma of the corner noise. Under the
+        rig's calibration error a tag re-projected 0-1 px inside the border is truly just outside it; a
+        ``missed`` there (four-static: 12 such frames of tag 4) would count toward forgetting a tag that
+        simply sits at the edge of the view."""
+        quiet_px = obj.size_m / TAG_CELLS * self.intr.fx / max(float(cam[:, 2].min()), 1e-3)
+        return quiet_px + 3.0 * self.pixel_noise
 
     def expired(self, j: int, t_s: float) -> str | None:
         """Why an unseen occluder should be dropped now ("missed" / "moving_timeout"), or None to keep it."""
