@@ -148,3 +148,40 @@ def test_pose_track_uses_the_latest_state_at_or_before_the_capture_and_extrapola
     assert track.at(40_000_000 + 200_000_000) is None  # too old to extrapolate
     assert track.wait_for(45_000_000, 0.01) and not track.wait_for(60_000_000, 0.01)
     assert np.allclose(matrix_to_quat(np.eye(3)), [0, 0, 0, 1])
+
+
+def test_an_off_axis_static_tag_under_1pc_depth_noise_is_not_read_as_moving():
+    """The rig's depth noise scales a tag's PnP translation: the error runs along the ray, so sideways too
+    for an off-axis tag (leave-reenter's tag 2, ~30 deg off-axis, 0.6 m deep, seen for half a second
+    while the camera pans at 0.1 m/s and 0.1 rad/s before it leaves the view). With that noise modelled
+    along the optical axis 47 of these 200 runs called the static tag moving (it is then dropped after
+    moving_keep_s out of view, and propagated meanwhile)."""
+    occ = tag_world([1.05, -0.25, 0.50], 0.08)
+    moving = 0
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        m = ObjectMap(INTR, ObjectMapSpec(), pixel_noise=0.5, depth_noise=0.01)
+        for k in range(15):
+            pose = pose_at(5.0 * k / FPS)  # 5x pose_at's speed
+            m.observe(2, observe(pose, occ, rng, depth_noise=0.006), pose, k / FPS)
+        moving += m.predict({}, pose, 15 / FPS)[2].moving
+    assert moving <= 2, moving  # <= 1 % (a 3-sigma test)
+
+
+def test_a_tag_predicted_within_its_quiet_zone_of_the_border_is_out_of_view_not_missed():
+    """A detector needs the tag's white border in the image, and a re-projection under calibration error
+    is off by pixels: a tag predicted just inside the border does not count toward forgetting it."""
+    pose = CameraPose(pose_at(0.0).R_wc, pose_at(0.0).p_wc, 0, 0)
+    depth, size = 0.55, 0.07
+    quiet_px = size / 8 * INTR.fx / depth
+    m = ObjectMap(INTR, ObjectMapSpec(), pixel_noise=0.5, depth_noise=0.01)
+    rng = np.random.default_rng(1)
+    for tag_id, inside_px in ((1, 0.5), (2, quiet_px + 5.0)):
+        # image left = world +y: the left edge (y = c + size/2) projects inside_px right of u = 0
+        x_cam = (inside_px - INTR.cx) * depth / INTR.fx
+        tag = tag_world([0.45 + depth, 0.08 - x_cam - size / 2, 0.65 - 0.1 * tag_id], size)
+        assert abs(INTR.project(pose.to_camera(tag))[:, 0].min() - inside_px) < 1e-6
+        m.observe(tag_id, observe(pose, tag, rng, pixel_noise=0.0, depth_noise=0.0), pose, 0.0)
+    pred = m.predict({}, pose, 1 / FPS)
+    assert pred[1].reason == "out_of_view"
+    assert pred[2].reason == "missed"
