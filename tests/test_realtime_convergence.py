@@ -11,6 +11,7 @@ from __future__ import annotations
 import pytest
 
 from common.launch import RunOptions, run_loop
+from common.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -35,7 +36,13 @@ def test_realtime_rendered_three_static_converges(tmp_path):
     assert s["ended_by"] == "finished", info
     assert s["final_feature_error_px"] is not None and s["final_feature_error_px"] <= 5.0, info
     assert s["final_camera_speed_mps"] < 0.005, info  # at rest
-    assert s["counts"]["watchdog_trips"] == 0, info
+    # No watchdog trip, unless this VM took the CPU away for longer than the watchdog period (the robot
+    # counts it: realtime_slipped_ms; the 2-core VM loses it for 10-110 ms at random, docs/benchmarks.md):
+    # a trip is then the right reaction of the robot, not a fault of the loop, and the loop must still
+    # converge and keep the margin (asserted above and below).
+    if s["counts"]["watchdog_trips"]:
+        watchdog_ms = 1e3 * load_scenario("three-static").robot.watchdog_s
+        assert (s["counts"]["realtime_slipped_ms"] or 0.0) >= watchdog_ms, info
     assert all(d >= s["d_min_px"] - 1.0 for d in s["min_distance_px"].values()), info
     # the rig's edge latency was really there: the edge held each frame until capture + 75 ms
     assert s["latency_ms"]["capture_to_published"]["p50"] >= 74.0, info
