@@ -27,7 +27,7 @@ iterative refinement give a relative KKT residual ~1e-13 (:func:`kkt_residual`).
 Gradient (Danskin): the feasible set does not depend on eta and the minimiser is unique, so h_tilde is
 continuously differentiable with d h/d eta_0^i = 2 alpha_i theta and d h/d eta_j^l = -2 beta_l theta, even
 where strict complementarity fails (there every encapsulating active set of eq. 31 gives this same
-gradient; tests/test_geometry.py checks it). :func:`relaxed_distance_kkt` computes the same gradient
+gradient; tests/common/test_geometry.py checks it). :func:`relaxed_distance_kkt` computes the same gradient
 literally by the paper's sensitivity system (26)-(30).
 """
 

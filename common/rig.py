@@ -223,7 +223,7 @@ class FeatureNoise:
         translation scaled by (1 + N(0, r^2)) per tag (the depth of every corner scales with it)."""
         if not self.active:
             return tuple(records)
-        from common.features_wire import TagRecord
+        from common.wire.features import TagRecord
 
         out = []
         for r in records:

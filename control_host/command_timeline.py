@@ -27,7 +27,7 @@ from common.camera import CameraIntrinsics, feature_rates
 
 KEEP_S = 2.0  # history kept [s] (frames older than ~0.2 s are dropped anyway)
 # longest prediction sub-step [s]: features move < ~5 px in 25 ms at the speeds of these runs, and the
-# Euler error of a sub-step is second order in it (tests/test_command_timeline.py checks against the arm)
+# Euler error of a sub-step is second order in it (tests/control_host/test_command_timeline.py checks against the arm)
 STEP_S = 0.025
 
 

@@ -34,7 +34,7 @@ A frame in which the target's (or an occluder's) id appears twice is ambiguous: 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
 Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
-``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc_process.py, and the
+``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc/runner.py, and the
 MPC result a frame sees depends on wall-clock solve time).
 """
 
@@ -51,9 +51,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.features_wire import TagRecord, corner_depths
 from common.rig import controller_intrinsics, mpc_solve_s
 from common.scenario import Scenario
+from common.wire.features import TagRecord, corner_depths
 from control_host.camera_pose import CameraPose, advance
 from control_host.command_timeline import CommandTimeline
 from control_host.ibvs import Ibvs
@@ -93,7 +93,7 @@ def build_object_map(scenario: Scenario) -> ObjectMap:
 
 def build_cbf(scenario: Scenario):
     """CbfFilter (37) from the scenario's CBF spec and d_min."""
-    from control_host.cbf import CbfFilter, CbfParams
+    from control_host.cbf.filter import CbfFilter, CbfParams
 
     ctl, robot = scenario.control, scenario.robot
     params = CbfParams.from_spec(
@@ -113,7 +113,7 @@ def build_mpc(scenario: Scenario, deterministic: bool = True):
     ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
     was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
     """
-    from control_host.mpc import Mpc, MpcParams
+    from control_host.mpc.solver import Mpc, MpcParams
 
     ctl = scenario.control
     # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
@@ -257,7 +257,7 @@ class ControlCore:
         if controller in _USES_MPC:
             if mpc_threaded:
                 # realtime: the MPC runs in its own process so its GIL-holding solves never delay the CBF
-                from control_host.mpc_process import MpcProcessRunner
+                from control_host.mpc.runner import MpcProcessRunner
 
                 self.mpc_runner = MpcProcessRunner(scenario)
             else:
@@ -466,7 +466,7 @@ class ControlCore:
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
-            from control_host.cbf import PointMotion
+            from control_host.cbf.filter import PointMotion
 
             res = self.cbf.filter(
                 v_nom,

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 # inradius / circumradius of the polytope with the 26 grid normals at equal offsets (computed from its
-# vertices; tests/test_limits.py checks it): offset INNER r keeps the polytope inside the ball of radius r
+# vertices; tests/control_host/test_limits.py checks it): offset INNER r keeps the polytope inside the ball of radius r
 INNER = 0.8864518862828913
 _DIRS = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(d)])
 _DIRS /= np.linalg.norm(_DIRS, axis=1)[:, None]

@@ -124,7 +124,7 @@ def rerun_bag(
     ``sightline bag diff``)."""
     from tqdm import tqdm
 
-    from common.features_wire import FrameDecoder
+    from common.wire.features import FrameDecoder
     from control_host.camera_pose import CameraPoseTrack
     from control_host.core import ControlCore
 
@@ -217,10 +217,10 @@ def rerun_bag(
 
 def _write_commands(reader: BagReader, output, scenario, controller: str, sets, sent) -> Path:
     """The rerun's commands as a bag: the recorded header (+ ``derived_by``), the scenario rerun."""
-    from common import protocol
-    from common.keys import Keys
     from common.recording.bag import BagWriter
     from common.recording.summary import robot_id_of
+    from common.wire import protocol
+    from common.wire.keys import Keys
 
     key = reader.key_for("/control/cmd") or Keys(robot_id_of(reader)).control_cmd
     header = {k: v for k, v in reader.info.items() if k != "created_ns"}

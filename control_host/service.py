@@ -23,13 +23,13 @@ import time
 
 import numpy as np
 
-from common import protocol
 from common.errors import DecodeError
-from common.features_wire import FrameDecoder, attachment_published_ns, decode_attachment
-from common.procs import stop_on_signals
+from common.ops.procs import stop_on_signals
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
-from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from common.wire import protocol
+from common.wire.features import FrameDecoder, attachment_published_ns, decode_attachment
+from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.camera_pose import CameraPoseTrack
 from control_host.core import CONTROLLERS, ControlCore
 

@@ -34,7 +34,7 @@ import time
 import cv2
 import numpy as np
 
-from common.bench import cpu_model
+from common.app.bench import cpu_model
 from common.camera import CameraIntrinsics
 from common.scenario import PerceptionSpec
 from perception_edge.apriltag import AprilTag3

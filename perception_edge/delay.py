@@ -11,7 +11,7 @@ and USB 3, detection on the Jetson, UDP), pipelined: the next frame was already 
   detection time counts as part of the latency, as the Jetson's did.
 
 Publish times never go backwards (jitter cannot reorder frames). ``published_ns`` travels to the host
-in the 24-byte feature attachment (common/features_wire.py), so the control knows the frame's age.
+in the 24-byte feature attachment (common/wire/features.py), so the control knows the frame's age.
 """
 
 from __future__ import annotations

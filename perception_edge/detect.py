@@ -44,8 +44,8 @@ import cv2
 import numpy as np
 
 from common.camera import CameraIntrinsics
-from common.features_wire import TagRecord
 from common.tags import matrix_to_quat, tag_corners_local
+from common.wire.features import TagRecord
 from perception_edge.apriltag import AprilTag3
 from perception_edge.refine import refine_quads
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.protocol import pack
+from common.wire.protocol import pack
 
 
 @dataclass(frozen=True)

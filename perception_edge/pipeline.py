@@ -17,9 +17,9 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import DecodeError
-from common.features_wire import TagRecord
 from common.rig import FeatureNoise, RigSpec
 from common.scenario import PerceptionSpec, Scenario
+from common.wire.features import TagRecord
 from perception_edge.synthetic import synthetic_records
 from perception_edge.world import WorldView, parse_world
 

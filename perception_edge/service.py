@@ -27,12 +27,12 @@ import numpy as np
 from common.camera import CameraIntrinsics
 from common.camera_info import load_camera_info
 from common.errors import DecodeError, SightlineError, TransportError
-from common.features_wire import encode_attachment, encode_frame
-from common.procs import stop_on_signals
-from common.protocol import now_ns, pack
+from common.ops.procs import stop_on_signals
 from common.rig import RIG_PRESETS, EdgeLatency
 from common.scenario import Scenario, scenario_for_run
-from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from common.wire.features import encode_attachment, encode_frame
+from common.wire.protocol import now_ns, pack
+from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from perception_edge.delay import DelayedPublisher
 from perception_edge.images import ImageOptions, encode_image
 from perception_edge.pipeline import MODES, EdgePipeline

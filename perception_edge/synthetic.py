@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.features_wire import TagRecord
 from common.scenario import PerceptionSpec
+from common.wire.features import TagRecord
 from perception_edge.world import CameraTag, WorldView, parse_world
 
 NEAR_M = 0.02  # corners nearer than this are "behind the camera" [m]

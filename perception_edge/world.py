@@ -15,8 +15,8 @@ import numpy as np
 
 from common.camera import DISTORTION_LENGTHS, CameraIntrinsics
 from common.errors import DecodeError, SightlineError
-from common.protocol import finite_floats, unpack
 from common.tags import QUIET_CELLS, TAG_CELLS, matrix_to_quat, quat_to_matrix, tag_corners_local
+from common.wire.protocol import finite_floats, unpack
 
 MAX_TAGS = 64
 MAX_SIDE_PX = 4096  # larger images are refused (the renderer's buffers scale with the image)

@@ -19,10 +19,10 @@ import time
 
 import numpy as np
 
-from common import protocol
-from common.procs import stop_on_signals
+from common.ops.procs import stop_on_signals
 from common.tags import matrix_to_quat
-from common.transport import config_from_args, keys_from_args
+from common.wire import protocol
+from common.wire.session import config_from_args, keys_from_args
 from robot_sim.franka import DriverError, FrankaArm
 from robot_sim.watchdog import STOPPED_SPEED, WATCHDOG_OK, WATCHDOG_STOPPING, Watchdog, command_gate
 

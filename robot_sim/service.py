@@ -24,12 +24,12 @@ import queue
 import threading
 import time
 
-from common import protocol
 from common.errors import DecodeError
-from common.procs import stop_on_signals
+from common.ops.procs import stop_on_signals
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
-from common.transport import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from common.wire import protocol
+from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from robot_sim.sim import STEP_NS, Simulation
 
 log = logging.getLogger("sightline.robot")

@@ -25,11 +25,11 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from common import protocol
 from common.errors import DecodeError
 from common.rig import mount_error, twist_through_mount
 from common.scenario import Scenario
 from common.tags import matrix_to_quat
+from common.wire import protocol
 from robot_sim.controller import ControllerGains, VelocityController
 from robot_sim.model import N_JOINTS, build_model
 from robot_sim.truth import distances, project_corners

@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 from common.errors import DecodeError
-from common.protocol import finite_floats, unpack
+from common.wire.protocol import finite_floats, unpack
 
 STOPPED_SPEED = 1e-3  # every |dq| below this -> stopped [rad/s]
 WATCHDOG_OK, WATCHDOG_STOPPING, WATCHDOG_STOPPED = "ok", "stopping", "stopped"

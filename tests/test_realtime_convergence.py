@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.launch import RunOptions, run_loop
+from common.app.launch import RunOptions, run_loop
 
 pytestmark = pytest.mark.slow
 

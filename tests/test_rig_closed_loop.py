@@ -1,6 +1,6 @@
 """The paper's claim under the rig model (common/rig.py, default ``hardware`` rig: 75 ms edge latency,
 Table I solve times, 2 ms command latency, 0.5 px corner noise, 1 % depth noise, calibration and mount
-error), lockstep, in process (``--transport inproc``: the services' code without Zenoh, tests/test_inproc.py
+error), lockstep, in process (``--transport inproc``: the services' code without Zenoh, tests/common/app/test_inproc.py
 shows it gives the Zenoh summary). One seed per scenario and controller, shared by the tests:
 
 * the hierarchy keeps every occluder >= d_min - 1 px (ground truth at 500 Hz) in every paper scenario,
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.launch import RunOptions, run_loop
+from common.app.launch import RunOptions, run_loop
 
 pytestmark = pytest.mark.slow
 SCENARIOS = ("one-static", "two-static", "three-static", "dynamic")
@@ -25,7 +25,9 @@ _RUNS: dict[tuple[str, str], dict] = {}
 def _run(scenario: str, controller: str) -> dict:
     if (scenario, controller) not in _RUNS:
         s = run_loop(
-            RunOptions(scenario=scenario, controller=controller, transport="inproc", seed=SEED, progress=False)
+            RunOptions(
+                scenario=scenario, controller=controller, transport="inproc", seed=SEED, progress=False
+            )
         )
         assert s["ended_by"] == "finished" and s["counts"]["dropouts"] == 0, s["ended_by"]
         assert s["rig"]["preset"] == "hardware" and s["seed"] == SEED

@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
 from common.recording.bag import BagMessage, BagReader
 from common.recording.format import FEATURES_SUFFIX, MSGPACK_ENCODING
 from common.recording.keymatch import key_matches
+from common.wire.features import ATTACHMENT, RECORD, RECORD_SIZE
 
 DEFAULT_IGNORED = (
     "session",

@@ -69,7 +69,7 @@ def bench_write_read(n: int, tmp: Path) -> dict:
 def _sessions():
     import zenoh
 
-    from common.transport import build_config, free_tcp_port
+    from common.wire.session import build_config, free_tcp_port
 
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     return zenoh.open(build_config("peer", listen=[ep])), zenoh.open(build_config("peer", connect=[ep]))

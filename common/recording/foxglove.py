@@ -19,7 +19,7 @@ import math
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
+from common.wire.features import ATTACHMENT, RECORD, RECORD_SIZE
 
 TRUTH_DECIMATION = 5  # /foxglove/distances gets every 5th truth sample (500 Hz -> 100 Hz)
 _NUM = {"type": "number"}

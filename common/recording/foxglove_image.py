@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 
 from common.camera import CameraIntrinsics
-from common.features_wire import ATTACHMENT, RECORD, RECORD_SIZE
+from common.wire.features import ATTACHMENT, RECORD, RECORD_SIZE
 
 IMAGE_TOPIC, ANNOTATIONS_TOPIC = "/camera/image", "/camera/annotations"
 FRAME_ID = "camera"

@@ -25,7 +25,7 @@ from common.recording.bag import BagWriter
 from common.recording.keymatch import key_matches
 from common.recording.sink import SnapshotSink, SplitWriter
 from common.recording.triggers import TRIGGER_KINDS, TriggerDetector
-from common.transport import add_zenoh_args, config_from_args, keys_from_args
+from common.wire.session import add_zenoh_args, config_from_args, keys_from_args
 
 DEFAULT_KEYS = ("sightline/**",)
 

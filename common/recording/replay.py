@@ -29,12 +29,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from common.errors import InvalidArgumentError
-from common.keys import ROOT, Keys
 from common.recording.bag import BagMessage, BagReader
 from common.recording.replay_control import KeyboardControl, QueryableControl, ReplayControl, ReplayProgress
 from common.recording.retime import Retimer
 from common.recording.timeline import TIMELINES, timed_messages, timeline_of
-from common.transport import add_zenoh_args, config_from_args
+from common.wire.keys import ROOT, Keys
+from common.wire.session import add_zenoh_args, config_from_args
 
 
 @dataclass

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import DecodeError
-from common.features_wire import decode_frame
 from common.recording.bag import BagReader
 from common.recording.summary import bag_scenario, summary_from_bag
+from common.wire.features import decode_frame
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,8 @@ import struct
 
 import msgpack
 
-from common.features_wire import ATTACHMENT, RECORD_SIZE
 from common.recording.format import FEATURES_SUFFIX, MSGPACK_ENCODING
+from common.wire.features import ATTACHMENT, RECORD_SIZE
 
 STAMP_FIELDS = ("stamp_ns", "frame_stamp_ns")
 _CAPTURE = struct.Struct("<Q")  # capture_time_ns at byte 4 of a record

@@ -1,7 +1,7 @@
 """The run summary of ``sightline run`` computed from a bag alone.
 
 One summary function serves both: the bag's samples are fed, in recorded order, through the very
-:class:`common.monitor.RunMonitor` that ``sightline run`` uses live. The monitor only needs
+:class:`common.recording.monitor.RunMonitor` that ``sightline run`` uses live. The monitor only needs
 ``session.declare_subscriber(key, callback)``; :class:`BagSession` provides exactly that and calls the
 callbacks with the recorded samples, so the summary fields and their definitions cannot drift apart.
 """
@@ -11,9 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from common.errors import BagError
-from common.keys import DEFAULT_ROBOT_ID, Keys
 from common.recording.bag import BagMessage, BagReader
 from common.recording.keymatch import key_matches
+from common.wire.keys import DEFAULT_ROBOT_ID, Keys
 
 
 class _Payload:
@@ -163,7 +163,7 @@ def perception_of(reader: BagReader) -> str:
 
 def summary_from_bag(reader: BagReader, scenario=None, progress: bool = False) -> dict:
     """The ``sightline run`` summary (same fields, same code) from a recording."""
-    from common.monitor import RunMonitor
+    from common.recording.monitor import RunMonitor
 
     scenario = scenario or bag_scenario(reader)
     session = BagSession(reader)

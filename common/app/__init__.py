@@ -1,0 +1,1 @@
+"""The application: the `sightline` command line, the scenario launcher, experiments, demo, benchmarks."""

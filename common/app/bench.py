@@ -1,0 +1,44 @@
+"""``sightline bench <target> [options]``: each target is a module with add_arguments(parser), run(args).
+
+Only the chosen target's module is imported, so one benchmark never loads another's dependencies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+TARGETS = {
+    "cbf": "control_host.cbf.bench",
+    "mpc": "control_host.mpc.bench",
+    "sim": "robot_sim.bench",
+    "perception": "perception_edge.bench",
+    "transport": "common.wire.bench",
+    "recording": "common.recording.bench",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", choices=sorted(TARGETS), help="what to benchmark")
+    parser.add_argument("options", nargs=argparse.REMAINDER, help="the target's own options (see --help)")
+
+
+def run(args: argparse.Namespace) -> int:
+    module = importlib.import_module(TARGETS[args.target])
+    sub = argparse.ArgumentParser(prog=f"sightline bench {args.target}")
+    module.add_arguments(sub)
+    return int(module.run(sub.parse_args(args.options)) or 0)
+
+
+def cpu_model() -> str:
+    """The CPU model name from /proc/cpuinfo (what every benchmark reports as its machine)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"

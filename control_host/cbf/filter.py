@@ -1,0 +1,776 @@
+"""CBF-QP safety filter of eq. (37): the velocity closest to V_mpc that keeps every occluder away.
+
+For each occluder j (points eta_bar_j, target eta_bar_0, both (N,3) = (u [px], v [px], z [m])):
+
+    h_j     = h_tilde_j - (d_min^2 + delta1 + delta2)                                 # eq. (32), [px^2]
+    psi_1j  = dF/deta J_j                                          # eq. (33b), [px^2 per (m/s, rad/s)]
+    psi_0j  = gamma h_j - W sqrt(N0 + Nj) || dF/deta S_j ||        # (33a), velocity_model = "paper"
+    psi_0j  = gamma h_j - dF/deta S_j w_hat - sum_p |dF/deta_p Sbar_p| W_p     # velocity_model = "estimated"
+    V_cbf   = argmin ||V - V_mpc||^2  s.t.  psi_0j + psi_1j V >= Delta_j(V),  L V <= l (robot limits)
+
+"estimated" (issue 15): the EKF's w_hat of every point is a known motion (hdot = dF/deta (J V - S w_hat)
++ error); W_p = w_error + w_sigma sigma_p bounds only the estimation error of point p (sigma_p: the EKF's
+velocity standard deviation). "paper": Theorem 3's scalar W for every point, as in the paper.
+
+Deviation from the paper, on purpose: eq. (32) subtracts delta1^2 + delta2^2, but the proof of (34) only
+bounds delta1 |alpha|^2 <= delta1 (|alpha| <= 1), so h >= 0 => d >= d_min needs delta1 + delta2; with the
+squares there are configurations with h >= 0 and d < d_min (tests/common/test_geometry.py shows one).
+
+Nonsmooth case (eq. 31): h_tilde is C1 (unique minimiser, eta-independent feasible set, Danskin), so all
+encapsulating active sets give the same gradient and one constraint per occluder is exactly (37).
+
+Sampled-data margin Delta_j (Remark 6), ``margin_model``: "bound" (default) -- a proven bound on how far
+hdot + gamma h can fall during the zero-order hold of the *applied* twist (control_host/cbf/margin.py,
+docs/cbf-sampled-data.md): the rows are built at V_nom, and a solution V != V_nom is re-checked with
+Delta_j(V); if a row fails the QP is solved again with the larger margins (a few rounds), else the step is
+flagged ``uncertified``. "heuristic": the old T (2 gamma |theta| s + 2 s^2) at V_nom (not a bound; kept
+for the ablation). "none": 0. ``margin`` > 0 overrides with a constant.
+
+Robot limits (control_host/limits.py): the norm balls |v| <= linear_max, |omega| <= angular_max as a
+polyhedral inner approximation (26 rows each), tightened by the per-axis v_max: the twist returned keeps
+them, so it is the twist the QP certified; core.py sends it unchanged (or a stop).
+
+Incompatible rows (many occluders): when no twist keeps every row, the rows are ranked by urgency (time to
+reach h = 0 at the nominal twist, then h) and the most urgent ones that can be kept together are kept
+exactly while the least urgent are relaxed by the minimum (squared) amount (flag ``relaxed``; the result's
+``certified`` says which rows hold). Only if not even the most urgent row alone can be kept (with the
+limits) is every row relaxed (flag ``infeasible``). V_mpc is never passed through.
+
+Rows are normalised by |psi_1j| (so "holds to 1e-6" is in twist units). Solved with OSQP (one problem
+per constraint count, set up once, then update() + warm start, eps 1e-10, polish); if OSQP does not
+certify a solution whose constraints hold to 1e-7, quadprog settles (37) exactly (``qp_fallback``). Never
+raises on a bad state: non-finite or malformed input -> zero velocity flagged ``nonfinite``. V_nom is
+returned unchanged (no QP) when it already satisfies every row and limit; when it violates one row only and
+that row's projection keeps the others and the limits, the projection is returned (``closed_form``).
+
+Speed (docs/benchmarks.md ``## cbf``): h, psi, Delta and the rows are computed by one implementation,
+control_host/cbf/kernel.py (numba-compiled; plain Python if numba is missing). The usual frame (target and
+M occluders with as many points, last frame's supports) is one compiled call; pairs whose supports moved
+(and every pair on the plain path, ``use_kernel`` False) get their relaxed distance from
+common.geometry's solvers (semismooth Newton, then cold quadprog supports).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from common.camera import CameraIntrinsics
+from common.errors import InvalidArgumentError
+from common.geometry import (
+    check_support_pair,
+    check_supports_stacked,
+    projected_supports_stacked,
+    solve_relaxed_batch,
+)
+from common.scenario import CbfSpec
+from common.validation import positive
+from control_host.cbf import kernel as cbf_kernel
+from control_host.cbf import margin as cbf_margin
+from control_host.limits import limit_rows
+
+MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
+PAIR_LOOP_MAX = 4  # up to this many occluders the per-pair plain-float path is faster than numpy
+FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
+CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
+CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
+MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
+VELOCITY_MODELS = ("paper", "estimated")
+MARGIN_MODELS = ("bound", "heuristic", "none")
+
+
+@dataclass(frozen=True)
+class CbfParams:
+    d_min: float = 20.0  # safety margin [px]
+    gamma: float = 5.0  # class-K gain [1/s]
+    W: float = 0.015  # paper model: bound on every feature point velocity |w| [m/s]
+    delta1: float = 0.1
+    delta2: float = 0.1
+    margin: float = 0.0  # Delta_j [px^2/s]; 0 = margin_model
+    v_max: tuple[float, ...] | None = None  # optional |V_i| bound [m/s, rad/s]
+    sample_period_s: float = 1.0 / 30.0  # hold time of V between filter calls [s]
+    slack_penalty: float = 1.0e4  # weight of the squared (normalised) violation of a relaxed row
+    eps: float = 1.0e-10  # OSQP eps_abs = eps_rel
+    closed_form: bool = True  # exact shortcut when V_nom violates one row only (else OSQP)
+    velocity_model: str = "paper"  # "paper" (scalar W) | "estimated" (w_hat known, W_p bounds its error)
+    margin_model: str = "bound"  # "bound" | "heuristic" | "none"
+    w_error: float = 0.005  # estimated model: configured bound on |w - w_hat| of every point [m/s]
+    w_sigma: float = 0.0  # estimated model: + w_sigma x the EKF's velocity std of the point
+    w_trust_std: float = 0.05  # estimated model: points whose EKF velocity std exceeds this use (0, W) [m/s]
+    linear_max: float | None = None  # robot limit |v| [m/s] (inner polytope in the QP)
+    angular_max: float | None = None  # robot limit |omega| [rad/s]
+
+    def __post_init__(self):
+        for name in ("d_min", "gamma", "delta1", "delta2", "sample_period_s", "slack_penalty", "eps"):
+            positive(getattr(self, name), name)
+        for name in ("W", "margin", "w_error", "w_sigma", "w_trust_std"):
+            x = getattr(self, name)
+            if not (math.isfinite(x) and x >= 0.0):
+                raise InvalidArgumentError(name, f"must be finite and >= 0, got {x!r}")
+        if self.velocity_model not in VELOCITY_MODELS:
+            raise InvalidArgumentError(
+                "velocity_model", f"must be one of {VELOCITY_MODELS}, got {self.velocity_model!r}"
+            )
+        if self.margin_model not in MARGIN_MODELS:
+            raise InvalidArgumentError(
+                "margin_model", f"must be one of {MARGIN_MODELS}, got {self.margin_model!r}"
+            )
+        for name in ("linear_max", "angular_max"):
+            x = getattr(self, name)
+            if x is not None and not (math.isfinite(x) and x > 0.0):
+                raise InvalidArgumentError(name, f"must be finite and > 0, got {x!r}")
+        if self.v_max is not None:
+            vm = tuple(float(x) for x in self.v_max)
+            if len(vm) != 6 or not all(math.isfinite(x) and x > 0 for x in vm):
+                raise InvalidArgumentError("v_max", "must be 6 finite positive bounds [m/s, rad/s]")
+            object.__setattr__(self, "v_max", vm)
+
+    @property
+    def h_offset(self) -> float:
+        """d_min^2 + delta1 + delta2, subtracted from h_tilde in (32) [px^2]."""
+        return self.d_min**2 + self.delta1 + self.delta2
+
+    @classmethod
+    def from_spec(
+        cls,
+        spec: CbfSpec,
+        d_min: float,
+        sample_period_s: float = 1.0 / 30.0,
+        linear_max: float | None = None,
+        angular_max: float | None = None,
+    ) -> CbfParams:
+        return cls(
+            d_min=d_min,
+            gamma=spec.gamma,
+            W=spec.W,
+            delta1=spec.delta1,
+            delta2=spec.delta2,
+            margin=spec.margin,
+            v_max=tuple(spec.v_max) if spec.v_max else None,
+            sample_period_s=sample_period_s,
+            velocity_model=spec.velocity_model,
+            margin_model=spec.margin_model,
+            w_error=spec.w_error,
+            w_sigma=spec.w_sigma,
+            w_trust_std=spec.w_trust_std,
+            linear_max=linear_max,
+            angular_max=angular_max,
+        )
+
+
+@dataclass(frozen=True)
+class PointMotion:
+    """What the estimator knows about the motion of an object's points (estimated velocity model)."""
+
+    w_hat: np.ndarray  # (N,3) estimated point velocity, camera frame [m/s]
+    w_std: np.ndarray | None = None  # (N,) standard deviation of that estimate [m/s]
+
+
+@dataclass(frozen=True)
+class CbfResult:
+    v_cbf: np.ndarray  # (6,) safe camera twist [m/s, rad/s]
+    h: dict[int, float]  # h_j of (32) [px^2]
+    active: dict[int, bool]  # constraint j tight at v_cbf
+    infeasible: bool  # not even the most urgent row could be kept: every row relaxed
+    nonfinite: bool  # bad input: zero velocity
+    flags: tuple[str, ...]
+    solve_time_s: float  # whole filter step [s]
+    slack: dict[int, float] = field(default_factory=dict)  # normalised violation per occluder (0 if kept)
+    margin: dict[int, float] = field(default_factory=dict)  # Delta_j at the returned twist [px^2/s]
+    psi0: dict[int, float] = field(default_factory=dict)  # [px^2/s]
+    psi1: dict[int, np.ndarray] = field(default_factory=dict)  # (6,)
+    certified: dict[int, bool] = field(default_factory=dict)  # psi0 + psi1 v_cbf >= margin holds
+
+
+def _check_points(a: np.ndarray, name: str) -> None:
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
+        raise InvalidArgumentError(name, f"expected shape Nx3 (u, v, z), got {a.shape}")
+    if not math.isfinite(float(np.abs(a).sum())):
+        raise InvalidArgumentError(name, "contains NaN or inf")
+    if float(a[:, 2].min()) <= 0.0:
+        raise InvalidArgumentError(name, "depth z must be > 0")
+
+
+class _Qp:
+    """OSQP problem min ||V - V_nom||^2 s.t. rows V >= rhs and lim_rows V <= lim, one per row count."""
+
+    def __init__(self, n_cons: int, lim_rows: np.ndarray, lim: np.ndarray, params: CbfParams):
+        self.n_cons = n_cons
+        A = sp.csc_matrix(np.vstack((np.ones((n_cons, 6)), lim_rows)))  # the limit rows are constant
+        self._pos = np.zeros((n_cons, 6), dtype=int)  # position of every CBF row entry in A.data (CSC)
+        for col in range(6):
+            for k in range(A.indptr[col], A.indptr[col + 1]):
+                if A.indices[k] < n_cons:
+                    self._pos[A.indices[k], col] = k
+        self.Ax = A.data.copy()
+        self.l = np.full(A.shape[0], -np.inf)
+        self.u = np.full(A.shape[0], np.inf)
+        self.u[n_cons:] = lim
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            sp.diags(np.full(6, 2.0), format="csc"),
+            np.zeros(6),
+            A,
+            self.l,
+            self.u,
+            verbose=False,
+            eps_abs=params.eps,
+            eps_rel=params.eps,
+            polishing=True,
+            warm_starting=True,
+            max_iter=4000,
+            polish_refine_iter=5,
+        )
+
+    def solve(self, rows: np.ndarray, rhs: np.ndarray, v_nom: np.ndarray, v_warm: np.ndarray):
+        self.Ax[self._pos] = rows
+        self.l[: self.n_cons] = rhs
+        self.solver.update(q=-2.0 * v_nom, l=self.l, Ax=self.Ax)  # u is constant
+        self.solver.warm_start(x=v_warm)
+        return self.solver.solve(raise_error=False)
+
+
+class _Frame:
+    """One filter step's data in the kernel layout: groups of (target + occluders with as many points)."""
+
+    def __init__(self, ids, groups):
+        self.ids = ids  # occluder ids in row order
+        self.groups = groups  # [(allp, n0, m, n, motion, sol, jac, out, pt)]
+
+    def out(self) -> np.ndarray:
+        return self.groups[0][7] if len(self.groups) == 1 else np.vstack([g[7] for g in self.groups])
+
+
+class CbfFilter:
+    """Stateful (warm starts) safety filter; one instance per controller."""
+
+    def __init__(self, params: CbfParams, intrinsics: CameraIntrinsics):
+        self.params = params
+        self.intrinsics = intrinsics
+        self._lim_rows, self._lim = limit_rows(params.linear_max, params.angular_max, params.v_max)
+        self._qps: dict[int, _Qp] = {}
+        self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
+        self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
+        self._v_prev = np.zeros(6)
+        self._paper_motions: dict[int, np.ndarray] = {}
+        fx, fy = intrinsics.fx, intrinsics.fy
+        C = np.zeros((9, 12))  # rows: features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2, u_y^2, u_x, u_y, 1)
+        C[0, 0], C[1, 2], C[3, 3], C[4, 4], C[8, 4], C[7, 5] = -fx, 1.0, 1.0 / fy, -1.0 / fx, -fx, fx / fy
+        C[0, 7], C[2, 8], C[5, 9], C[8, 9], C[3, 10], C[6, 11] = -fy, 1.0, 1.0 / fy, fy, -1.0 / fx, -fy / fx
+        self._jcoef = C  # Jbar of eq. (21) = features @ C (u-row columns 0-5, v-row 6-11)
+        p = params
+        self._kprm = np.array([intrinsics.cx, intrinsics.cy, p.delta1, p.delta2, p.h_offset, p.gamma, p.W,
+                               p.margin, p.sample_period_s, fx, fy,
+                               float(MARGIN_MODELS[::-1].index(p.margin_model)),  # none 0, heuristic 1, bound 2
+                               float(VELOCITY_MODELS.index(p.velocity_model))])  # fmt: skip
+        self._kbuf: dict[tuple[int, int, int], tuple] = {}
+        self._ksup: dict[tuple[int, int, int], list] = {}  # support arrays last copied into the buffer
+        self._kflags = [
+            np.array([MAX_ABS_TWIST, float(p.closed_form), FEAS_TOL, have]) for have in (0.0, 1.0)
+        ]
+        self.use_kernel = cbf_kernel.AVAILABLE  # False: distances from common.geometry, rows uncompiled too
+        cbf_kernel.warm_up()  # compile / load the kernels now, not in the first control period
+
+    def _qp(self, n_cons: int) -> _Qp:
+        if n_cons not in self._qps:
+            self._qps[n_cons] = _Qp(n_cons, self._lim_rows, self._lim, self.params)
+        return self._qps[n_cons]
+
+    # -- input ----------------------------------------------------------------------------------------
+    def _paper_motion(self, n_pts: int) -> np.ndarray:
+        if n_pts not in self._paper_motions:
+            m = np.zeros((n_pts, 4))
+            m[:, 3] = self.params.W
+            m.flags.writeable = False
+            self._paper_motions[n_pts] = m
+        return self._paper_motions[n_pts]
+
+    def _motion(self, n_pts: int, motion: PointMotion | None, name: str) -> np.ndarray:
+        """(n_pts, 4) per point (w_hat [m/s], W_p [m/s]) for the kernel."""
+        p = self.params
+        out = np.zeros((n_pts, 4))
+        if p.velocity_model == "paper":
+            out[:, 3] = p.W
+            return out
+        if motion is None:  # nothing known: the paper's bound for these points
+            out[:, 3] = p.W
+            return out
+        w = np.asarray(motion.w_hat, dtype=float)
+        if (
+            w.shape != (n_pts, 3)
+            or not np.all(np.isfinite(w))
+            or float(np.abs(w).max(initial=0.0)) > MAX_ABS_TWIST
+        ):
+            raise InvalidArgumentError(name, f"w_hat must be finite ({n_pts},3) [m/s], got shape {w.shape}")
+        out[:, :3] = w
+        out[:, 3] = p.w_error
+        if motion.w_std is not None:
+            sd = np.asarray(motion.w_std, dtype=float).reshape(-1)
+            if sd.shape != (n_pts,) or not np.all(np.isfinite(sd)) or float(sd.min(initial=0.0)) < 0.0:
+                raise InvalidArgumentError(name, f"w_std must be ({n_pts},) finite >= 0 [m/s]")
+            out[:, 3] += p.w_sigma * sd
+            # an estimate that has not converged (a new track: the EKF's prior is wide) is not used: those
+            # points fall back to the paper's model (w_hat = 0, |w| <= W)
+            loose = sd > p.w_trust_std
+            out[loose, :3] = 0.0
+            out[loose, 3] = p.W
+        return out
+
+    def filter(
+        self,
+        v_nominal,
+        target,
+        occluders: Mapping[int, np.ndarray],
+        target_motion: PointMotion | None = None,
+        occluder_motion: Mapping[int, PointMotion] | None = None,
+    ) -> CbfResult:
+        """Filter the nominal twist (6,) [m/s, rad/s] given the target (N0,3) and occluders {id: (Nj,3)}.
+
+        target_motion / occluder_motion: the estimator's point velocities (used by velocity_model
+        "estimated"; missing ones count as w_hat = 0 with the configured error bound w_error)."""
+        t0 = time.perf_counter()
+        try:
+            v_nom = np.array(v_nominal, dtype=float).reshape(6)
+            total = float(np.abs(v_nom).sum())  # one reduction: NaN, inf and absurd values all fail it
+            if not (math.isfinite(total) and total <= MAX_ABS_TWIST):
+                raise InvalidArgumentError("v_nominal", f"contains NaN, inf or |v| > {MAX_ABS_TWIST:g}")
+            tgt = np.asarray(target, dtype=float)
+            occ = {int(k): np.asarray(v, dtype=float) for k, v in dict(occluders).items()}
+            ids = sorted(occ)
+            parts = [tgt] + [occ[j] for j in ids]
+            try:  # the usual case, checked in one pass; on failure name the offending argument
+                allp = np.concatenate(parts)
+                good = (
+                    allp.ndim == 2 and allp.shape[1] == 3 and all(a.ndim == 2 and a.shape[0] for a in parts)
+                )
+                good = good and math.isfinite(float(np.abs(allp).sum())) and float(allp[:, 2].min()) > 0.0
+            except ValueError:
+                good = False
+            if not good:
+                _check_points(tgt, "target")
+                for j in ids:
+                    _check_points(occ[j], f"occluders[{j}]")
+            if self.params.velocity_model == "paper":  # w_hat = 0, W_p = W: one array for all points
+                mt = self._paper_motion(tgt.shape[0])
+                mo = {j: self._paper_motion(occ[j].shape[0]) for j in ids}
+            else:
+                om = dict(occluder_motion or {})
+                mt = self._motion(tgt.shape[0], target_motion, "target_motion")
+                mo = {j: self._motion(occ[j].shape[0], om.get(j), f"occluder_motion[{j}]") for j in ids}
+        except (InvalidArgumentError, ValueError, TypeError) as exc:
+            reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
+            return self._zero(("nonfinite", f"bad_{reason}"), t0)
+        try:
+            return self._filter(v_nom, tgt, occ, ids, mt, mo, t0)
+        except Exception as exc:  # never raise on a bad state: a stop is the safe answer
+            return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
+
+    # -- rows -----------------------------------------------------------------------------------------
+    def _frame(self, v_nom, tgt, occ, ids, mt, mo) -> tuple[_Frame, int]:
+        """Relaxed distances and rows of every occluder at V_nom; returns the frame and the kernel's
+        screen code (0 V_nom keeps all, 1 closed form in self._vout, 2 QP needed)."""
+        K = cbf_kernel
+        n0 = tgt.shape[0]
+        shapes = {occ[j].shape[0] for j in ids}
+        if len(shapes) == 1:
+            parts = [ids]
+        else:  # mixed point counts: one group per occluder
+            parts = [[j] for j in ids]
+        groups = []
+        for part in parts:
+            m, n = len(part), occ[part[0]].shape[0]
+            allp = np.concatenate([tgt] + [occ[j] for j in part])
+            motion = np.concatenate([mt] + [mo[j] for j in part])
+            key = (m, n0, n)
+            if key not in self._kbuf:
+                self._kbuf[key] = (np.empty((m, 4 + n0 + n)), np.empty((n0 + m * n, 15)),
+                                   np.empty((m, 2, max(n0, n))), np.empty((n0 + m * n, cbf_margin.PT_COLS)))  # fmt: skip
+                self._ksup[key] = [None] * m
+            sol, jac, _sup, pt = self._kbuf[key]
+            sol = sol.copy() if len(parts) > 1 else sol
+            out = np.empty((m, K.OUT_COLS))
+            self._distances(allp, tgt, n0, m, n, part, key, sol)
+            groups.append(
+                (
+                    allp,
+                    n0,
+                    m,
+                    n,
+                    motion,
+                    sol,
+                    jac.copy() if len(parts) > 1 else jac,
+                    out,
+                    pt.copy() if len(parts) > 1 else pt,
+                )
+            )
+        for allp, n0_, m, n, motion, sol, jac, out, pt in groups:
+            K.rows(allp, n0_, m, n, self._jcoef, self._kprm, motion, sol, jac, out)
+            K.margins(allp, n0_, m, n, v_nom, self._kprm, motion, sol, jac, out, pt)
+        frame = _Frame(ids, groups)
+        allout = frame.out()
+        code, k = K.screen(len(ids), v_nom, allout, self._lim_rows, self._lim, self.params.closed_form,
+                           FEAS_TOL, self._vout)  # fmt: skip
+        if code == -1:
+            raise FloatingPointError("non-finite CBF constraint")
+        self._screen_k = k
+        return frame, code
+
+    def _distances(self, allp, tgt, n0, m, n, ids, key, sol) -> None:
+        """sol[k] = (theta, h_tilde, alpha, beta, how) of every pair: the compiled support check / search
+        when use_kernel (equal point counts), else (and for pairs it could not solve) common.geometry."""
+        K = cbf_kernel
+        pts = allp[n0:].reshape(m, n, 3)
+        if self.use_kernel and n == n0:
+            _s, _j, sup, _p = self._kbuf[key]
+            copied = self._ksup[key]
+            warm = [self._support.get(j) for j in ids]
+            have = all(x is not None and x.shape == (2, n0) for x in warm)
+            if have and any(a is not b for a, b in zip(warm, copied, strict=True)):
+                for k, x in enumerate(warm):
+                    sup[k] = x
+                copied[:] = warm
+            K.supports(allp, n0, m, n, sup, have, self.params.delta1, self.params.delta2, sol)
+            for k, h in enumerate(sol[:, -1].tolist()):
+                if h == 2.0:
+                    copied[k] = self._support[ids[k]] = sup[k].copy()
+            if (sol[:, -1] == 0.0).any():
+                self._resolve_pairs(tgt, pts, ids, sol)
+            return
+        if n == n0:
+            if m <= PAIR_LOOP_MAX:
+                theta, w, value = self._distances_stacked(tgt, pts, ids, allp[:, :2].tolist())
+                theta, w, value = np.array(theta), np.array(w), np.array(value)
+            else:
+                theta, w, value = self._distances_vec(tgt, pts, ids)
+        else:
+            j = ids[0]
+            val, al, be, th, *_ = solve_relaxed_batch(tgt[:, :2], pts[:, :, :2], self.params.delta1,
+                                                      self.params.delta2, theta0=self._theta.get(j), refine=1)  # fmt: skip
+            self._theta[j] = th[0]
+            theta, value = th, val
+            sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = al, be
+            sol[:, :2], sol[:, 2], sol[:, -1] = theta, value, 1.0
+            return
+        sol[:, :2], sol[:, 2] = theta, value
+        sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = w[:, 0], w[:, 1]
+        sol[:, -1] = 1.0
+
+    def _margins_at(self, frame: _Frame, v: np.ndarray) -> np.ndarray:
+        """(M, OUT_COLS) copy of the rows with Delta, rhs and lhs at the twist v (the applied one)."""
+        outs = []
+        for allp, n0, m, n, motion, sol, jac, out, pt in frame.groups:
+            o = out.copy()
+            cbf_kernel.margins(allp, n0, m, n, v, self._kprm, motion, sol, jac, o, pt)
+            outs.append(o)
+        return outs[0] if len(outs) == 1 else np.vstack(outs)
+
+    def _linearised(self, frame: _Frame, out: np.ndarray, at: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Rows psi_0 + psi_1 V >= Delta(v) + dDelta/dV (V - v), normalised (kernel layout of out)."""
+        K = cbf_kernel
+        step = 1e-5  # [m/s, rad/s]
+        d0 = at[:, K.DELTA]
+        grad = np.empty((d0.shape[0], 6))
+        for i in range(6):
+            e = v.copy()
+            e[i] += step
+            with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
+                grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+        grad = np.where(np.isfinite(grad), grad, 0.0)
+        work = out.copy()
+        row = out[:, K.PSI1 : K.PSI1 + 6] - grad
+        nrm = np.linalg.norm(row, axis=1)
+        sc = np.where(nrm > 1e-12, nrm, 1.0)
+        work[:, K.ROW : K.ROW + 6] = row / sc[:, None]
+        # backoff: Delta is convex-like in V, so its tangent lies below it and a solution exactly on the
+        # tangent would fall short of Delta(V) by the curvature; aim MARGIN_BACKOFF above it
+        work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
+        return work
+
+    # -- the QP ---------------------------------------------------------------------------------------
+    def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
+        K = cbf_kernel
+        flags: list[str] = []
+        self._forget_gone(occ)
+        self._vout = np.empty(6)
+        if not ids:
+            v = v_nom
+            if not K.in_limits(v_nom, self._lim_rows, self._lim, 0.0):
+                v = self._exact_qp(np.zeros((0, 6)), np.zeros(0), v_nom)
+                flags.append("bounded")
+                if v is None:
+                    return self._zero(("nonfinite", "solver_failed"), t0)
+            self._v_prev = v.copy()
+            return CbfResult(v.copy(), {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
+        frame, code = self._frame(v_nom, tgt, occ, ids, mt, mo)
+        out = frame.out()
+        infeasible = False
+        relaxed: list[int] = []
+        if code == 0:
+            v = v_nom.copy()
+        elif code == 1:
+            v = self._vout.copy()
+            flags += ["closed_form"]
+        else:
+            v, infeasible, relaxed = self._solve_qp(out, v_nom, flags)
+            if v is None:
+                return self._zero(
+                    ("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True))
+                )
+        # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
+        at = out
+        if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
+            cut_rows, cut_rhs = [out[:, K.ROW : K.ROW + 6]], [out[:, K.RHS]]
+            for _ in range(CERT_ROUNDS):
+                at = self._margins_at(frame, v)
+                short = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL
+                short[relaxed] = False
+                if not short.any():
+                    break
+                # Delta_j depends on the twist: add the rows linearised at v (cutting planes, kept across
+                # rounds so the iterate cannot return where it fell short) and re-solve exactly
+                work = self._linearised(frame, out, at, v)
+                if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
+                    break
+                cut_rows.append(work[short, K.ROW : K.ROW + 6])
+                cut_rhs.append(work[short, K.RHS])
+                keep = np.ones(out.shape[0], dtype=bool)
+                keep[relaxed] = False
+                rows_all = np.vstack([cut_rows[0][keep]] + cut_rows[1:])
+                rhs_all = np.concatenate([cut_rhs[0][keep]] + cut_rhs[1:])
+                v2 = self._exact_qp(rows_all, rhs_all, v_nom)
+                if v2 is None:
+                    break
+                v = v2
+                flags.append("margin_resolve")
+            else:
+                at = self._margins_at(frame, v)
+        rows = at[:, K.ROW : K.ROW + 6]
+        resid = rows @ v - at[:, K.RHS]
+        certified = dict(zip(ids, (resid >= -CERT_TOL).tolist(), strict=True))
+        if not all(certified.values()) and not relaxed and not infeasible:
+            flags.append("uncertified")
+        if relaxed:
+            flags.append("relaxed")
+        if infeasible:
+            flags.append("infeasible")
+        tight = (out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-7) | (resid <= 1e-4)
+        active = dict(zip(ids, tight.tolist(), strict=True)) if code != 0 else dict.fromkeys(ids, False)
+        if True in active.values():
+            flags.append("active")
+        if code == 2 and bool((self._lim_rows @ v >= self._lim - 1e-9).any()):
+            flags.append("bounded")
+        self._v_prev = v.copy()
+        cols = at.T.tolist()
+        return CbfResult(
+            v_cbf=v.copy(),
+            h=dict(zip(ids, cols[K.H], strict=True)),
+            active=active,
+            infeasible=infeasible,
+            nonfinite=False,
+            flags=tuple(flags),
+            solve_time_s=time.perf_counter() - t0,
+            slack=dict(zip(ids, np.maximum(-resid, 0.0).tolist(), strict=True)),
+            margin=dict(zip(ids, cols[K.DELTA], strict=True)),
+            psi0=dict(zip(ids, cols[K.PSI0], strict=True)),
+            psi1={j: at[k, K.PSI1 : K.PSI1 + 6].copy() for k, j in enumerate(ids)},
+            certified=certified,
+        )
+
+    def _solve_qp(self, out, v_nom, flags):
+        """(37) with the normalised rows of out: OSQP, quadprog if OSQP does not certify it; if the rows
+        are incompatible, the prioritised relaxation. Returns (v, infeasible, relaxed row indices)."""
+        K = cbf_kernel
+        rows_n = np.ascontiguousarray(out[:, K.ROW : K.ROW + 6])
+        rhs_n = np.ascontiguousarray(out[:, K.RHS])
+        res = self._qp(rows_n.shape[0]).solve(rows_n, rhs_n, v_nom, self._v_prev)
+        if res.info.status_val in (1, 2):  # solved / solved inaccurate
+            v = np.asarray(res.x[:6], dtype=float)
+            if float((rows_n @ v - rhs_n).min()) >= -CERT_TOL * 0.1 and K.in_limits(
+                v, self._lim_rows, self._lim, 1e-12
+            ):
+                return v, False, []
+        v = self._exact_qp(rows_n, rhs_n, v_nom)  # OSQP unsure (or infeasible): settle it exactly
+        if v is not None:
+            flags.append("qp_fallback")
+            return v, False, []
+        return self._prioritised(out, rows_n, rhs_n, v_nom)
+
+    def _prioritised(self, out, rows_n, rhs_n, v_nom):
+        """Incompatible rows: rank them by urgency -- time to h = 0 at V_nom (h / -hdot, hdot the worst
+        case at V_nom; 0 for rows already at h <= 0), then h -- and keep greedily every row that is
+        compatible (with the limits) with the more urgent rows kept; relax the others by the minimum
+        squared amount. Returns (v, infeasible (no row kept), relaxed row indices)."""
+        K = cbf_kernel
+        m = rows_n.shape[0]
+        h = out[:, K.H]
+        rate = out[:, K.PSI0] - self.params.gamma * h + out[:, K.PSI1 : K.PSI1 + 6] @ v_nom
+        tau = np.where(h <= 0.0, 0.0, np.where(rate < 0.0, h / np.maximum(-rate, 1e-12), np.inf))
+        hard: list[int] = []
+        for r in np.lexsort((h, tau)).tolist():  # most urgent first
+            trial = sorted(hard + [r])
+            if self._exact_qp(rows_n[trial], rhs_n[trial], v_nom) is not None:
+                hard = trial
+        soft = [r for r in range(m) if r not in hard]
+        v = self._min_violation(rows_n, rhs_n, v_nom, np.array(hard, dtype=int), np.array(soft, dtype=int))
+        return v, not hard, soft
+
+    def _min_violation(self, rows, rhs, v_nom, hard, soft) -> np.ndarray | None:
+        """min |V - V_nom|^2 + rho |s|^2 s.t. rows[hard] V >= rhs, rows[soft] V + s >= rhs, s >= 0, limits.
+
+        Solved exactly by quadprog (dense Goldfarb-Idnani); None if the hard rows and limits conflict."""
+        import quadprog
+
+        ms = len(soft)
+        G = np.diag(np.r_[np.full(6, 2.0), np.full(ms, 2.0 * self.params.slack_penalty)])
+        a = np.r_[2.0 * v_nom, np.zeros(ms)]
+        cons = [np.hstack((rows[soft], np.eye(ms))), np.hstack((np.zeros((ms, 6)), np.eye(ms)))]
+        b = [rhs[soft], np.zeros(ms)]
+        if len(hard):
+            cons.append(np.hstack((rows[hard], np.zeros((len(hard), ms)))))
+            b.append(rhs[hard])
+        if self._lim_rows.shape[0]:
+            cons.append(np.hstack((-self._lim_rows, np.zeros((self._lim_rows.shape[0], ms)))))
+            b.append(-self._lim)
+        try:
+            x = quadprog.solve_qp(G, a, np.vstack(cons).T, np.concatenate(b))[0]
+        except ValueError:
+            return None
+        v = np.asarray(x[:6], dtype=float)
+        return v if np.all(np.isfinite(v)) else None
+
+    def _exact_qp(self, rows, rhs, v_nom) -> np.ndarray | None:
+        """(37) by quadprog (dense dual active set, exact); None if the constraints are inconsistent."""
+        import quadprog
+
+        cons, b = [rows], [rhs]
+        if self._lim_rows.shape[0]:
+            cons.append(-self._lim_rows)
+            b.append(-self._lim)
+        C = np.vstack(cons)
+        if C.shape[0] == 0:
+            return v_nom.copy()
+        try:
+            x = quadprog.solve_qp(2.0 * np.eye(6), 2.0 * v_nom, C.T, np.concatenate(b))[0]
+        except ValueError:
+            return None
+        return x if np.all(np.isfinite(x)) else None
+
+    def _zero(self, flags, t0, h=None) -> CbfResult:
+        return CbfResult(
+            v_cbf=np.zeros(6),
+            h=h or {},
+            active={},
+            infeasible=False,
+            nonfinite=True,
+            flags=tuple(flags),
+            solve_time_s=time.perf_counter() - t0,
+        )
+
+    # -- relaxed distances (plain path and pairs the kernel could not solve) --------------------------
+    def _distances_vec(self, tgt, pts, ids):
+        """Many occluders (M > PAIR_LOOP_MAX): relaxed distances with warm supports checked in one
+        vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
+        p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        stacked = np.empty((m, 2, n, 2))
+        stacked[:, 0] = tgt[:, :2]
+        stacked[:, 1] = pts[:, :, :2]
+        warm = [self._support.get(j) for j in ids]
+        if all(x is not None and x.shape == (2, n) for x in warm):
+            mask = np.array(warm)
+            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
+            self._newton_supports(stacked, ids, mask, theta, w, value, ok)
+        else:
+            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
+            ok = np.zeros(m, dtype=bool)
+        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
+        return theta, w, value
+
+    def _newton_supports(self, stacked, ids, mask, theta, w, value, ok) -> None:
+        """Pairs whose warm supports moved (ok False): two semismooth Newton steps from the new theta
+        (local, no line search), in place; pairs that then pass keep their new supports."""
+        p = self.params
+        moved = ~ok
+        for _ in range(2):
+            if ok.all():
+                break
+            bad = np.flatnonzero(~ok)
+            mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
+            th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
+            theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
+        for k in np.flatnonzero(moved & ok):
+            self._support[ids[k]] = mask[k]
+
+    def _cold_supports(self, tgt, pts, ids, theta, w, value, ok) -> None:
+        """New occluders or a jump (ok still False): cold solve with quadprog supports, in place."""
+        if ok.all():
+            return
+        p = self.params
+        bad = np.flatnonzero(~ok)
+        val, al, be, th, s, t, *_ = solve_relaxed_batch(
+            tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
+        )
+        theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
+        for k, b in enumerate(bad):
+            self._support[ids[b]] = np.stack((s[k], t[k]))
+
+    def _distances_stacked(self, tgt, pts, ids, xy):
+        """Relaxed distances of the target against M occluders with as many points: last frame's supports
+        checked exactly pair by pair in plain floats (check_support_pair: far fewer numpy calls), the
+        pairs whose supports moved get semismooth Newton steps (vectorised), the rest
+        solve_relaxed_batch. xy: the (x, y) of target then occluder points as a list.
+        -> theta [(x, y)] [px], weights [(alpha, beta)], value [h_tilde] [px^2], as Python lists."""
+        p = self.params
+        m, n = pts.shape[0], pts.shape[1]
+        n0 = tgt.shape[0]
+        warm = [self._support.get(j) for j in ids]
+        if all(x is not None and x.shape == (2, n) for x in warm):
+            tgt_xy = xy[:n0]
+            theta, w, value, ok_l = [], [], [], []
+            for k in range(m):
+                sa, sb = warm[k].tolist()
+                th, al, be, val, good = check_support_pair(
+                    tgt_xy, xy[n0 + k * n : n0 + (k + 1) * n], sa, sb, p.delta1, p.delta2
+                )
+                theta.append(th)
+                w.append((al, be))
+                value.append(val)
+                ok_l.append(good)
+            if all(ok_l):
+                return theta, w, value
+            theta, w, value, ok = np.array(theta), np.array(w), np.array(value), np.array(ok_l)
+            stacked = np.empty((m, 2, n, 2))
+            stacked[:, 0] = tgt[:, :2]
+            stacked[:, 1] = pts[:, :, :2]
+            self._newton_supports(stacked, ids, np.array(warm), theta, w, value, ok)
+        else:
+            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
+            ok = np.zeros(m, dtype=bool)
+        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
+        return theta.tolist(), w.tolist(), value.tolist()
+
+    def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
+        """Drop the warm starts of occluders that left the view."""
+        for store in (self._theta, self._support):
+            if not store.keys() <= occ.keys():
+                for j in [j for j in store if j not in occ]:
+                    del store[j]
+
+    def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
+        """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
+        degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
+        the new supports are stored as the plain path does."""
+        n, n0 = pts.shape[1], tgt.shape[0]
+        theta, value = sol[:, :2].copy(), sol[:, 2].copy()
+        w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
+        self._cold_supports(tgt, pts, ids, theta, w, value, sol[:, 3 + n0 + n] > 0.0)
+        sol[:, :2] = theta
+        sol[:, 2] = value
+        sol[:, 3 : 3 + n0] = w[:, 0]
+        sol[:, 3 + n0 : 3 + n0 + n] = w[:, 1]
