@@ -43,8 +43,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import threading
-import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -57,6 +55,7 @@ from common.wire.features import TagRecord, corner_depths
 from control_host.camera_pose import CameraPose, advance
 from control_host.command_timeline import CommandTimeline
 from control_host.ibvs import Ibvs
+from control_host.mpc.runner import MpcOutcome, MpcRequest, MpcRunner, build_mpc
 from control_host.object_map import ObjectMap
 
 log = logging.getLogger("sightline.control")
@@ -107,21 +106,6 @@ def build_cbf(scenario: Scenario):
     return CbfFilter(params, scenario.intrinsics)
 
 
-def build_mpc(scenario: Scenario, deterministic: bool = True):
-    """Mpc (19) from the scenario's MPC spec and d_min.
-
-    ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
-    was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
-    """
-    from control_host.mpc.solver import Mpc, MpcParams
-
-    ctl = scenario.control
-    # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
-    caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
-    overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
-    return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
-
-
 def believed_scenario(scenario: Scenario) -> Scenario:
     """The scenario as the controller knows it: the camera intrinsics with the rig's seeded calibration
     error (common/rig.py); everything else as given."""
@@ -130,98 +114,6 @@ def believed_scenario(scenario: Scenario) -> Scenario:
         return scenario
     cam = dataclasses.replace(scenario.camera, fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
     return scenario.replace(camera=cam)
-
-
-@dataclass(frozen=True)
-class MpcRequest:
-    """The MPC problem data of one 10 Hz step (the latest estimate)."""
-
-    t: float  # time of the estimate [s]
-    target_eta: np.ndarray  # (4,3) eta_bar [px, px, m]
-    target_w: np.ndarray  # (4,3) estimated point velocity [m/s]
-    occluders: dict  # {id: ((4,3) eta_bar, (4,3) w)}
-    desired: np.ndarray  # (4,2) [px]
-
-
-@dataclass(frozen=True)
-class MpcOutcome:
-    """The part of an MpcResult the core uses (plain data, safe to hand across threads)."""
-
-    t: float  # time of the estimate it was solved from [s]
-    v0: np.ndarray  # V(0|k) (6,) [m/s, rad/s]
-    success: bool
-    fallback: bool
-    status: str
-    iterations: int
-    solve_time_s: float  # wall time of the whole solve call [s]
-    error: str = ""  # exception text if the solver raised (v0 is then zero)
-
-
-class MpcRunner:
-    """Runs the MPC synchronously (deterministic) or in its own thread (latest request wins)."""
-
-    def __init__(self, mpc, threaded: bool = False):
-        self.mpc = mpc
-        self.threaded = threaded
-        self._cond = threading.Condition()
-        self._pending: MpcRequest | None = None
-        self._result: MpcOutcome | None = None
-        self._closed = False
-        self._thread = None
-        if threaded:
-            self._thread = threading.Thread(target=self._loop, name="mpc", daemon=True)
-            self._thread.start()
-
-    def solve(self, req: MpcRequest) -> MpcOutcome:
-        t0 = time.perf_counter()
-        try:
-            r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
-        except Exception as exc:  # a solver crash must never take the control loop down
-            return MpcOutcome(
-                req.t, ZERO6.copy(), False, True, "error", 0, time.perf_counter() - t0, repr(exc)
-            )
-        return MpcOutcome(
-            req.t,
-            np.asarray(r.v0, dtype=float).copy(),
-            bool(r.success),
-            bool(r.fallback),
-            str(r.status),
-            int(r.iterations),
-            time.perf_counter() - t0,
-        )
-
-    def submit(self, req: MpcRequest) -> None:
-        if not self.threaded:
-            self._result = self.solve(req)
-            return
-        with self._cond:
-            self._pending = req  # a request not yet started is superseded by the newer one
-            self._cond.notify()
-
-    def poll(self) -> MpcOutcome | None:
-        """The newest result not returned before, or None."""
-        with self._cond:
-            out, self._result = self._result, None
-        return out
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self._pending is None and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                req, self._pending = self._pending, None
-            out = self.solve(req)
-            with self._cond:
-                self._result = out
 
 
 def _vec(x) -> list[float]:

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from common.errors import DecodeError
-from common.ops.procs import stop_on_signals
+from common.lifecycle import stop_on_signals
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol

@@ -34,8 +34,8 @@ import time
 import cv2
 import numpy as np
 
-from common.app.bench import cpu_model
 from common.camera import CameraIntrinsics
+from common.machine import cpu_model
 from common.scenario import PerceptionSpec
 from perception_edge.apriltag import AprilTag3
 from perception_edge.corpus import CorpusGenerator, CorpusSpec, score

@@ -17,9 +17,10 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import DecodeError
-from common.rig import FeatureNoise, RigSpec
+from common.rig import RigSpec
 from common.scenario import PerceptionSpec, Scenario
 from common.wire.features import TagRecord
+from perception_edge.noise import FeatureNoise
 from perception_edge.synthetic import synthetic_records
 from perception_edge.world import WorldView, parse_world
 

@@ -27,7 +27,7 @@ import numpy as np
 from common.camera import CameraIntrinsics
 from common.camera_info import load_camera_info
 from common.errors import DecodeError, SightlineError, TransportError
-from common.ops.procs import stop_on_signals
+from common.lifecycle import stop_on_signals
 from common.rig import RIG_PRESETS, EdgeLatency
 from common.scenario import Scenario, scenario_for_run
 from common.wire.features import encode_attachment, encode_frame

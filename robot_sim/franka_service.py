@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from common.ops.procs import stop_on_signals
+from common.lifecycle import stop_on_signals
 from common.tags import matrix_to_quat
 from common.wire import protocol
 from common.wire.session import config_from_args, keys_from_args

@@ -28,17 +28,3 @@ def run(args: argparse.Namespace) -> int:
     sub = argparse.ArgumentParser(prog=f"sightline bench {args.target}")
     module.add_arguments(sub)
     return int(module.run(sub.parse_args(args.options)) or 0)
-
-
-def cpu_model() -> str:
-    """The CPU model name from /proc/cpuinfo (what every benchmark reports as its machine)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"

@@ -165,7 +165,7 @@ def run_inproc(opts) -> dict:
     monitor.close()
     bus.close()
     if opts.summary:
-        from common.app.launch import _json_default
+        from common.app.summary_json import _json_default
 
         Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
         Path(opts.summary).write_text(json.dumps(summary, indent=1, default=_json_default))

@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.app.summary_json import _json_default
 from common.ops.procs import ProcessGroup, sightline_command
 from common.recording.monitor import RunMonitor
 from common.rig import RIG_PRESETS
@@ -268,13 +269,6 @@ def run_loop(opts: RunOptions) -> dict:
             Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
             Path(opts.summary).write_text(json.dumps(summary, indent=1, default=_json_default))
     return summary
-
-
-def _json_default(o):
-    try:
-        return float(o)
-    except (TypeError, ValueError):
-        return str(o)
 
 
 def _supervise(

@@ -27,19 +27,6 @@ from pathlib import Path
 _PR_SET_PDEATHSIG = 1
 
 
-def stop_on_signals(stop, log=None) -> None:
-    """Make SIGTERM (systemd, the launcher) and SIGINT (Ctrl-C) set ``stop`` (a threading.Event): every
-    service polls it and shuts down cleanly instead of dying mid-message."""
-
-    def on_signal(signum, _frame):
-        if log is not None:
-            log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
-
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

@@ -14,7 +14,7 @@ import threading
 import time
 
 from common.errors import TransportError
-from common.ops.procs import stop_on_signals
+from common.lifecycle import stop_on_signals
 from common.wire.session import add_zenoh_args, build_config
 
 log = logging.getLogger("sightline.router")

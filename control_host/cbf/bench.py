@@ -30,9 +30,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from common.app.bench import cpu_model
 from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
-from common.geometry import kkt_gradient
+from common.machine import cpu_model
+from common.relaxed_distance import kkt_gradient
 from control_host.cbf.filter import CbfFilter, CbfParams
 
 

@@ -63,16 +63,12 @@ import scipy.sparse as sp
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.geometry import (
-    check_support_pair,
-    check_supports_stacked,
-    projected_supports_stacked,
-    solve_relaxed_batch,
-)
+from common.relaxed_distance import solve_relaxed_batch
 from common.scenario import CbfSpec
 from common.validation import positive
 from control_host.cbf import kernel as cbf_kernel
 from control_host.cbf import margin as cbf_margin
+from control_host.cbf.support import check_support_pair, check_supports_stacked, projected_supports_stacked
 from control_host.limits import limit_rows
 
 MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]

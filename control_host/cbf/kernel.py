@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from common.geometry import KKT_TOL  # the plain path's acceptance of the support formulas
+from common.relaxed_distance import KKT_TOL  # the plain path's acceptance of the support formulas
 from control_host.cbf import margin as cbf_margin
 from control_host.cbf.margin import DELTA, LHS, NORM, OUT_COLS, PSI0, PSI1, RHS, ROBUST, ROW, H  # noqa: F401
 

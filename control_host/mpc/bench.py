@@ -37,8 +37,8 @@ import time
 
 import numpy as np
 
-from common.app.bench import cpu_model
 from common.camera import CameraIntrinsics
+from common.machine import cpu_model
 from control_host.mpc import states as mpc_states
 from control_host.mpc.stall_probe import StallProbe
 

@@ -18,7 +18,7 @@ import numpy as np
 from common.camera import CameraIntrinsics
 from control_host.mpc.sim import KinematicWorld, square_tag
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "tests" / "data"
+DATA_DIR = Path(__file__).with_name("data")  # package data, shipped in the wheel
 DESIRED = np.array([[580.0, 295.0], [716.0, 295.0], [716.0, 431.0], [580.0, 431.0]])  # [px]
 
 

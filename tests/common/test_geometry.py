@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.errors import InvalidArgumentError
-from common.geometry import kkt_gradient, polygon_distance, relaxed_distance, relaxed_distance_kkt
+from common.geometry import polygon_distance
+from common.relaxed_distance import kkt_gradient, relaxed_distance, relaxed_distance_kkt
 
 D1 = D2 = 0.1
 

@@ -14,7 +14,6 @@ from common.errors import DecodeError, InvalidArgumentError, ScenarioError
 from common.rig import (
     IDEAL_RIG,
     EdgeLatency,
-    FeatureNoise,
     RigSpec,
     controller_intrinsics,
     mount_error,
@@ -24,6 +23,7 @@ from common.rig import (
 from common.scenario import load_scenario, scenario_from_dict
 from common.wire.features import TagRecord, attachment_published_ns, decode_attachment, encode_attachment
 from perception_edge.delay import DelayedPublisher
+from perception_edge.noise import FeatureNoise
 from robot_sim.sim import Simulation
 
 

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
 from common.errors import InvalidArgumentError
-from common.geometry import polygon_distance, relaxed_distance_kkt
+from common.geometry import polygon_distance
+from common.relaxed_distance import relaxed_distance_kkt
 from common.scenario import CbfSpec
 from control_host.cbf.filter import CbfFilter, CbfParams, PointMotion
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.geometry import relaxed_distance
+from common.relaxed_distance import relaxed_distance
 from control_host.cbf import kernel as K
 
 pytestmark = pytest.mark.skipif(not K.AVAILABLE, reason="numba is not installed")

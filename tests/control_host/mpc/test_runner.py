@@ -5,8 +5,7 @@ import time
 import numpy as np
 
 from common.scenario import load_scenario
-from control_host.core import MpcRequest
-from control_host.mpc.runner import MpcProcessRunner
+from control_host.mpc.runner import MpcProcessRunner, MpcRequest
 
 
 def _request(t: float, shift_px: float) -> MpcRequest:

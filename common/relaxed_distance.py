@@ -1,0 +1,414 @@
+"""The relaxed distance (23) between the convex hulls of image point sets, and its gradient (24)-(30).
+
+All coordinates are image pixels [px]; a point set is an (N, 2) array whose convex hull over-approximates
+an object's image (eq. 6). Repeated and collinear points are allowed everywhere.
+
+Relaxed distance (23), with alpha and beta on the unit simplices and theta = Gamma alpha - Lambda beta:
+
+    h_tilde = min ||theta||^2 + delta1 ||alpha||^2 + delta2 ||beta||^2          # [px^2]
+
+How it is solved exactly (a support/active-set method of our own around quadprog, chosen by measurement
+over quadprog and OSQP, see docs/benchmarks.md ``## cbf``): for a fixed support S of alpha and T of beta
+the KKT system reduces,
+after eliminating the multipliers, to one 2x2 SPD system in theta,
+
+    (I + Sigma_S / delta1 + Sigma_T / delta2) theta = c_S - c_T,
+
+with c_S, Sigma_S the centroid and scatter matrix sum_{i in S} (eta_i - c_S)(eta_i - c_S)^T of the support
+points. Then alpha_i = 1/|S| - (eta_0^i - c_S).theta / delta1 and beta_l = 1/|T| + (eta_j^l - c_T).theta /
+delta2; evaluated off the support these formulas are minus the scaled multipliers of alpha_i >= 0, so the
+KKT conditions are simply "formula >= 0 on the support and <= 0 off it". Supports come from last
+frame (warm: checked exactly, all occluders in one vectorised pass; if they moved, semismooth Newton steps
+on theta: new supports = supports of the simplex projections of -Gamma^T theta / delta1 and
+Lambda^T theta / delta2) or, cold, from one quadprog solve (dense Goldfarb-Idnani), then verified by the
+same exact KKT test; Newton with backtracking on the concave 2-D dual is the last resort. Two steps of
+iterative refinement give a relative KKT residual ~1e-13 (:func:`kkt_residual`).
+
+Gradient (Danskin): the feasible set does not depend on eta and the minimiser is unique, so h_tilde is
+continuously differentiable with d h/d eta_0^i = 2 alpha_i theta and d h/d eta_j^l = -2 beta_l theta, even
+where strict complementarity fails (there every encapsulating active set of eq. 31 gives this same
+gradient; tests/common/test_geometry.py checks it). :func:`relaxed_distance_kkt` computes the same gradient
+literally by the paper's sensitivity system (26)-(30).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.errors import InvalidArgumentError
+from common.validation import as_array, positive
+
+KKT_TOL = 1e-9  # accepted KKT violation of the support formulas (dimensionless weights)
+MAX_NEWTON = 30
+
+
+@dataclass(frozen=True)
+class RelaxedDistance:
+    """Solution of the relaxed distance QP (23) between a target and one occluder."""
+
+    value: float  # h_tilde [px^2]
+    alpha: np.ndarray  # (N0,) convex weights of the target points
+    beta: np.ndarray  # (Nj,) convex weights of the occluder points
+    theta: np.ndarray  # (2,) Gamma alpha - Lambda beta [px]
+    grad_target: np.ndarray  # (N0, 2) d h_tilde / d eta_0^i [px]
+    grad_occluder: np.ndarray  # (Nj, 2) d h_tilde / d eta_j^l [px]
+    active_alpha: tuple[int, ...]  # I_alpha: indices with alpha_i = 0 (active constraint alpha_i >= 0)
+    active_beta: tuple[int, ...]  # I_beta: indices with beta_l = 0
+    kkt_residual: float = 0.0  # max KKT violation, relative (see kkt_residual())
+
+
+def _support_solve(p0, p1, s, t, d1, d2):
+    """Solve the support-restricted KKT system for M problems at once.
+
+    p0 (N0,2) target, p1 (M,Nj,2) occluders (centred coordinates), s (M,N0), t (M,Nj) 0/1 supports.
+    Returns theta (M,2) and the unclipped weight formulas a (M,N0), b (M,Nj).
+    """
+    ns = s.sum(axis=1)
+    nt = t.sum(axis=1)
+    cs = (s @ p0) / ns[:, None]
+    ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
+    r0 = p0[None, :, :] - cs[:, None, :]  # (M,N0,2)
+    r1 = p1 - ct[:, None, :]
+    w0 = s / d1
+    w1 = t / d2
+    sxx = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 0] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 0] ** 2)
+    syy = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 1] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 1] ** 2)
+    sxy = np.einsum("mi,mi->m", w0, r0[:, :, 0] * r0[:, :, 1]) + np.einsum(
+        "ml,ml->m", w1, r1[:, :, 0] * r1[:, :, 1]
+    )
+    rhs = cs - ct
+    det = sxx * syy - sxy * sxy
+    theta = np.empty_like(rhs)
+    theta[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
+    theta[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
+    a = 1.0 / ns[:, None] - np.einsum("mik,mk->mi", r0, theta) / d1
+    b = 1.0 / nt[:, None] + np.einsum("mlk,mk->ml", r1, theta) / d2
+    return theta, a, b
+
+
+def _refine(p0, p1, s, t, alpha, beta, d1, d2):
+    """One step of iterative refinement of the support-restricted KKT solution (same 2x2 reduction).
+
+    Minimises 1/2 D^T H D + g^T D s.t. E D = 1 - E x over the supports (g = H x). The gradient g/2 is
+    used minus its support mean (the simplex multiplier), computed from centred points, so the step
+    does not reintroduce the rounding of the large multiplier it is meant to remove.
+    """
+    theta = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
+    ns = s.sum(axis=1)
+    nt = t.sum(axis=1)
+    cs = (s @ p0) / ns[:, None]
+    ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
+    r0 = (p0[None, :, :] - cs[:, None, :]) * s[:, :, None]
+    r1 = (p1 - ct[:, None, :]) * t[:, :, None]
+    # g/2 - mean over the support:  alpha: eta.theta + d1 alpha ; beta: -eta.theta + d2 beta
+    ra = s * (np.einsum("mik,mk->mi", r0, theta) + d1 * alpha)
+    rb = t * (-np.einsum("mlk,mk->ml", r1, theta) + d2 * beta)
+    ra -= s * (ra.sum(axis=1) / ns)[:, None]  # exact zero mean (rounding of the centroids)
+    rb -= t * (rb.sum(axis=1) / nt)[:, None]
+    ea = 1.0 - alpha.sum(axis=1)
+    eb = 1.0 - beta.sum(axis=1)
+    sxx = (
+        1.0
+        + np.einsum("mi,mi->m", r0[:, :, 0], r0[:, :, 0]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 0], r1[:, :, 0]) / d2
+    )
+    syy = (
+        1.0
+        + np.einsum("mi,mi->m", r0[:, :, 1], r0[:, :, 1]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 1], r1[:, :, 1]) / d2
+    )
+    sxy = (
+        np.einsum("mi,mi->m", r0[:, :, 0], r0[:, :, 1]) / d1
+        + np.einsum("ml,ml->m", r1[:, :, 0], r1[:, :, 1]) / d2
+    )
+    rhs = (
+        cs * ea[:, None]
+        - ct * eb[:, None]
+        - np.einsum("mik,mi->mk", r0, ra) / d1
+        + np.einsum("mlk,ml->mk", r1, rb) / d2
+    )
+    det = sxx * syy - sxy * sxy
+    dth = np.empty_like(rhs)
+    dth[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
+    dth[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
+    da = s * ((ea / ns)[:, None] - (np.einsum("mik,mk->mi", r0, dth) + ra) / d1)
+    db = t * ((eb / nt)[:, None] + (np.einsum("mlk,mk->ml", r1, dth) - rb) / d2)
+    alpha = np.maximum(alpha + da, 0.0)
+    beta = np.maximum(beta + db, 0.0)
+    theta = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
+    return alpha, beta, theta
+
+
+def _simplex_project(y: np.ndarray) -> np.ndarray:
+    """Euclidean projections (M,N) of the rows of y onto the unit simplex (sort-based, exact)."""
+    u = -np.sort(-y, axis=1)
+    css = np.cumsum(u, axis=1) - 1.0
+    k = np.arange(1, y.shape[1] + 1)
+    rho = np.count_nonzero(u - css / k > 0.0, axis=1)  # >= 1 always
+    tau = css[np.arange(y.shape[0]), rho - 1] / rho
+    return np.maximum(y - tau[:, None], 0.0)
+
+
+def _violation(s, t, a, b) -> np.ndarray:
+    va = np.max(np.where(s > 0, -a, a), axis=1)
+    vb = np.max(np.where(t > 0, -b, b), axis=1)
+    return np.maximum(va, vb)
+
+
+def _dual(p0, p1, theta, d1, d2):
+    """Dual function g(theta) of (23) (concave, C1; max g = h_tilde) and the inner minimisers.
+
+    g = -|theta|^2 + min_alpha (2 theta.Gamma alpha + d1 |alpha|^2) + min_beta (-2 theta.Lambda beta + d2 |beta|^2),
+    the inner minima being simplex projections; grad g = 2 (Gamma alpha - Lambda beta - theta).
+    """
+    alpha = _simplex_project(-(theta @ p0.T) / d1)
+    beta = _simplex_project(np.einsum("mlk,mk->ml", p1, theta) / d2)
+    gam = alpha @ p0 - np.einsum("ml,mlk->mk", beta, p1)
+    g = (
+        np.einsum("mk,mk->m", theta, 2.0 * gam - theta)
+        + d1 * np.einsum("mi,mi->m", alpha, alpha)
+        + d2 * np.einsum("ml,ml->m", beta, beta)
+    )
+    return g, alpha, beta, gam
+
+
+def _quadprog_support(p0, p1, d1, d2):
+    """Safeguard: solve one QP (23) with quadprog and return its supports (N0,), (Nj,)."""
+    import quadprog
+
+    n0, n1 = p0.shape[0], p1.shape[0]
+    C = np.hstack((p0.T, -p1.T))  # theta = C x
+    H = 2.0 * (C.T @ C + np.diag(np.r_[np.full(n0, d1), np.full(n1, d2)]))
+    E = np.zeros((n0 + n1, 2))
+    E[:n0, 0] = 1.0
+    E[n0:, 1] = 1.0
+    A = np.hstack((E, np.eye(n0 + n1)))
+    bvec = np.r_[1.0, 1.0, np.zeros(n0 + n1)]
+    x = quadprog.solve_qp(H, np.zeros(n0 + n1), A, bvec, meq=2)[0]
+    return (x[:n0] > 1e-9).astype(float), (x[n0:] > 1e-9).astype(float)
+
+
+def _newton(p0, p1, theta, d1, d2, max_iter, out, todo):
+    """Semismooth Newton on the concave dual g (backtracking ascent, so it cannot cycle) for the
+    problems in ``todo`` (bool mask); writes converged supports/solutions into ``out``; returns done."""
+    idx = np.flatnonzero(todo)
+    q1 = p1[idx]
+    theta = theta[idx].copy()
+    m = idx.size
+    g, al, be, gam = _dual(p0, q1, theta, d1, d2)
+    done = np.zeros(m, dtype=bool)
+    for _ in range(max_iter):
+        s = (al > 0.0).astype(float)
+        t = (be > 0.0).astype(float)
+        th_hat, a, b = _support_solve(p0, q1, s, t, d1, d2)
+        v = _violation(s, t, a, b)
+        new = (v <= KKT_TOL) & ~done
+        if new.any():
+            k = idx[new]
+            out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = (
+                s[new],
+                t[new],
+                th_hat[new],
+                a[new],
+                b[new],
+            )
+            out["viol"][k] = v[new]
+            done |= new
+        if done.all():
+            break
+        d = th_hat - theta
+        slope = 2.0 * np.einsum("mk,mk->m", gam - theta, d)
+        tau = np.ones(m)
+        pending = ~done
+        for _ in range(40):  # backtracking (Armijo) on the concave dual
+            cand = theta + tau[:, None] * d
+            gc, alc, bec, gamc = _dual(p0, q1, cand, d1, d2)
+            ok = pending & (gc >= g + 1e-4 * tau * slope)
+            theta[ok], g[ok], al[ok], be[ok], gam[ok] = cand[ok], gc[ok], alc[ok], bec[ok], gamc[ok]
+            pending &= ~ok
+            if not pending.any():
+                break
+            tau = np.where(pending, 0.5 * tau, tau)
+    result = np.zeros(todo.shape, dtype=bool)
+    result[idx] = done
+    return result
+
+
+def _quadprog_route(p0, p1, d1, d2, out, todo):
+    """Supports from quadprog, then the exact support solve; returns which passed the KKT check."""
+    for k in np.flatnonzero(todo):
+        s, t = _quadprog_support(p0, p1[k], d1, d2)
+        th, a, b = _support_solve(p0, p1[k : k + 1], s[None], t[None], d1, d2)
+        out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = s, t, th[0], a[0], b[0]
+        out["viol"][k] = _violation(s[None], t[None], a, b)[0]
+    return todo & (out["viol"] <= KKT_TOL)
+
+
+def solve_relaxed_batch(
+    target, occluders, delta1: float = 0.1, delta2: float = 0.1, theta0=None, refine: int = 2
+):
+    """Vectorised core of :func:`relaxed_distance` for M occluders with the same point count.
+
+    Warm (theta0 (M,2) [px], e.g. the previous frame's theta): a few semismooth Newton steps on the 2-D
+    dual, exact once the supports are right (usually the first step). Cold, or if that does not settle:
+    supports from one quadprog solve, checked by the exact support KKT test, and Newton (up to
+    MAX_NEWTON steps) from there if that check fails. refine: iterative-refinement steps (relative KKT
+    residual ~1e-13 after 2). target (N0,2) [px]; occluders (M,Nj,2) [px].
+    Returns (value (M,), alpha, beta, theta (M,2), s, t, violation (M,), cold (M,) bool).
+    """
+    target = as_array(target, "target", (None, 2))
+    occluders = as_array(occluders, "occluders", (None, None, 2))
+    if target.shape[0] == 0 or occluders.shape[1] == 0:
+        raise InvalidArgumentError(
+            "target" if target.shape[0] == 0 else "occluders", "needs at least one point"
+        )
+    delta1, delta2 = positive(delta1, "delta1"), positive(delta2, "delta2")
+    centre = target.mean(axis=0)
+    p0 = target - centre
+    p1 = occluders - centre
+    m, n0, n1 = p1.shape[0], p0.shape[0], p1.shape[1]
+    out = {
+        "s": np.zeros((m, n0)),
+        "t": np.zeros((m, n1)),
+        "th": np.zeros((m, 2)),
+        "a": np.zeros((m, n0)),
+        "b": np.zeros((m, n1)),
+        "viol": np.full(m, np.inf),
+    }
+    every = np.ones(m, dtype=bool)
+    done = np.zeros(m, dtype=bool)
+    if theta0 is not None:
+        done = _newton(p0, p1, np.array(theta0, dtype=float).reshape(m, 2), delta1, delta2, 3, out, every)
+    cold = ~done
+    if cold.any():
+        done |= _quadprog_route(p0, p1, delta1, delta2, out, cold)
+    if not done.all():
+        _newton(p0, p1, out["th"], delta1, delta2, MAX_NEWTON, out, ~done)
+    s_out, t_out, a_out, b_out, viol = out["s"], out["t"], out["a"], out["b"], out["viol"]
+    alpha = np.where(s_out > 0, np.maximum(a_out, 0.0), 0.0)
+    beta = np.where(t_out > 0, np.maximum(b_out, 0.0), 0.0)
+    for _ in range(refine):
+        alpha, beta, theta = _refine(p0, p1, s_out, t_out, alpha, beta, delta1, delta2)
+    value = (
+        np.einsum("mk,mk->m", theta, theta)
+        + delta1 * np.einsum("mi,mi->m", alpha, alpha)
+        + delta2 * np.einsum("ml,ml->m", beta, beta)
+    )
+    return value, alpha, beta, theta, s_out, t_out, viol, cold
+
+
+def _check_relaxed_args(target, occluder, delta1, delta2):
+    p0 = as_array(target, "target", (None, 2))
+    p1 = as_array(occluder, "occluder", (None, 2))
+    if p0.shape[0] == 0:
+        raise InvalidArgumentError("target", "needs at least one point")
+    if p1.shape[0] == 0:
+        raise InvalidArgumentError("occluder", "needs at least one point")
+    return p0, p1, positive(delta1, "delta1"), positive(delta2, "delta2")
+
+
+def kkt_residual(target, occluder, alpha, beta, delta1: float, delta2: float) -> float:
+    """Max violation of the KKT conditions of (23) at (alpha, beta), relative to the objective-gradient scale.
+
+    Stationarity terms 2 (eta_i . theta + delta alpha_i) are computed in centred coordinates and divided by
+    max(1, max_i |2 eta_i . theta|): floating point cannot do better than ~1e-16 of that scale.
+    """
+    centre = target.mean(axis=0)
+    p0, p1 = target - centre, occluder - centre
+    theta = p0.T @ alpha - p1.T @ beta
+    ga = 2.0 * (p0 @ theta + delta1 * alpha)  # gradient of the objective in alpha
+    gb = 2.0 * (-p1 @ theta + delta2 * beta)
+    scale = max(1.0, float(np.max(np.abs(ga))), float(np.max(np.abs(gb))))
+    res = [abs(alpha.sum() - 1.0), abs(beta.sum() - 1.0), max(0.0, -alpha.min()), max(0.0, -beta.min())]
+    for g, x in ((ga, alpha), (gb, beta)):
+        on = x > 0
+        nu = g[on].mean()  # multiplier of the simplex equality
+        res.append(float(np.max(np.abs(g[on] - nu))) / scale)
+        if (~on).any():
+            res.append(max(0.0, float(nu - g[~on].min())) / scale)  # multipliers of alpha_k >= 0 must be >= 0
+    return float(max(res))
+
+
+def relaxed_distance(target, occluder, delta1: float = 0.1, delta2: float = 0.1) -> RelaxedDistance:
+    """h_tilde of eq. (23) with the closed-form (Danskin) gradient. target (N0,2), occluder (Nj,2) [px]."""
+    p0, p1, d1, d2 = _check_relaxed_args(target, occluder, delta1, delta2)
+    value, alpha, beta, theta, s, t, _, _ = solve_relaxed_batch(p0, p1[None], d1, d2)
+    alpha, beta, theta = alpha[0], beta[0], theta[0]
+    return RelaxedDistance(
+        value=float(value[0]),
+        alpha=alpha,
+        beta=beta,
+        theta=theta,
+        grad_target=2.0 * alpha[:, None] * theta[None, :],
+        grad_occluder=-2.0 * beta[:, None] * theta[None, :],
+        active_alpha=tuple(int(i) for i in np.flatnonzero(s[0] == 0)),
+        active_beta=tuple(int(i) for i in np.flatnonzero(t[0] == 0)),
+        kkt_residual=kkt_residual(p0, p1, alpha, beta, d1, d2),
+    )
+
+
+def kkt_gradient(target, occluder, active_alpha, active_beta, delta1: float, delta2: float):
+    """Gradient of F(eta; I_alpha, I_beta) (24) by the paper's KKT sensitivity system (26)-(30).
+
+    z = (theta, alpha, beta); Q = blkdiag(2 I2, 2 delta1 I, 2 delta2 I); equalities A z = b with
+    A = [[-I2, Gamma, -Lambda], [0, 1^T, 0], [0, 0, 1^T]], b = (0, 0, 1, 1); active bounds G z = 0.
+    Returns (value, z, grad (N0+Nj, 2)). Coordinates are used as given (the caller may centre them).
+    """
+    n0, n1 = target.shape[0], occluder.shape[0]
+    n = 2 + n0 + n1
+    Q = np.diag(np.r_[2.0, 2.0, np.full(n0, 2.0 * delta1), np.full(n1, 2.0 * delta2)])
+    A = np.zeros((4, n))
+    A[:2, :2] = -np.eye(2)
+    A[:2, 2 : 2 + n0] = target.T
+    A[:2, 2 + n0 :] = -occluder.T
+    A[2, 2 : 2 + n0] = 1.0
+    A[3, 2 + n0 :] = 1.0
+    rows = [2 + i for i in active_alpha] + [2 + n0 + l for l in active_beta]
+    G = np.zeros((len(rows), n))
+    G[np.arange(len(rows)), rows] = -1.0
+    na, ng = 4, len(rows)
+    K = np.zeros((n + na + ng, n + na + ng))  # (28), ordered (z, lambda_A, lambda_G); rows (Q; A; G)
+    K[:n, :n] = Q
+    K[:n, n : n + na] = A.T
+    K[:n, n + na :] = G.T
+    K[n : n + na, :n] = A
+    K[n + na :, :n] = G
+    rhs0 = np.zeros(n + na + ng)
+    rhs0[n + 2 : n + 4] = 1.0
+    x = np.linalg.solve(K, rhs0)  # (26) with the active set fixed: z* and the multipliers
+    z, lam_a = x[:n], x[n : n + na]
+    # (29): d/d eta of (26). Parameter k = 2*point + coord; dA has a single +-1 in row coord.
+    npar = 2 * (n0 + n1)
+    R = np.zeros((n + na + ng, npar))
+    for pt in range(n0 + n1):
+        col = 2 + pt
+        sign = 1.0 if pt < n0 else -1.0
+        for c in range(2):
+            k = 2 * pt + c
+            R[col, k] = -sign * lam_a[c]  # -(dA^T lambda_A)
+            R[n + c, k] = -sign * z[col]  # -(dA z)
+    dz = np.linalg.solve(K, R)[:n]
+    grad = (z @ Q @ dz).reshape(n0 + n1, 2)  # (30)
+    return float(0.5 * z @ Q @ z), z, grad
+
+
+def relaxed_distance_kkt(target, occluder, delta1: float = 0.1, delta2: float = 0.1) -> RelaxedDistance:
+    """Like :func:`relaxed_distance`, but the gradient comes from the KKT linear system (29)-(30)."""
+    p0, p1, d1, d2 = _check_relaxed_args(target, occluder, delta1, delta2)
+    sol = relaxed_distance(p0, p1, d1, d2)
+    centre = p0.mean(axis=0)
+    value, z, grad = kkt_gradient(p0 - centre, p1 - centre, sol.active_alpha, sol.active_beta, d1, d2)
+    n0 = p0.shape[0]
+    return RelaxedDistance(
+        value=value,
+        alpha=z[2 : 2 + n0],
+        beta=z[2 + n0 :],
+        theta=z[:2],
+        grad_target=grad[:n0],
+        grad_occluder=grad[n0:],
+        active_alpha=sol.active_alpha,
+        active_beta=sol.active_beta,
+        kkt_residual=kkt_residual(p0, p1, np.maximum(z[2 : 2 + n0], 0), np.maximum(z[2 + n0 :], 0), d1, d2),
+    )
