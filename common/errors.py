@@ -41,10 +41,6 @@ class ScenarioError(SightlineError, ValueError):
         super().__init__(f"{where}{key}: {reason}")
 
 
-class SolverError(SightlineError, RuntimeError):
-    """A numerical solver failed in a way the caller asked to be told about."""
-
-
 class BagError(SightlineError, OSError):
     """An MCAP recording is missing, truncated, corrupt or not a Sightline bag."""
 

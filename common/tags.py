@@ -17,8 +17,6 @@ import numpy as np
 from common.errors import InvalidArgumentError
 from common.validation import positive
 
-TAG_FAMILY = "tag36h11"
-TARGET_ID = 0
 TAG_CELLS = 8  # 6x6 data bits + 1-cell black border on each side
 QUIET_CELLS = 1  # white border width in cells, outside the black square
 

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.modes import Controller
 from common.rig import controller_intrinsics, mpc_solve_s
 from common.scenario import Scenario
 from common.wire.features import TagRecord, corner_depths
@@ -59,9 +60,6 @@ from control_host.mpc.runner import MpcOutcome, MpcRequest, MpcRunner, build_mpc
 from control_host.object_map import ObjectMap
 
 log = logging.getLogger("sightline.control")
-CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
-_USES_MPC = {"hierarchical", "mpc"}
-_USES_CBF = {"hierarchical", "ibvs-cbf"}
 ZERO6 = np.zeros(6)
 ROBOT_LIMIT_FRACTION = 0.98  # commands stay strictly inside the robot's norm limits (it rejects beyond)
 
@@ -124,11 +122,9 @@ class ControlCore:
     """EKF + MPC + CBF-QP (or IBVS) for one scenario. Not thread-safe: call ``on_frame`` from one thread."""
 
     def __init__(self, scenario: Scenario, controller: str = "hierarchical", mpc_threaded: bool = False):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
         scenario = believed_scenario(scenario)  # the controller's calibration, not the truth (rig model)
         self.scenario = scenario
-        self.controller = controller
+        self.controller = Controller.parse(controller, "controller")
         self.intrinsics = scenario.intrinsics
         ctl = scenario.control
         self.est = ctl.estimator
@@ -146,7 +142,7 @@ class ControlCore:
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
         self.ibvs = Ibvs(self.intrinsics, self.desired, ctl.ibvs.gain, ctl.mpc.v_max)
         self.mpc_runner = None
-        if controller in _USES_MPC:
+        if self.controller.uses_mpc:
             if mpc_threaded:
                 # realtime: the MPC runs in its own process so its GIL-holding solves never delay the CBF
                 from control_host.mpc.runner import MpcProcessRunner
@@ -373,18 +369,18 @@ class ControlCore:
                     j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
                 },
             )
-            if self.controller in _USES_CBF:  # timing of the filter only where it is in the loop
+            if self.controller.uses_cbf:  # timing of the filter only where it is in the loop
                 cbf_ms = 1e3 * float(res.solve_time_s)
             diag["h"] = {str(j): float(h) for j, h in res.h.items()}
             diag["active"] = [str(j) for j, a in res.active.items() if a]
-            if self.controller in _USES_CBF:
+            if self.controller.uses_cbf:
                 v_cbf = np.asarray(res.v_cbf, dtype=float)
                 flags.extend(f"cbf_{f}" for f in res.flags)
                 if res.infeasible:
                     flags.append("cbf_infeasible")
                 if res.nonfinite:
                     flags.append("cbf_nonfinite")
-        command = v_cbf if self.controller in _USES_CBF else v_nom
+        command = v_cbf if self.controller.uses_cbf else v_nom
         return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
 
     # -- internals ------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import InvalidArgumentError
+from common.modes import Clock, Controller
 from common.recording.bag import BagReader
 from common.recording.summary import bag_scenario, clock_of, recorded_controller
 
@@ -162,7 +163,7 @@ def rerun_bag(
             while next_state < len(states) and states[next_state][0] <= cap:  # states up to the capture
                 poses.add_state(states[next_state][1])
                 next_state += 1
-            now = nows.get(cap, cap if clock == "lockstep" else m.log_time_ns)
+            now = nows.get(cap, cap if clock == Clock.LOCKSTEP else m.log_time_ns)
             src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
             pose = None if src == -1 else poses.at(cap, src)
             out = core.on_frame(records, cap, now, pose)
@@ -236,7 +237,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="recording (.mcap)")
     parser.add_argument(
         "--controller",
-        choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf"),
+        choices=Controller.values(),
         default=None,
         help="controller to rerun (default: the recorded one)",
     )

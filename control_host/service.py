@@ -25,13 +25,14 @@ import numpy as np
 
 from common.errors import DecodeError
 from common.lifecycle import stop_on_signals
+from common.modes import Clock, Controller
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol
 from common.wire.features import FrameDecoder, attachment_published_ns, decode_attachment
 from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.camera_pose import CameraPoseTrack
-from control_host.core import CONTROLLERS, ControlCore
+from control_host.core import ControlCore
 
 log = logging.getLogger("sightline.control")
 STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]
@@ -39,8 +40,8 @@ STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="three-static", help="shipped scenario name or TOML file")
-    parser.add_argument("--controller", choices=CONTROLLERS, default="hierarchical")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    parser.add_argument("--controller", choices=Controller.values(), default=Controller.HIERARCHICAL.value)
+    parser.add_argument("--clock", choices=Clock.values(), default=Clock.REALTIME.value)
     parser.add_argument(
         "--max-runtime", type=float, default=None, metavar="S", help="exit after S s of wall time"
     )
@@ -126,7 +127,7 @@ class ControlNode:
             except queue.Empty:
                 self._idle()
                 continue
-            if self.clock == "realtime":
+            if self.clock == Clock.REALTIME:
                 while True:  # answer only the newest frame; older ones are already late
                     try:
                         newer = self._q.get_nowait()
@@ -158,13 +159,13 @@ class ControlNode:
             return
         _frame_seq, capture_ns, records = decoded
         published_ns = attachment_published_ns(attachment)
-        if self.clock == "lockstep":
+        if self.clock == Clock.LOCKSTEP:
             # sim time: the frame reaches the host when the edge published it (rig latency), at once
             now_ns = received_ns = capture_ns if published_ns is None else published_ns
         else:
             received_ns = received_wall_ns or time.time_ns()
             now_ns = time.time_ns()
-        if self.clock == "lockstep" and len(self.poses):  # this capture's state, whatever arrived first
+        if self.clock == Clock.LOCKSTEP and len(self.poses):  # this capture's state, whatever arrived first
             self.poses.wait_for(capture_ns, STATE_WAIT_S)
         out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
         if not out.publish:
@@ -172,7 +173,7 @@ class ControlNode:
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
-            sent_ns = now_ns if self.clock == "lockstep" else time.time_ns()
+            sent_ns = now_ns if self.clock == Clock.LOCKSTEP else time.time_ns()
             self._send(out.twist, sent_ns, capture_ns, list(out.flags))
             # latency breakdown (monitor: latency_ms): capture -> published -> received -> command
             out.diag["published_ns"] = published_ns
@@ -205,7 +206,7 @@ class ControlNode:
 
     def _idle(self) -> None:
         """Realtime only: frames stopped -> command zero (once per frame period while it lasts)."""
-        if self.clock != "realtime" or self._last_capture_ns is None:
+        if self.clock != Clock.REALTIME or self._last_capture_ns is None:
             return
         if time.monotonic() - self._last_frame_wall > self.core.est.target_timeout_s:
             self._send(np.zeros(6), time.time_ns(), self._last_capture_ns, ["no_frames"])
@@ -253,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     scenario = scenario_for_run(args.scenario, args.seed, args.rig)
-    core = ControlCore(scenario, args.controller, mpc_threaded=(args.clock == "realtime"))
+    core = ControlCore(scenario, args.controller, mpc_threaded=(args.clock == Clock.REALTIME))
     core.prebuild()  # before the liveliness token: the launcher starts the robot once we are ready
     set_low_latency_runtime()
     session = zenoh.open(config_from_args(args))

@@ -19,7 +19,6 @@ the calibration is tested: images with known intrinsics and distortion.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -139,13 +138,6 @@ class CharucoCalibrator:
         cam = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, tuple(np.ravel(dist)[:5]))
         n = int(sum(len(p) for p in self.image_points))
         return CalibrationResult(cam, float(rms), len(self.object_points), self.skipped, n)
-
-
-def calibrate_frames(frames: Iterable[np.ndarray], spec: CharucoSpec = CharucoSpec()) -> CalibrationResult:
-    cal = CharucoCalibrator(spec)
-    for img in frames:
-        cal.add(img)
-    return cal.calibrate()
 
 
 # --- rendering board views (tests, self-checks) ------------------------------------------------------

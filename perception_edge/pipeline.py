@@ -17,14 +17,13 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import DecodeError
+from common.modes import Perception
 from common.rig import RigSpec
 from common.scenario import PerceptionSpec, Scenario
 from common.wire.features import TagRecord
 from perception_edge.noise import FeatureNoise
 from perception_edge.synthetic import synthetic_records
 from perception_edge.world import WorldView, parse_world
-
-MODES = ("rendered", "synthetic")
 
 
 @dataclass(frozen=True)
@@ -49,9 +48,7 @@ class EdgePipeline:
         camera: CameraIntrinsics | None = None,
         rig: RigSpec | None = None,
     ):
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        self.mode = mode
+        self.mode = Perception.parse(mode, "mode")
         self.spec = spec or PerceptionSpec()
         self.known_sizes = None if known_sizes is None else {int(k): float(v) for k, v in known_sizes.items()}
         self.rng = np.random.default_rng(seed)
@@ -63,7 +60,7 @@ class EdgePipeline:
         self.last_camera: CameraIntrinsics | None = None  # the camera of the last rendered image
         self.renderer = None
         self.detector = None
-        if mode == "rendered":
+        if self.mode == Perception.RENDERED:
             from perception_edge.detect import TagDetector
             from perception_edge.render import TagRenderer
 
@@ -95,7 +92,7 @@ class EdgePipeline:
         """World message (bytes, map or WorldView) -> records. Raises DecodeError if malformed."""
         view = world if isinstance(world, WorldView) else parse_world(world)
         known = None if self.known_sizes is None else self.known_sizes.keys()
-        if self.mode == "synthetic":
+        if self.mode == Perception.SYNTHETIC:
             t0 = time.perf_counter()
             recs = synthetic_records(view, self.spec, self.rng, known)
             return FrameResult(view.stamp_ns, view.seq, self._rig(recs), 0.0, time.perf_counter() - t0)

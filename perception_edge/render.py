@@ -52,7 +52,6 @@ class TagRenderer:
         self._textures: dict[tuple[int, int], np.ndarray] = {}
         self._backgrounds: dict[tuple[int, int], np.ndarray] = {}
         self._noise: dict[tuple[int, int], list[np.ndarray]] = {}
-        self.skipped_near = 0  # tags not drawn because they cross the near plane
         self._lens: LensWarp | None = None
 
     # -- assets --------------------------------------------------------------------------------------
@@ -146,9 +145,7 @@ class TagRenderer:
         img = self.background(intr.width, intr.height).copy()
         K = intr.matrix
         for tag in sorted(view.tags, key=lambda t: -t.depth):  # far to near
-            if np.any(tag.printed[:, 2] <= NEAR_M):
-                if tag.depth > 0:
-                    self.skipped_near += 1
+            if np.any(tag.printed[:, 2] <= NEAR_M):  # crosses the near plane: not drawn
                 continue
             self._draw_tag(img, K, tag, intr.project_unchecked(tag.printed))
         return img

@@ -28,6 +28,7 @@ from common.camera import CameraIntrinsics
 from common.camera_info import load_camera_info
 from common.errors import DecodeError, SightlineError, TransportError
 from common.lifecycle import stop_on_signals
+from common.modes import Perception
 from common.rig import RIG_PRESETS, EdgeLatency
 from common.scenario import Scenario, scenario_for_run
 from common.wire.features import encode_attachment, encode_frame
@@ -35,9 +36,10 @@ from common.wire.protocol import now_ns, pack
 from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from perception_edge.delay import DelayedPublisher
 from perception_edge.images import ImageOptions, encode_image
-from perception_edge.pipeline import MODES, EdgePipeline
+from perception_edge.pipeline import EdgePipeline
 from perception_edge.sources import Frame, FrameSource, SourceError, open_source, parse_source
 
+MODES = Perception.values()  # edge modes
 ZENOH_MODES = ("peer", "client", "router")
 log = logging.getLogger("sightline.perception")
 DIAG_WINDOW = 300  # frames kept for the time medians
@@ -188,7 +190,7 @@ class PerceptionService:
         self.frames += 1
         self._last_stamp_ns = result.capture_ns
         self._detect_ms.append(result.detect_s * 1e3)
-        if self.pipeline.mode == "rendered":
+        if self.pipeline.mode == Perception.RENDERED:
             self._render_ms.append(result.render_s * 1e3)
         for r in result.records:
             self.tags_seen[r.tag_id] += 1
@@ -310,7 +312,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode.metavar = "{rendered,synthetic,peer,client,router}"
     mode.help = "edge mode (rendered: render+detect; synthetic: projected truth) or Zenoh session mode"
     parser.add_argument(
-        "--pipeline", choices=MODES, default="rendered", help="edge mode (same as --mode rendered|synthetic)"
+        "--pipeline",
+        choices=MODES,
+        default=Perception.RENDERED.value,
+        help="edge mode (same as --mode rendered|synthetic)",
     )
     parser.add_argument(
         "--scenario",
@@ -396,9 +401,9 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = scenario_for_run(args.scenario, args.seed, args.rig) if args.scenario else None
     kind, _ = parse_source(args.source)
-    if kind != "render" and args.pipeline != "rendered":
+    if kind != "render" and args.pipeline != Perception.RENDERED:
         raise SourceError(f"--source {args.source}: a camera source needs the rendered (detecting) edge mode")
-    if args.pipeline == "rendered":
+    if args.pipeline == Perception.RENDERED:
         import cv2
 
         cv2.setNumThreads(max(1, int(args.threads)))

@@ -3,5 +3,5 @@
 model.py (MJCF from Franka's DH table and limits), controller.py (1 kHz camera-twist tracking),
 world.py (tags and their motions), watchdog.py (command validation, watchdog), truth.py (projected
 corners, exact distances), sim.py (the in-process Simulation), service.py (`sightline robot` over Zenoh),
-bench.py (`sightline bench sim`), ik.py (camera pose -> joint angles), render.py (optional MuJoCo views).
+bench.py (`sightline bench sim`), render.py (optional MuJoCo views).
 """

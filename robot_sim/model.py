@@ -240,16 +240,3 @@ def build_model(
     ``intrinsics`` (common.camera.CameraIntrinsics) sets the ``eye`` camera's pinhole model for rendering.
     """
     return mujoco.MjModel.from_xml_string(model_xml(world_bodies, intrinsics, assets, offscreen, mount))
-
-
-def dh_forward(q) -> np.ndarray:
-    """4x4 world pose of the flange by the DH chain (reference for tests and IK seeds)."""
-    T = np.eye(4)
-    for (a, d, alpha), qi in zip(DH, q, strict=True):
-        A = np.eye(4)
-        A[:3, :3] = rot_x(alpha) @ rot_z(qi)
-        A[:3, 3] = [a, -math.sin(alpha) * d, math.cos(alpha) * d]
-        T = T @ A
-    F = np.eye(4)
-    F[2, 3] = FLANGE_D
-    return T @ F

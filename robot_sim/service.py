@@ -26,6 +26,7 @@ import time
 
 from common.errors import DecodeError
 from common.lifecycle import stop_on_signals
+from common.modes import Clock
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol
@@ -43,7 +44,7 @@ MAX_BEHIND_NS = 50_000_000
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="three-static", help="shipped scenario name or TOML file")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="realtime")
+    parser.add_argument("--clock", choices=Clock.values(), default=Clock.REALTIME.value)
     parser.add_argument(
         "--lockstep-timeout",
         type=float,
@@ -206,7 +207,7 @@ class RobotNode:
             self._flush_events()
 
     def spin(self, clock: str) -> None:
-        (self.spin_lockstep if clock == "lockstep" else self.spin_realtime)()
+        (self.spin_lockstep if clock == Clock.LOCKSTEP else self.spin_realtime)()
         if self.sim.finished:
             self.state_pub.put(protocol.pack(self._state()))
             self.event("finished", {"t": self.sim.time_s, "counters": self.sim.counters()})

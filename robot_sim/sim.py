@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 
 from common.errors import DecodeError
+from common.modes import Clock
 from common.rig import mount_error, twist_through_mount
 from common.scenario import Scenario
 from common.tags import matrix_to_quat
@@ -49,7 +50,7 @@ STEP_NS = 1_000_000  # physics step [ns]
 
 class Simulation:
     def __init__(self, scenario: Scenario, clock: str = "lockstep", textures: bool = False):
-        if clock not in ("lockstep", "realtime"):
+        if clock not in Clock.values():
             raise ValueError(f"clock must be lockstep or realtime, got {clock!r}")
         self.scenario = scenario
         self.clock = clock
@@ -79,7 +80,6 @@ class Simulation:
         self.frame_index = 0  # frames published so far
         self.dropouts = 0
         self.events: list[dict] = []  # pending robot/events bodies (service drains them)
-        self.last_command: Command | None = None
         self._mocap = [int(self.model.body(f"tag{i}").mocapid[0]) for i in self.world.ids]
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "camera")
         self._kin_step = -1
@@ -115,7 +115,7 @@ class Simulation:
         """The stamp of the current sim instant [ns]: sim time (lockstep); realtime: the wall-clock instant
         it stands for (wall time at the start of pacing + sim time), so a robot that fell behind and
         catches up stamps, and applies commands at, the instants they belong to."""
-        if self.clock == "lockstep":
+        if self.clock == Clock.LOCKSTEP:
             return self.time_ns
         return time.time_ns() if self._wall_epoch_ns is None else self._wall_epoch_ns + self.time_ns
 
@@ -157,7 +157,6 @@ class Simulation:
         if cmd is None:
             self._event("command_rejected", reason)
             return None, reason
-        self.last_command = cmd
         self._apply(np.asarray(cmd.twist), self.time_s)
         self.last_applied = {
             "seq": cmd.seq,
@@ -184,7 +183,7 @@ class Simulation:
         if not isinstance(stamp, int) or isinstance(stamp, bool):
             self.handle_command(msg)
             return
-        if self.command_latency_ns == 0 and self.clock == "lockstep":
+        if self.command_latency_ns == 0 and self.clock == Clock.LOCKSTEP:
             self.handle_command(msg)
             return
         # realtime: never before its stamp either (a robot catching up applies it at its own instant)

@@ -24,18 +24,6 @@ from common.wire.protocol import finite_floats, unpack
 
 STOPPED_SPEED = 1e-3  # every |dq| below this -> stopped [rad/s]
 WATCHDOG_OK, WATCHDOG_STOPPING, WATCHDOG_STOPPED = "ok", "stopping", "stopped"
-REJECT_REASONS = (
-    "non_finite",
-    "over_speed",
-    "stale",
-    "old_seq",
-    "bad_field",
-    "bad_msgpack",
-    "bad_version",
-    "missing_field",
-    "not_a_map",
-    "future",
-)
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,10 @@ import tempfile
 from pathlib import Path
 
 from common.errors import SightlineError
+from common.modes import Controller
+from common.resources import project_dir
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "bags"
+DEFAULT_DIR = project_dir("bags")
 SCENARIOS = ("one-static", "two-static", "three-static", "dynamic")
 DEFAULT_DURATION_S = 6.0  # [s] of sim time per bag (15 s runs would be ~14 MB for the four)
 
@@ -90,9 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("-o", "--output", default=str(DEFAULT_DIR), metavar="DIR", help="where (default: bags/)")
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), help="which scenarios")
-    p.add_argument(
-        "--controller", default="hierarchical", choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf")
-    )
+    p.add_argument("--controller", default=Controller.HIERARCHICAL.value, choices=Controller.values())
     p.add_argument(
         "--duration", type=float, default=DEFAULT_DURATION_S, metavar="S", help="sim seconds per bag"
     )

@@ -43,7 +43,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "record": ("common.recording.record", "record Zenoh samples into MCAP"),
     "replay": ("common.recording.replay", "publish a recording back onto Zenoh"),
     "rerun": ("control_host.rerun", "feed a recording's feature frames through a fresh control core offline"),
-    "report": ("common.recording.report", "summary, figures and video from a recording"),
+    "report": ("common.app.report", "summary, figures and video from a recording"),
     "bag": ("common.recording.bagtool", "bag utilities (info, recover, diff, filter, merge)"),
     "bags": ("common.app.bags", "regenerate the small recordings shipped in bags/"),
     "router": ("common.ops.router", "a Zenoh router (a session in router mode)"),

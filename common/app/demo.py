@@ -10,14 +10,15 @@ from pathlib import Path
 
 from common.app.experiments import figure
 from common.app.launch import RunOptions, run_loop
+from common.modes import Controller, Perception
 from common.ops.procs import sightline_command
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", default="runs/demo", metavar="DIR", help="output directory")
     parser.add_argument("--scenario", default="three-static")
-    parser.add_argument("--controller", default="hierarchical")
-    parser.add_argument("--perception", choices=("rendered", "synthetic"), default="rendered")
+    parser.add_argument("--controller", default=Controller.HIERARCHICAL.value, choices=Controller.values())
+    parser.add_argument("--perception", choices=Perception.values(), default=Perception.RENDERED.value)
     parser.add_argument("--no-report", action="store_true", help="skip `sightline report` on the recording")
 
 
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     fig = out / f"fig6_{args.scenario}.png"
     figure(args.scenario, {args.controller: s}, fig)
     report_dir = None
-    if not args.no_report and s.get("recording") and importlib.util.find_spec("common.recording.report"):
+    if not args.no_report and s.get("recording") and importlib.util.find_spec("common.app.report"):
         report_dir = out / "report"
         rc = subprocess.call(sightline_command("report", [str(bag), "-o", str(report_dir)]))
         if rc != 0:

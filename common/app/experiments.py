@@ -18,7 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from common.app.launch import CONTROLLERS, TRANSPORTS, RunOptions, run_loop
+from common.app.launch import TRANSPORTS, RunOptions, run_loop
+from common.modes import Clock, Controller, Perception
 from common.rig import RIG_PRESETS
 
 SCENARIOS = ("one-static", "two-static", "three-static", "dynamic", "four-static", "leave-reenter")
@@ -30,15 +31,15 @@ PAPER_NOTE = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--perception", choices=("synthetic", "rendered"), default="synthetic")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--perception", choices=Perception.values(), default=Perception.SYNTHETIC.value)
+    parser.add_argument("--clock", choices=Clock.values(), default=Clock.LOCKSTEP.value)
     parser.add_argument("-o", "--output", default="runs/experiments", metavar="DIR", help="output directory")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), metavar="NAME")
     parser.add_argument(
         "--controllers",
         nargs="+",
         default=None,
-        choices=CONTROLLERS,
+        choices=Controller.values(),
         help="default: all four; with --seeds: hierarchical and mpc",
     )
     parser.add_argument(
@@ -218,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     results = run_matrix(
         args.scenarios,
-        args.controllers or list(CONTROLLERS),
+        args.controllers or list(Controller.values()),
         out,
         args.perception,
         args.clock,

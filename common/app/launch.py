@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.app.summary_json import _json_default
+from common.modes import Clock, Controller, Perception
 from common.ops.procs import ProcessGroup, sightline_command
 from common.recording.monitor import RunMonitor
 from common.rig import RIG_PRESETS
@@ -34,7 +35,6 @@ from common.wire.keys import Keys
 from common.wire.session import build_config, free_tcp_port
 
 log = logging.getLogger("sightline.run")
-CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
 TRANSPORTS = ("zenoh", "inproc")
 LOOPBACK = "tcp/127.0.0.1:{}"
 
@@ -68,9 +68,9 @@ class RunOptions:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, help="shipped scenario name or TOML file")
-    parser.add_argument("--controller", choices=CONTROLLERS, default="hierarchical")
-    parser.add_argument("--perception", choices=("rendered", "synthetic"), default="synthetic")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--controller", choices=Controller.values(), default=Controller.HIERARCHICAL.value)
+    parser.add_argument("--perception", choices=Perception.values(), default=Perception.SYNTHETIC.value)
+    parser.add_argument("--clock", choices=Clock.values(), default=Clock.LOCKSTEP.value)
     parser.add_argument("--record", metavar="FILE.mcap", help="record every sample with `sightline record`")
     parser.add_argument(
         "--images",
@@ -212,7 +212,9 @@ def run_loop(opts: RunOptions) -> dict:
             ],
         )
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
-    wall_limit = opts.timeout_s or (120.0 + 20.0 * duration * (4.0 if opts.perception == "rendered" else 1.0))
+    wall_limit = opts.timeout_s or (
+        120.0 + 20.0 * duration * (4.0 if opts.perception == Perception.RENDERED else 1.0)
+    )
     extra: dict = {
         "ended_by": None,
         "services": {},

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import InvalidArgumentError
+from common.resources import project_dir
 
 ROLES = ("robot", "control", "edge", "router")
 CN_PREFIX = "sightline-"
@@ -165,7 +166,7 @@ def create_certs(
     return CertSet(out, ca_cert_path, ca_key_path, written)
 
 
-DEPLOY_TLS_DIR = Path(__file__).resolve().parents[2] / "deploy" / "tls"
+DEPLOY_TLS_DIR = project_dir("deploy") / "tls"
 INSTALLED_CERT_DIR = "/etc/sightline/certs/"
 
 

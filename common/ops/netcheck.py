@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.modes import Clock, Controller, Perception
 from common.ops.netns import (
     IngressRule,
     NetnsError,
@@ -67,12 +68,13 @@ from common.ops.netproof import (
 )
 from common.ops.procs import ProcessGroup, sightline_command
 from common.ops.relay import read_report as read_relay_report
+from common.resources import project_dir
 from common.scenario import load_scenario
 from common.wire.keys import Keys
 
 log = logging.getLogger("sightline.netcheck")
 
-DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy"
+DEPLOY_DIR = project_dir("deploy")  # Zenoh profiles per role
 CMD_PORT, FEATURE_PORT = 7447, 7448  # control host: TCP (rel=1) and UDP (rel=0) listeners
 PROBE_TCP_PORT, PROBE_UDP_PORT = 7457, 7458
 ROBOT_PORT, MONITOR_PORT = 7447, 7467
@@ -603,7 +605,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     relayed = {name: (r or {}).get("forwarded") for name, r in relays.items()}
     proof, checks = _prove(opts, loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, rules)
     received_ns = [recv for _, _, recv in rows]  # wall clock at the control host, in every clock mode
-    if opts.clock == "lockstep":  # capture stamps are sim time: keep the counts, not the latencies
+    if opts.clock == Clock.LOCKSTEP:  # capture stamps are sim time: keep the counts, not the latencies
         rows = [(seq, 0, 0) for seq, _, _ in rows]
         watch.cmd_latency_ns.clear()
     counts = summary["counts"]
@@ -634,7 +636,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "capture_to_command_ms": _ms_stats(watch.cmd_latency_ns),
         **(
             {"latency_note": "lockstep: stamps are sim time, latencies are not wall-clock"}
-            if opts.clock == "lockstep"
+            if opts.clock == Clock.LOCKSTEP
             else {}
         ),
         "commands_sent": sent,
@@ -800,11 +802,9 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
 # ---------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="three-static")
-    parser.add_argument(
-        "--controller", choices=("hierarchical", "mpc", "ibvs", "ibvs-cbf"), default="hierarchical"
-    )
-    parser.add_argument("--perception", choices=("synthetic", "rendered"), default="synthetic")
-    parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--controller", choices=Controller.values(), default=Controller.HIERARCHICAL.value)
+    parser.add_argument("--perception", choices=Perception.values(), default=Perception.SYNTHETIC.value)
+    parser.add_argument("--clock", choices=Clock.values(), default=Clock.REALTIME.value)
     parser.add_argument("--loss", type=float, default=0.0, metavar="PCT", help="feature-link loss [%%]")
     parser.add_argument("--delay-ms", type=float, default=0.0, metavar="D", help="added feature delay [ms]")
     parser.add_argument("--jitter-ms", type=float, default=0.0, metavar="J", help="+- uniform jitter [ms]")

@@ -102,7 +102,6 @@ class RunMonitor:
         self.cbf_ms: list[float] = []
         self.flags: Counter[str] = Counter()
         self.last_control_counters: dict = {}
-        self._series_h: dict[str, list[tuple[float, float]]] = {}
         self.cbf_changed = 0  # answered frames whose command the CBF-QP changed (|V_cbf - V_nom| > tol)
         # latency breakdown [ms] (realtime: wall clock; lockstep: the rig model's sim-time stamps)
         self._lat: dict[str, list[float]] = {k: [] for k in LATENCY_STAGES}

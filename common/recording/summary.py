@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from common.errors import BagError
+from common.modes import Clock
 from common.recording.bag import BagMessage, BagReader
 from common.recording.keymatch import key_matches
 from common.wire.keys import DEFAULT_ROBOT_ID, Keys
@@ -144,10 +145,12 @@ def clock_of(reader: BagReader) -> str:
     if c:
         return c
     for _m, msg in reader.decoded("/robot/world")[:1]:
-        if msg.get("clock") in ("lockstep", "realtime"):
+        if msg.get("clock") in Clock.values():
             return msg["clock"]
     for m in reader.messages([k for k in reader.keys if k.endswith("/robot/truth")][:1]):
-        return "lockstep" if m.publish_time_ns < 10**17 else "realtime"  # 1e17 ns ~ 3 years after epoch
+        return (
+            Clock.LOCKSTEP if m.publish_time_ns < 10**17 else Clock.REALTIME
+        )  # 1e17 ns ~ 3 years after epoch
     return ""
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from common.errors import InvalidArgumentError
+from common.modes import Clock
 from common.recording.bag import BagMessage, BagReader
 
 TIMELINES = ("auto", "log", "stamp")
@@ -25,7 +26,7 @@ def timeline_of(readers: Sequence[BagReader], timeline: str) -> str:
         return timeline
     from common.recording.summary import clock_of
 
-    return "stamp" if all(clock_of(r) == "lockstep" for r in readers) else "log"
+    return "stamp" if all(clock_of(r) == Clock.LOCKSTEP for r in readers) else "log"
 
 
 def timed_messages(

@@ -80,21 +80,6 @@ def keys_from_args(args: argparse.Namespace) -> Keys:
     return Keys(getattr(args, "robot_id", DEFAULT_ROBOT_ID))
 
 
-def zenoh_cli_args(
-    mode: str | None, connect: Sequence[str], listen: Sequence[str], robot_id: str
-) -> list[str]:
-    """The command-line flags that reproduce a configuration (used to spawn services)."""
-    out: list[str] = []
-    if mode:
-        out += ["-m", mode]
-    for e in connect:
-        out += ["-e", e]
-    for e in listen:
-        out += ["-l", e]
-    out += ["--robot-id", robot_id]
-    return out
-
-
 def set_low_latency_runtime() -> None:
     """Set ZENOH_RUNTIME for low latency unless the user set it. Call before the first zenoh.open."""
     os.environ.setdefault("ZENOH_RUNTIME", LOW_LATENCY_RUNTIME)

@@ -267,9 +267,6 @@ class CbfFilter:
                                float(VELOCITY_MODELS.index(p.velocity_model))])  # fmt: skip
         self._kbuf: dict[tuple[int, int, int], tuple] = {}
         self._ksup: dict[tuple[int, int, int], list] = {}  # support arrays last copied into the buffer
-        self._kflags = [
-            np.array([MAX_ABS_TWIST, float(p.closed_form), FEAS_TOL, have]) for have in (0.0, 1.0)
-        ]
         self.use_kernel = cbf_kernel.AVAILABLE  # False: distances from common.geometry, rows uncompiled too
         cbf_kernel.warm_up()  # compile / load the kernels now, not in the first control period
 
@@ -410,11 +407,10 @@ class CbfFilter:
             K.margins(allp, n0_, m, n, v_nom, self._kprm, motion, sol, jac, out, pt)
         frame = _Frame(ids, groups)
         allout = frame.out()
-        code, k = K.screen(len(ids), v_nom, allout, self._lim_rows, self._lim, self.params.closed_form,
+        code, _ = K.screen(len(ids), v_nom, allout, self._lim_rows, self._lim, self.params.closed_form,
                            FEAS_TOL, self._vout)  # fmt: skip
         if code == -1:
             raise FloatingPointError("non-finite CBF constraint")
-        self._screen_k = k
         return frame, code
 
     def _distances(self, allp, tgt, n0, m, n, ids, key, sol) -> None:

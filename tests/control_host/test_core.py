@@ -9,9 +9,10 @@ import math
 import numpy as np
 import pytest
 
+from common.modes import Controller
 from common.scenario import load_scenario
 from common.wire.features import TagRecord
-from control_host.core import CONTROLLERS, ControlCore
+from control_host.core import ControlCore
 from perception_edge.pipeline import EdgePipeline
 from robot_sim.sim import Simulation
 
@@ -76,7 +77,7 @@ def test_every_output_is_finite_and_within_robot_limits(hierarchical_run):
     assert moved > len(outputs) // 2  # it does servo
 
 
-@pytest.mark.parametrize("controller", CONTROLLERS)
+@pytest.mark.parametrize("controller", Controller.values())
 def test_lost_target_is_predicted_then_zero(hierarchical_run, controller):
     inputs, _ = hierarchical_run
     core = ControlCore(SCENARIO, controller)
