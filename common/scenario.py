@@ -74,6 +74,9 @@ class TagSpec:
     motion: MotionSpec = field(default_factory=MotionSpec)
 
 
+MPC_SOLVERS = ("sqp", "ipopt")  # [control.mpc] solver
+
+
 @dataclass(frozen=True)
 class MpcSpec:
     horizon: int = 7  # N
@@ -85,8 +88,8 @@ class MpcSpec:
     v_max: tuple[float, ...] = (0.15, 0.15, 0.15, 0.5, 0.5, 0.5)  # |V| bound (19h) [m/s, rad/s]
     fov_margin_px: float = 10.0  # (19i): target corners kept this far inside the image [px]
     max_occluders: int = 3  # occluder slots of the built problem
-    solver: str = "ipopt"
-    max_iter: int = 100
+    solver: str = "sqp"  # "sqp" (Gauss-Newton SQP, IPOPT rescue) | "ipopt" (IPOPT alone)
+    max_iter: int = 100  # IPOPT iterations
 
 
 @dataclass(frozen=True)
@@ -264,6 +267,8 @@ def _check(obj, path: str, source: str) -> None:
             bad("q", "q, q_terminal and slack_penalty must be > 0")
         if obj.max_occluders < 0:
             bad("max_occluders", "must be >= 0")
+        if obj.solver not in MPC_SOLVERS:
+            bad("solver", f"must be one of {', '.join(MPC_SOLVERS)}, got {obj.solver!r}")
     elif isinstance(obj, CbfSpec):
         for k in ("gamma", "delta1", "delta2"):
             if getattr(obj, k) <= 0:

@@ -32,7 +32,14 @@ from control_host.mpc.casadi_fn import limit_blas_threads
 from control_host.mpc.model import centred, propagate_np
 from control_host.mpc.problem import N0, Built, ProblemConfig, build_fast, build_reference, param_layout
 from control_host.mpc.sqp import GaussNewtonSqp
-from control_host.mpc.warm import ball_guess, initial_guess, predict_occluders, propagate_objects, shift
+from control_host.mpc.warm import (
+    WarmStart,
+    ball_guess,
+    initial_guess,
+    predict_occluders,
+    propagate_objects,
+    shift,
+)
 
 ACCEPTED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -72,6 +79,7 @@ class MpcParams:
             v_max=tuple(spec.v_max),
             fov_margin_px=spec.fov_margin_px,
             max_occluders=spec.max_occluders,
+            solver=spec.solver,
             max_iter=spec.max_iter,
             **overrides,
         )
@@ -143,7 +151,7 @@ class Mpc:
             fov_hi=(intrinsics.width - m - intrinsics.cx, intrinsics.height - m - intrinsics.cy),
         )
         self._pool: dict[tuple, Built] = {}
-        self._prev: dict | None = None  # last accepted solution (V, per-id blocks, duals)
+        self._prev: WarmStart | None = None  # last accepted solution (V, per-id blocks, duals)
         self._V_prev: np.ndarray | None = None  # last returned plan (N,6), also after fallbacks
         self._build_s = 0.0  # accumulated problem build time [s]
         self._sqp: dict[int, GaussNewtonSqp] = {}
@@ -267,7 +275,7 @@ class Mpc:
             V_seq if warm else None,
             p.d_min,
         )
-        same = warm and self._prev["prob"] is prob and self._prev["ids"] == ids
+        same = warm and self._prev.same_layout(prob, ids)
         x, g, f, lam_x, lam_g, status, iters, how = self._run(
             prob,
             x0,
@@ -275,7 +283,7 @@ class Mpc:
             lam_g0,
             par,
             ball_guess(self._prev, ids, N),
-            self._prev["active"] if same else None,
+            self._prev.active if same else None,
         )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)
@@ -309,16 +317,16 @@ class Mpc:
             "target": preds[0][:N, :, 2].copy(),
             **{k: preds[j + 1][:N, :, 2].copy() for j, k in enumerate(ids)},
         }
-        self._prev = {
-            "ids": ids,
-            "V": V.copy(),
-            "blocks": {k: blocks[j].copy() for j, k in enumerate(ids)},
-            "lam_x": lam_x,
-            "lam_g": lam_g,
-            "prob": prob,
-            "ball": {k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {},
-            "active": self._active,  # the last QP's active row keys (hot start of the next solve's first QP)
-        }
+        self._prev = WarmStart(
+            prob=prob,
+            ids=tuple(ids),
+            V=V.copy(),
+            blocks={k: blocks[j].copy() for j, k in enumerate(ids)},
+            lam_x=lam_x,
+            lam_g=lam_g,
+            ball={k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {},
+            active=self._active,
+        )
         self._V_prev = V.copy()
         flags = (("warm",) if warm else ("cold",)) + how
         if culled:

@@ -38,19 +38,16 @@ from control_host.mpc.qp import StageShift, row_keys, solve_qp
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 SCREEN_MARGIN_PX = 3.0  # a (occluder, stage) pair enters the QP when its bound is within this of d_min [px]
-ADD_CROSSED_PAIRS = True  # a rejected full step that crossed screened pairs is re-solved with them
 RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
 SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
 FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
 V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
-EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps)
-ALIGNED_TEST = True  # ... only along a step that continues the previous one (see _aligned):
+EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps),
+# only along a step that continues the previous one (see _aligned):
 EXTRAPOLATE_MIN_COS = 0.9  # it points the way of the previous full step (cosine) ...
 EXTRAPOLATE_MIN_RATIO = 0.3  # ... and is not much shorter than it (fast convergence: nothing to gain)
-QUAD_EXTRAPOLATION = True  # extrapolate to the merit parabola's minimiser (else EXTRAPOLATION_FACTORS)
-QUAD_T_MAX = 8.0  # longest extrapolated step [multiples of the QP step]
+QUAD_T_MAX = 8.0  # longest extrapolated step, to the merit parabola's minimiser [multiples of the QP step]
 QUAD_T_MIN = 1.25  # shorter minimisers are not tried (one polish + merit each)
-EXTRAPOLATION_FACTORS = (2.0, 4.0)  # fixed longer steps (QUAD_EXTRAPOLATION = False; see _extrapolate)
 
 
 def eye_rows(n: int, mask: np.ndarray) -> np.ndarray:
@@ -94,7 +91,6 @@ class GaussNewtonSqp:
         self.b, self.d_min, self.max_iter, self.tol_v = built, d_min, max_iter, tol_v
         self.gn, self.fr, self.geo = FnBuffer(built.gn, 2), FnBuffer(built.fr, 2), FnBuffer(built.geo, 2)
         self.gb = [FnBuffer(f, 2) for f in built.gb]
-        self.extrapolate = True
         self.pred = FnBuffer(built.predicted, 2)
         self.p_slack = built.slack_penalty
         self.N = built.idx_V.shape[0]
@@ -176,7 +172,7 @@ class GaussNewtonSqp:
             out[need] = np.column_stack(exact_certificates(gam[need], lam[need], self.d_min))
         return out
 
-    def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho, factors=EXTRAPOLATION_FACTORS):
+    def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho, factors):
         """Longer steps along an accepted full QP step d while the merit keeps decreasing.
 
         Why: where an occluder is being passed the Gauss-Newton model (no curvature of the distance
@@ -202,8 +198,6 @@ class GaussNewtonSqp:
         the merit at t = 0 (value phi0, slope = grad . d) and t = 1 (phi1), and 2 t*; none if t* is
         close to 1. Why not fixed 2x, 4x: measured, t* reaches the valley's minimum in one try (M = 3
         states 102 / 188: 19 -> 17 / 12 -> 10 iterations to convergence)."""
-        if not QUAD_EXTRAPOLATION:
-            return EXTRAPOLATION_FACTORS
         curv = 2.0 * (phi1 - phi0 - slope)  # phi(t) ~ phi0 + slope t + curv t^2 / 2
         t_star = QUAD_T_MAX if curv <= 0.0 else min(-slope / curv, QUAD_T_MAX)
         return (t_star, 2.0 * t_star) if t_star > QUAD_T_MIN else ()
@@ -213,8 +207,6 @@ class GaussNewtonSqp:
         """Is the full step d a continuation of the previous full step (the slow, linearly converging
         valley that extrapolation follows)? Measured: without this test 9 of 10 extrapolation tries
         were rejected, each costing a certificate polish and a merit evaluation."""
-        if not ALIGNED_TEST:
-            return True
         if d_prev is None:
             return False
         n0, n1 = float(np.linalg.norm(d_prev)), float(np.linalg.norm(d))
@@ -371,7 +363,7 @@ class GaussNewtonSqp:
             # screening per (occluder, stage): pairs within the margin of their constraint enter the QP
             bound = -x[b.idx_occ[:, :, 2]] - x[b.idx_occ[:, :, 3]]  # (M,N) exact distances
             in_qp = bound < self.d_min + SCREEN_MARGIN_PX
-            retried = not ADD_CROSSED_PAIRS
+            retried = False  # a rejected full step that crossed screened pairs is re-solved once with them
             while True:
                 near = np.argwhere(in_qp)
                 st = self._qp_step(x, p, near, ball, act_keys)
@@ -409,12 +401,7 @@ class GaussNewtonSqp:
                 self._polish(x_try, p, full=False)
                 phi, f_try, viol = self._merit(x_try, p, rho)
             dV = d[: 6 * N]
-            if (
-                alpha == 1.0
-                and self.extrapolate
-                and it >= EXTRAPOLATE_FROM_ITER
-                and self._aligned(dV, d_prev)
-            ):
+            if alpha == 1.0 and it >= EXTRAPOLATE_FROM_ITER and self._aligned(dV, d_prev):
                 factors = self._factors(phi0, phi, st.slope)
                 if factors:
                     x_try, f_try, viol = self._extrapolate(

@@ -8,11 +8,31 @@ all objects' points (one numpy pass for target and occluders).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from common.camera import CameraIntrinsics
 from control_host.mpc.model import dual_init, propagate_fixed_depth_np, propagate_np
 from control_host.mpc.problem import Built
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """The last accepted MPC solution, from which the next solve starts (shifted by one stage)."""
+
+    prob: Built  # the built problem it solved (same object: the IPOPT duals have the same layout)
+    ids: tuple[int, ...]  # occluder ids, in the problem's slot order
+    V: np.ndarray  # (N,6) the plan [m/s, rad/s]
+    blocks: dict[int, np.ndarray]  # {occluder id: (N,5)} (nu_x, nu_y, xi, zeta, delta) per stage
+    lam_x: np.ndarray  # IPOPT bound multipliers (zeros after an SQP solve)
+    lam_g: np.ndarray  # IPOPT constraint multipliers (zeros after an SQP solve)
+    ball: dict[int, np.ndarray] = field(default_factory=dict)  # {id: (N,)} SQP multipliers of ||nu||^2 <= 1
+    active: np.ndarray | None = None  # the last QP's active row keys (hot start of the next first QP)
+
+    def same_layout(self, prob: Built, ids) -> bool:
+        """Is the next problem the one this solution solved, with the occluders in the same slots?"""
+        return self.prob is prob and self.ids == tuple(ids)
 
 
 def shift(a: np.ndarray) -> np.ndarray:
@@ -42,10 +62,10 @@ def predict_occluders(objs: list, preds: list, V: np.ndarray, dt: float, intr: C
     return [out[:, cuts[k] : cuts[k + 1]] for k in range(len(objs) - 1)]
 
 
-def ball_guess(prev: dict | None, ids: list, N: int) -> np.ndarray:
+def ball_guess(prev: WarmStart | None, ids: list, N: int) -> np.ndarray:
     """(M,N) shifted multipliers of ||nu||^2 <= 1 from the previous SQP solve (zero for new occluders)."""
     out = np.zeros((len(ids), N))
-    balls = prev["ball"] if prev is not None else {}
+    balls = prev.ball if prev is not None else {}
     for j, k in enumerate(ids):
         if k in balls:
             out[j] = shift(balls[k])
@@ -53,7 +73,7 @@ def ball_guess(prev: dict | None, ids: list, N: int) -> np.ndarray:
 
 
 def initial_guess(
-    prob: Built, ids: list, prev: dict | None, geo: list, V_seq: np.ndarray | None, d_min: float
+    prob: Built, ids: list, prev: WarmStart | None, geo: list, V_seq: np.ndarray | None, d_min: float
 ):
     """(x0, lam_x0, lam_g0). ``prev``: the previous accepted solution (None = cold); ``geo``: per object
     the predicted centred points (N+1,Nj,3) matching the primal guess (V_seq, or V = 0 when None)."""
@@ -62,8 +82,8 @@ def initial_guess(
     x0, lam_x0, lam_g0 = np.zeros(nx), np.zeros(nx), np.zeros(prob.lbg.shape[0])
     x0[prob.idx_V] = V_seq if V_seq is not None else 0.0
     for j, oid in enumerate(ids):
-        if prev is not None and oid in prev["blocks"]:
-            x0[prob.idx_occ[j]] = shift(prev["blocks"][oid])
+        if prev is not None and oid in prev.blocks:
+            x0[prob.idx_occ[j]] = shift(prev.blocks[oid])
             continue
         for n in range(N):
             nu, xi, zeta = dual_init(geo[0][n + 1, :, :2], geo[j + 1][n + 1, :, :2])
@@ -78,8 +98,8 @@ def initial_guess(
                 xi, zeta = x0[prob.idx_occ[j, n, 2]], x0[prob.idx_occ[j, n, 3]]
                 x0[prob.idx_lam[j][n]] = geo[0][n + 1, :, :2] @ nu + xi
                 x0[prob.idx_mu[j][n]] = -geo[j + 1][n + 1, :, :2] @ nu + zeta
-    if prev is not None and prev["prob"] is prob and prev["ids"] == ids:  # IPOPT duals, same layout
-        lx, lg = prev["lam_x"], prev["lam_g"]
+    if prev is not None and prev.same_layout(prob, ids):  # IPOPT duals, same layout
+        lx, lg = prev.lam_x, prev.lam_g
         lam_x0[prob.idx_V] = shift(lx[prob.idx_V])
         for j in range(len(ids)):
             lam_x0[prob.idx_occ[j]] = shift(lx[prob.idx_occ[j]])

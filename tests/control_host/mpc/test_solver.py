@@ -63,6 +63,9 @@ def test_params_from_spec_defaults_of_section_v(mpc_params):
     p = mpc_params
     assert (p.horizon, p.dt, p.q, p.q_terminal, p.d_min) == (7, 0.1, 1.0, 5.0, 20.0)
     assert p.r == (1.5e6, 1.5e6, 1.5e6, 1.0e6, 1.0e6, 1.0e6)
+    assert p.solver == "sqp"
+    # [control.mpc] solver reaches the MPC (it used to be documented and never read)
+    assert MpcParams.from_spec(MpcSpec(solver="ipopt"), d_min=20.0).solver == "ipopt"
 
 
 def test_no_occluder_closed_loop_converges_below_one_pixel():
