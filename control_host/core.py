@@ -18,7 +18,7 @@ Per frame (30 Hz), in this order:
      now + command latency; the MPC to the instant its plan is first used (now + the solve time rounded up
      to the next frame + command latency; lockstep: the rig's solve time, Table I by default, and the plan
      is held until then; realtime: the 80th percentile of the recent real solve times);
-  5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
+  5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own process so
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
   6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
@@ -149,7 +149,7 @@ class ControlCore:
 
                 self.mpc_runner = MpcProcessRunner(scenario)
             else:
-                self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True), threaded=False)
+                self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True))
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
         self._robot_limits = (ROBOT_LIMIT_FRACTION * lin, ROBOT_LIMIT_FRACTION * ang)
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction

@@ -1,4 +1,4 @@
-"""The MPC in its own process (realtime clock).
+"""The MPC runners: synchronous (lockstep) or in its own process (realtime clock).
 
 Why a process and not a thread: the solver (CasADi function calls, quadprog, IPOPT) holds the GIL for
 milliseconds at a time, so an MPC *thread* in the control process delayed the 30 Hz CBF step by up to
@@ -6,10 +6,12 @@ milliseconds at a time, so an MPC *thread* in the control process delayed the 30
 process a slow or stuck solve can never delay the CBF; the control process only exchanges two small
 pickled dataclasses (MpcRequest in, MpcOutcome out) over a pipe.
 
-Semantics match the threaded runner: ``submit`` never blocks; a request not yet started is superseded by
-a newer one (latest wins); ``poll`` returns the newest result not returned before, or None. If the worker
-dies, ``poll`` keeps returning None (the core then holds/decays its last nominal and flags it) and
-``alive`` turns False.
+Two runners with one interface (``submit``, ``poll``, ``close``): :class:`MpcRunner` solves in the
+caller's thread (lockstep and ``sightline rerun``: deterministic), :class:`MpcProcessRunner` in a spawned
+worker (realtime): ``submit`` never blocks; a request not yet started is superseded by a newer one
+(latest wins); ``poll`` returns the newest result not returned before, or None. If the worker dies,
+``poll`` keeps returning None (the core then holds/decays its last nominal and flags it) and ``alive``
+turns False.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import multiprocessing as mp
-import threading
 import time
 from dataclasses import dataclass
 
@@ -28,10 +29,91 @@ from common.scenario import Scenario
 log = logging.getLogger("sightline.control.mpc")
 
 
+@dataclass(frozen=True)
+class MpcRequest:
+    """The MPC problem data of one 10 Hz step (the latest estimate)."""
+
+    t: float  # time of the estimate [s]
+    target_eta: np.ndarray  # (4,3) eta_bar [px, px, m]
+    target_w: np.ndarray  # (4,3) estimated point velocity [m/s]
+    occluders: dict  # {id: ((4,3) eta_bar, (4,3) w)}
+    desired: np.ndarray  # (4,2) [px]
+
+
+@dataclass(frozen=True)
+class MpcOutcome:
+    """The part of an MpcResult the core uses (plain data, safe to hand across threads)."""
+
+    t: float  # time of the estimate it was solved from [s]
+    v0: np.ndarray  # V(0|k) (6,) [m/s, rad/s]
+    success: bool
+    fallback: bool
+    status: str
+    iterations: int
+    solve_time_s: float  # wall time of the whole solve call [s]
+    error: str = ""  # exception text if the solver raised (v0 is then zero)
+
+
+def build_mpc(scenario: Scenario, deterministic: bool = True):
+    """Mpc (19) from the scenario's MPC spec and d_min.
+
+    ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
+    was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
+    """
+    from control_host.mpc.solver import Mpc, MpcParams
+
+    ctl = scenario.control
+    # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
+    caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
+    overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
+    return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
+
+
+class MpcRunner:
+    """Runs the MPC synchronously, in the caller's thread (lockstep, ``sightline rerun``: deterministic).
+
+    ``submit`` solves at once; ``poll`` returns that result once. The same interface as
+    :class:`MpcProcessRunner`, which the core uses in realtime.
+    """
+
+    def __init__(self, mpc):
+        self.mpc = mpc
+        self._result: MpcOutcome | None = None
+
+    def solve(self, req: MpcRequest) -> MpcOutcome:
+        t0 = time.perf_counter()
+        try:
+            r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
+        except Exception as exc:  # a solver crash must never take the control loop down
+            return MpcOutcome(
+                req.t, np.zeros(6), False, True, "error", 0, time.perf_counter() - t0, repr(exc)
+            )
+        return MpcOutcome(
+            req.t,
+            np.asarray(r.v0, dtype=float).copy(),
+            bool(r.success),
+            bool(r.fallback),
+            str(r.status),
+            int(r.iterations),
+            time.perf_counter() - t0,
+        )
+
+    def submit(self, req: MpcRequest) -> None:
+        self._result = self.solve(req)
+
+    def poll(self) -> MpcOutcome | None:
+        """The newest result not returned before, or None."""
+        out, self._result = self._result, None
+        return out
+
+    def close(self) -> None:
+        pass
+
+
 def _worker(scenario: Scenario, conn) -> None:
     """Child process: build the MPC once, then answer requests until None or EOF (parent gone)."""
 
-    runner = MpcRunner(build_mpc(scenario, deterministic=False), threaded=False)
+    runner = MpcRunner(build_mpc(scenario, deterministic=False))
     if hasattr(runner.mpc, "prebuild"):
         runner.mpc.prebuild()
     conn.send("ready")
@@ -47,8 +129,6 @@ def _worker(scenario: Scenario, conn) -> None:
 
 class MpcProcessRunner:
     """Runs the MPC in a spawned child process; same submit/poll/close interface as MpcRunner."""
-
-    threaded = True
 
     def __init__(self, scenario: Scenario):
         ctx = mp.get_context("spawn")  # never fork a process that has Zenoh threads running
@@ -114,110 +194,3 @@ class MpcProcessRunner:
             self._proc.terminate()
             self._proc.join(timeout=2.0)
         self._conn.close()
-
-
-def build_mpc(scenario: Scenario, deterministic: bool = True):
-    """Mpc (19) from the scenario's MPC spec and d_min.
-
-    ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
-    was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
-    """
-    from control_host.mpc.solver import Mpc, MpcParams
-
-    ctl = scenario.control
-    # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
-    caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
-    overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
-    return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
-
-
-@dataclass(frozen=True)
-class MpcRequest:
-    """The MPC problem data of one 10 Hz step (the latest estimate)."""
-
-    t: float  # time of the estimate [s]
-    target_eta: np.ndarray  # (4,3) eta_bar [px, px, m]
-    target_w: np.ndarray  # (4,3) estimated point velocity [m/s]
-    occluders: dict  # {id: ((4,3) eta_bar, (4,3) w)}
-    desired: np.ndarray  # (4,2) [px]
-
-
-@dataclass(frozen=True)
-class MpcOutcome:
-    """The part of an MpcResult the core uses (plain data, safe to hand across threads)."""
-
-    t: float  # time of the estimate it was solved from [s]
-    v0: np.ndarray  # V(0|k) (6,) [m/s, rad/s]
-    success: bool
-    fallback: bool
-    status: str
-    iterations: int
-    solve_time_s: float  # wall time of the whole solve call [s]
-    error: str = ""  # exception text if the solver raised (v0 is then zero)
-
-
-class MpcRunner:
-    """Runs the MPC synchronously (deterministic) or in its own thread (latest request wins)."""
-
-    def __init__(self, mpc, threaded: bool = False):
-        self.mpc = mpc
-        self.threaded = threaded
-        self._cond = threading.Condition()
-        self._pending: MpcRequest | None = None
-        self._result: MpcOutcome | None = None
-        self._closed = False
-        self._thread = None
-        if threaded:
-            self._thread = threading.Thread(target=self._loop, name="mpc", daemon=True)
-            self._thread.start()
-
-    def solve(self, req: MpcRequest) -> MpcOutcome:
-        t0 = time.perf_counter()
-        try:
-            r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
-        except Exception as exc:  # a solver crash must never take the control loop down
-            return MpcOutcome(
-                req.t, np.zeros(6), False, True, "error", 0, time.perf_counter() - t0, repr(exc)
-            )
-        return MpcOutcome(
-            req.t,
-            np.asarray(r.v0, dtype=float).copy(),
-            bool(r.success),
-            bool(r.fallback),
-            str(r.status),
-            int(r.iterations),
-            time.perf_counter() - t0,
-        )
-
-    def submit(self, req: MpcRequest) -> None:
-        if not self.threaded:
-            self._result = self.solve(req)
-            return
-        with self._cond:
-            self._pending = req  # a request not yet started is superseded by the newer one
-            self._cond.notify()
-
-    def poll(self) -> MpcOutcome | None:
-        """The newest result not returned before, or None."""
-        with self._cond:
-            out, self._result = self._result, None
-        return out
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self._pending is None and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                req, self._pending = self._pending, None
-            out = self.solve(req)
-            with self._cond:
-                self._result = out
