@@ -6,6 +6,8 @@ central finite differences, and the paper's KKT sensitivity system (29).
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 import quadprog
@@ -238,10 +240,21 @@ def _h(a, b, offset):
 
 @settings(max_examples=700, deadline=None)
 @given(near_boundary_pair())
-def test_h_nonnegative_implies_distance_at_least_dmin(ab):
+def _h_nonnegative_implies_distance_at_least_dmin(counts, ab):
     a, b = ab
+    counts["examples"] += 1
     if _h(a, b, D_MIN**2 + D1 + D2) >= 0.0:
+        counts["h_nonnegative"] += 1
         assert polygon_distance(a, b) >= D_MIN - 1e-9
+
+
+def test_h_nonnegative_implies_distance_at_least_dmin():
+    counts = Counter()
+    _h_nonnegative_implies_distance_at_least_dmin(counts)
+    # the implication is only tested where h >= 0: that branch must really be taken, often
+    assert counts["examples"] >= 500 and counts["h_nonnegative"] >= 0.2 * counts["examples"], (
+        counts
+    )  # ~33 % here
 
 
 def test_converse_of_34_fails_and_the_papers_squared_offset_is_not_safe():

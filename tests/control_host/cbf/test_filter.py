@@ -4,6 +4,7 @@ closed loop on the kinematic model (22) with the filter sampled at 30 Hz."""
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def reference_psi(params: CbfParams, target, occluder, v_nom):
     zo=st.floats(0.2, 2.0),
     v=st.lists(st.floats(-0.2, 0.2), min_size=6, max_size=6),
 )
-def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy, ht, ho, zt, zo, v):
+def _psi_terms_and_constraints_match_the_literal_construction(counts, cx, cy, dx, dy, ht, ho, zt, zo, v):
     params = CbfParams(d_min=20.0, margin=50.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
     f = CbfFilter(params, INTR)
     target = tag((cx, cy), ht, zt)
@@ -68,7 +69,9 @@ def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy
     assert res.psi0[3] == pytest.approx(psi0, rel=1e-6, abs=1e-6)
     np.testing.assert_allclose(res.psi1[3], psi1, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(psi1).max()))
     assert not res.nonfinite
+    counts["examples"] += 1
     if all(res.certified.values()):
+        counts["feasible"] += 1
         _, psi0b, psi1b = reference_psi(params, target, occ + [300.0, 0.0, 0.0], v_nom)
         assert psi0b + psi1b @ res.v_cbf - params.margin >= -1e-6 * max(1.0, np.linalg.norm(psi1b))
         lhs = psi0 + psi1 @ res.v_cbf - params.margin
@@ -87,6 +90,13 @@ def test_psi_terms_and_constraints_match_the_literal_construction(cx, cy, dx, dy
             np.abs(v_nom) <= np.asarray(params.v_max)
         ):
             np.testing.assert_array_equal(res.v_cbf, v_nom)  # nominal already safe: passed unchanged
+
+
+def test_psi_terms_and_constraints_match_the_literal_construction():
+    counts = Counter()
+    _psi_terms_and_constraints_match_the_literal_construction(counts)
+    # (37) and the optimum are only checked on feasible QPs: that branch must really be taken, often
+    assert counts["examples"] >= 100 and counts["feasible"] >= 0.3 * counts["examples"], counts  # ~60 % here
 
 
 def test_mixed_point_counts_use_the_generic_path():
