@@ -157,6 +157,91 @@ def _over_goal(ms: np.ndarray) -> dict:
     }
 
 
+def _repeats(ours, data, args, first: dict, v0_ours, probe) -> tuple[dict, list[list[float]]]:
+    """The same sequence again from a reset history: the solves are identical (deterministic
+    iterations), only the machine differs; a state's best time is its cost without host stalls.
+    -> (the best_of_repeats report, the wall times [ms] of every pass)."""
+    per_state = first["per_state"]
+    times = [[r["ms"] for r in per_state]]
+    cpu = [[r["cpu_ms"] for r in per_state]]
+    repeat_dv = 0.0  # 0 unless a wall-clock cap (sqp_time_cap_s) cut a solve short in some pass
+    for _ in range(args.repeat - 1):
+        ours.reset()
+        again, v0_again, _ = _replay(ours, data, args.states, ours.params.d_min, probe)
+        repeat_dv = max(repeat_dv, float(np.max(np.abs(v0_again - v0_ours))))
+        times.append([r["ms"] for r in again["per_state"]])
+        cpu.append([r["cpu_ms"] for r in again["per_state"]])
+    best = np.min(np.asarray(times), axis=0)
+    report = {
+        "repeats": args.repeat,
+        **_stats(best),
+        **{f"cpu_{k}": v for k, v in _stats(np.min(np.asarray(cpu), axis=0)).items()},
+        "raw_max_ms_per_pass": [float(np.max(m)) for m in times],
+        # the solver's own worst cases: the slowest states by best time, with their iterations
+        "slowest_states": [
+            {"state": int(k), "best_ms": float(best[k]), "iterations": per_state[k]["iterations"]}
+            for k in np.argsort(best)[::-1][:5]
+        ],
+        "max_abs_v0_diff_between_passes": repeat_dv,
+    }
+    return report, times
+
+
+def _agreement(v0_ours, obj_ours, v0_ref, obj_ref) -> dict:
+    """How far our plans are from the reference transcription's, state by state."""
+    ok = np.isfinite(obj_ours) & np.isfinite(obj_ref)
+    dv = np.max(np.abs(v0_ours - v0_ref), axis=1)
+    rel = (obj_ours - obj_ref) / np.abs(obj_ref)
+    far = np.flatnonzero(ok & (dv > 1e-3))
+    # (19) is non-convex: a cold solve may land in another local minimum (e.g. passing an occluder on
+    # the other side) than a warm-started one; these states are listed with both objectives
+    return {
+        "median_abs_v0_diff": float(np.median(dv)),
+        "max_abs_v0_diff": float(np.max(dv)),
+        "max_rel_objective_diff": float(np.max(np.abs(rel[ok]))) if ok.any() else None,
+        "states_v0_diff_gt_1e-3": int(far.shape[0]),
+        "those_states": [
+            {
+                "state": int(k),
+                "v0_diff": float(dv[k]),
+                "objective_ours": float(obj_ours[k]),
+                "objective_reference": float(obj_ref[k]),
+            }
+            for k in far[:10]
+        ],
+    }
+
+
+def _print_text(result: dict) -> None:
+    for name in ("ours", "reference"):
+        if name in result:
+            r = result[name]
+            print(
+                f"{name:<10} mean {r['mean_ms']:7.2f}  min {r['min_ms']:7.2f}  max {r['max_ms']:7.2f}  "
+                f"std {r['std_ms']:6.2f} ms (CPU mean {r['cpu_mean_ms']:.2f} max {r['cpu_max_ms']:.2f})  iters {r['iterations_mean']:.1f}  fallbacks {r['fallbacks']}"
+            )
+            if "best_of_repeats" in r:
+                b = r["best_of_repeats"]
+                print(
+                    f"  best of {b['repeats']} per state: mean {b['mean_ms']:7.2f}  min {b['min_ms']:7.2f}  "
+                    f"max {b['max_ms']:7.2f}  std {b['std_ms']:6.2f} ms  (raw max per pass {b['raw_max_ms_per_pass']})"
+                )
+        for row in result.get(name, {}).get("per_state", []) if name in result else []:
+            print(
+                f"  {name:<9} state {row['state']:4d} {row['ms']:8.2f} ms (CPU {row['cpu_ms']:7.2f}) "
+                f"iters {row['iterations']:3d}  {','.join(row['flags'])}  {row['status']}"
+            )
+    if "host_stall_probe" in result:
+        h, o = result["host_stall_probe"], result["ours"]["over_goal"]
+        print(
+            f"host stall probe: {h['calls']} calls, median {h['median_ms']:.2f} p99 {h['p99_ms']:.2f} "
+            f"max {h['max_ms']:.1f} ms, {h['calls_gt_factor_x_median']} calls > {h['stall_factor']:.0f}x median; "
+            f"raw solves > {o['goal_ms']:.0f} ms: {o['raw_solves_over']} (best-of-R also over: {o['of_which_best_over']})"
+        )
+    if "speedup" in result:
+        print(f"speedup {result['speedup']:.1f}x  agreement {result['agreement']}")
+
+
 def run(args: argparse.Namespace) -> int:
     from control_host.mpc.solver import Mpc, MpcParams
 
@@ -182,33 +267,7 @@ def run(args: argparse.Namespace) -> int:
     result["ours"], v0_ours, obj_ours = _replay(ours, data, args.states, ours.params.d_min, probe)
     ms = [[r["ms"] for r in result["ours"]["per_state"]]]
     if args.repeat > 1:
-        # the same sequence again from a reset history: the solves are identical (deterministic
-        # iterations), only the machine differs; a state's best time is its cost without host stalls
-        cpu = [[r["cpu_ms"] for r in result["ours"]["per_state"]]]
-        repeat_dv = 0.0  # 0 unless a wall-clock cap (sqp_time_cap_s) cut a solve short in some pass
-        for _ in range(args.repeat - 1):
-            ours.reset()
-            again, v0_again, _ = _replay(ours, data, args.states, ours.params.d_min, probe)
-            repeat_dv = max(repeat_dv, float(np.max(np.abs(v0_again - v0_ours))))
-            ms.append([r["ms"] for r in again["per_state"]])
-            cpu.append([r["cpu_ms"] for r in again["per_state"]])
-        best = np.min(np.asarray(ms), axis=0)
-        result["ours"]["best_of_repeats"] = {
-            "repeats": args.repeat,
-            **_stats(best),
-            **{f"cpu_{k}": v for k, v in _stats(np.min(np.asarray(cpu), axis=0)).items()},
-            "raw_max_ms_per_pass": [float(np.max(m)) for m in ms],
-            # the solver's own worst cases: the slowest states by best time, with their iterations
-            "slowest_states": [
-                {
-                    "state": int(k),
-                    "best_ms": float(best[k]),
-                    "iterations": result["ours"]["per_state"][k]["iterations"],
-                }
-                for k in np.argsort(best)[::-1][:5]
-            ],
-            "max_abs_v0_diff_between_passes": repeat_dv,
-        }
+        result["ours"]["best_of_repeats"], ms = _repeats(ours, data, args, result["ours"], v0_ours, probe)
     result["host_stall_probe"] = probe.summary()
     result["ours"]["over_goal"] = _over_goal(np.asarray(ms))
     if not args.no_reference:
@@ -217,58 +276,12 @@ def run(args: argparse.Namespace) -> int:
         result["reference"], v0_ref, obj_ref = _replay(ref, data, args.states, ref.params.d_min)
         result["speedup"] = result["reference"]["mean_ms"] / result["ours"]["mean_ms"]
         result["speedup_cpu"] = result["reference"]["cpu_mean_ms"] / result["ours"]["cpu_mean_ms"]
-        ok = np.isfinite(obj_ours) & np.isfinite(obj_ref)
-        dv = np.max(np.abs(v0_ours - v0_ref), axis=1)
-        rel = (obj_ours - obj_ref) / np.abs(obj_ref)
-        far = np.flatnonzero(ok & (dv > 1e-3))
-        # (19) is non-convex: a cold solve may land in another local minimum (e.g. passing an occluder on
-        # the other side) than a warm-started one; these states are listed with both objectives
-        result["agreement"] = {
-            "median_abs_v0_diff": float(np.median(dv)),
-            "max_abs_v0_diff": float(np.max(dv)),
-            "max_rel_objective_diff": float(np.max(np.abs(rel[ok]))) if ok.any() else None,
-            "states_v0_diff_gt_1e-3": int(far.shape[0]),
-            "those_states": [
-                {
-                    "state": int(k),
-                    "v0_diff": float(dv[k]),
-                    "objective_ours": float(obj_ours[k]),
-                    "objective_reference": float(obj_ref[k]),
-                }
-                for k in far[:10]
-            ],
-        }
+        result["agreement"] = _agreement(v0_ours, obj_ours, v0_ref, obj_ref)
     if not args.per_state:
         for name in ("ours", "reference"):
             result.get(name, {}).pop("per_state", None)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        for name in ("ours", "reference"):
-            if name in result:
-                r = result[name]
-                print(
-                    f"{name:<10} mean {r['mean_ms']:7.2f}  min {r['min_ms']:7.2f}  max {r['max_ms']:7.2f}  "
-                    f"std {r['std_ms']:6.2f} ms (CPU mean {r['cpu_mean_ms']:.2f} max {r['cpu_max_ms']:.2f})  iters {r['iterations_mean']:.1f}  fallbacks {r['fallbacks']}"
-                )
-                if "best_of_repeats" in r:
-                    b = r["best_of_repeats"]
-                    print(
-                        f"  best of {b['repeats']} per state: mean {b['mean_ms']:7.2f}  min {b['min_ms']:7.2f}  "
-                        f"max {b['max_ms']:7.2f}  std {b['std_ms']:6.2f} ms  (raw max per pass {b['raw_max_ms_per_pass']})"
-                    )
-            for row in result.get(name, {}).get("per_state", []) if name in result else []:
-                print(
-                    f"  {name:<9} state {row['state']:4d} {row['ms']:8.2f} ms (CPU {row['cpu_ms']:7.2f}) "
-                    f"iters {row['iterations']:3d}  {','.join(row['flags'])}  {row['status']}"
-                )
-        if "host_stall_probe" in result:
-            h, o = result["host_stall_probe"], result["ours"]["over_goal"]
-            print(
-                f"host stall probe: {h['calls']} calls, median {h['median_ms']:.2f} p99 {h['p99_ms']:.2f} "
-                f"max {h['max_ms']:.1f} ms, {h['calls_gt_factor_x_median']} calls > {h['stall_factor']:.0f}x median; "
-                f"raw solves > {o['goal_ms']:.0f} ms: {o['raw_solves_over']} (best-of-R also over: {o['of_which_best_over']})"
-            )
-        if "speedup" in result:
-            print(f"speedup {result['speedup']:.1f}x  agreement {result['agreement']}")
+        _print_text(result)
     return 0
