@@ -116,55 +116,20 @@ class Built:
     cfg: ProblemConfig | None = None  # what it was built from (the SQP's merit uses the weights)
 
 
-def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
-    N, M = cfg.horizon, len(occ_points)
-    lay = param_layout(N, occ_points)
-    P = ca.SX.sym("p", lay["size"].stop)
-    V = ca.SX.sym("V", 6, N)
-    occ = [ca.SX.sym(f"o{j}", 5, N) for j in range(M)]  # rows: nu0 nu1 xi zeta delta
+def _rollout(uv, w, z, npts: int, V, cfg: ProblemConfig) -> list:
+    """The points' image positions at stages 0..N under V by the Euler step (11): list of (2, npts)."""
+    states = [uv]
+    cur = [(uv[0, i], uv[1, i]) for i in range(npts)]
+    for n in range(cfg.horizon):
+        cur = [_step(cur[i][0], cur[i][1], z[i, n], V[:, n], w[:, i], cfg) for i in range(npts)]
+        states.append(ca.vertcat(*[ca.horzcat(*[c[0] for c in cur]), ca.horzcat(*[c[1] for c in cur])]))
+    return states
 
-    def rollout(uv, w, z, npts):
-        states = [uv]
-        cur = [(uv[0, i], uv[1, i]) for i in range(npts)]
-        for n in range(N):
-            cur = [_step(cur[i][0], cur[i][1], z[i, n], V[:, n], w[:, i], cfg) for i in range(npts)]
-            states.append(ca.vertcat(*[ca.horzcat(*[c[0] for c in cur]), ca.horzcat(*[c[1] for c in cur])]))
-        return states  # list of (2, npts)
 
-    tgt_uv, tgt_w, tgt_z = _object_params(P, lay, "tgt", N0, N)
-    tgt = rollout(tgt_uv, tgt_w, tgt_z, N0)
-    desired = ca.reshape(P[lay["desired"]], 2, N0)
-    J = _cost_terms(tgt, V, desired, cfg)
-
-    g, lbg, ubg, g_blocks = [], [], [], []
-    k = 0
-    fov = [ca.vec(tgt[n]) for n in range(1, N + 1)]  # (8,) per stage, rows u0 v0 u1 v1 ...
-    g += fov
-    lbg += [np.tile(cfg.fov_lo, N0)] * N
-    ubg += [np.tile(cfg.fov_hi, N0)] * N
-    g_blocks.append(np.arange(k, k + 8 * N).reshape(N, 8))
-    k += 8 * N
-    occ_states, occ_g = [], []
-    for j, nj in enumerate(occ_points):
-        uv, w, z = _object_params(P, lay, f"occ{j}", nj, N)
-        states = rollout(uv, w, z, nj)
-        occ_states.append(states)
-        width = N0 + nj + 2
-        g_first = len(g)
-        for n in range(N):
-            nu, xi, zeta, delta = occ[j][0:2, n], occ[j][2, n], occ[j][3, n], occ[j][4, n]
-            lam = ca.mtimes(tgt[n + 1].T, nu) + xi  # lambda = Gamma^T nu + xi 1 >= 0
-            mu = -ca.mtimes(states[n + 1].T, nu) + zeta  # mu = -Lambda^T nu + zeta 1 >= 0
-            g += [lam, mu, ca.dot(nu, nu), -xi - zeta + delta]
-            lbg += [np.zeros(N0), np.zeros(nj), [-np.inf], [cfg.d_min]]
-            ubg += [np.full(N0, np.inf), np.full(nj, np.inf), [1.0], [np.inf]]
-            J += cfg.slack_penalty * delta**2
-        g_blocks.append(np.arange(k, k + width * N).reshape(N, width))
-        k += width * N
-        occ_g.append(ca.vertcat(*g[g_first:]))
-
-    x = ca.vertcat(ca.vec(V), *[ca.vec(o) for o in occ])
-    nx = x.shape[0]
+def _fast_bounds(cfg: ProblemConfig, M: int, nx: int):
+    """Box bounds of the fast formulation's x = (V, per occluder (nu, xi, zeta, delta) per stage):
+    (19h) on V, 0 <= delta <= d_min. -> (lbx, ubx, idx_V (N,6), idx_occ (M,N,5))."""
+    N = cfg.horizon
     lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
     idx_V = np.arange(6 * N).reshape(N, 6)
     lbx[idx_V] = -np.asarray(cfg.v_max)
@@ -173,10 +138,12 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     if M:
         lbx[idx_occ[:, :, 4]] = 0.0
         ubx[idx_occ[:, :, 4]] = cfg.d_min
-    gvec = ca.vertcat(*g)
-    nlp = {"x": x, "p": P, "f": J, "g": gvec}
-    solver = ca.nlpsol("mpc_fast", "ipopt", nlp, solver_opts)
-    pred = ca.Function("pred", [x, P], [ca.horzcat(*tgt)])
+    return lbx, ubx, idx_V, idx_occ
+
+
+def _sqp_functions(x, P, V, occ, tgt, desired, fov, occ_g, occ_states, gvec, cfg: ProblemConfig):
+    """The CasADi functions the Gauss-Newton SQP evaluates: (gn, gb, fr, geo)."""
+    M = len(occ)
     deltas = [occ[j][4, :].T for j in range(M)]
     r = ca.vertcat(_residuals(tgt, V, desired, cfg), *[np.sqrt(cfg.slack_penalty) * d for d in deltas])
     g_fov = ca.vertcat(*fov)
@@ -197,6 +164,55 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
     ]
     fr = ca.Function("fr", [x, P], [r, gvec])
     geo = ca.Function("geo", [x, P], [ca.horzcat(*tgt[1:], *[ca.horzcat(*s[1:]) for s in occ_states])])
+    return gn, gb, fr, geo
+
+
+def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
+    N, M = cfg.horizon, len(occ_points)
+    lay = param_layout(N, occ_points)
+    P = ca.SX.sym("p", lay["size"].stop)
+    V = ca.SX.sym("V", 6, N)
+    occ = [ca.SX.sym(f"o{j}", 5, N) for j in range(M)]  # rows: nu0 nu1 xi zeta delta
+
+    tgt_uv, tgt_w, tgt_z = _object_params(P, lay, "tgt", N0, N)
+    tgt = _rollout(tgt_uv, tgt_w, tgt_z, N0, V, cfg)
+    desired = ca.reshape(P[lay["desired"]], 2, N0)
+    J = _cost_terms(tgt, V, desired, cfg)
+
+    g, lbg, ubg, g_blocks = [], [], [], []
+    k = 0
+    fov = [ca.vec(tgt[n]) for n in range(1, N + 1)]  # (8,) per stage, rows u0 v0 u1 v1 ...
+    g += fov
+    lbg += [np.tile(cfg.fov_lo, N0)] * N
+    ubg += [np.tile(cfg.fov_hi, N0)] * N
+    g_blocks.append(np.arange(k, k + 8 * N).reshape(N, 8))
+    k += 8 * N
+    occ_states, occ_g = [], []
+    for j, nj in enumerate(occ_points):
+        uv, w, z = _object_params(P, lay, f"occ{j}", nj, N)
+        states = _rollout(uv, w, z, nj, V, cfg)
+        occ_states.append(states)
+        width = N0 + nj + 2
+        g_first = len(g)
+        for n in range(N):
+            nu, xi, zeta, delta = occ[j][0:2, n], occ[j][2, n], occ[j][3, n], occ[j][4, n]
+            lam = ca.mtimes(tgt[n + 1].T, nu) + xi  # lambda = Gamma^T nu + xi 1 >= 0
+            mu = -ca.mtimes(states[n + 1].T, nu) + zeta  # mu = -Lambda^T nu + zeta 1 >= 0
+            g += [lam, mu, ca.dot(nu, nu), -xi - zeta + delta]
+            lbg += [np.zeros(N0), np.zeros(nj), [-np.inf], [cfg.d_min]]
+            ubg += [np.full(N0, np.inf), np.full(nj, np.inf), [1.0], [np.inf]]
+            J += cfg.slack_penalty * delta**2
+        g_blocks.append(np.arange(k, k + width * N).reshape(N, width))
+        k += width * N
+        occ_g.append(ca.vertcat(*g[g_first:]))
+
+    x = ca.vertcat(ca.vec(V), *[ca.vec(o) for o in occ])
+    lbx, ubx, idx_V, idx_occ = _fast_bounds(cfg, M, x.shape[0])
+    gvec = ca.vertcat(*g)
+    nlp = {"x": x, "p": P, "f": J, "g": gvec}
+    solver = ca.nlpsol("mpc_fast", "ipopt", nlp, solver_opts)
+    pred = ca.Function("pred", [x, P], [ca.horzcat(*tgt)])
+    gn, gb, fr, geo = _sqp_functions(x, P, V, occ, tgt, desired, fov, occ_g, occ_states, gvec, cfg)
     return Built(
         solver,
         lbx,
@@ -216,6 +232,42 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
         slack_penalty=cfg.slack_penalty,
         cfg=cfg,
     )
+
+
+def _reference_indices(N: int, occ_points: tuple[int, ...]):
+    """Where the states, lambda and mu of the reference transcription sit in x (V and the occluder
+    blocks are :func:`build_reference`'s). -> (idx_states [(N+1,Nj,2)], idx_lam [(N,N0)], idx_mu [(N,Nj)])."""
+    idx_states, k = [], 0
+    for n_o in (N0, *occ_points):  # object-major, then stage, then column-major (u0 v0 u1 v1 ...)
+        idx_states.append((k + np.arange(2 * n_o * (N + 1))).reshape(N + 1, n_o, 2))
+        k += 2 * n_o * (N + 1)
+    k += 6 * N
+    idx_lam, idx_mu = [], []
+    for _ in occ_points:
+        idx_lam.append((k + np.arange(N0 * N)).reshape(N, N0))
+        k += N0 * N
+    for nj in occ_points:
+        idx_mu.append((k + np.arange(nj * N)).reshape(N, nj))
+        k += nj * N
+    return idx_states, idx_lam, idx_mu
+
+
+def _reference_bounds(cfg: ProblemConfig, occ_points: tuple[int, ...], nx: int):
+    """Box bounds of the reference x = (states, V, lambda, mu, occluder blocks): (19h) on V, (19e)
+    lambda, mu >= 0, 0 <= delta <= d_min. -> (lbx, ubx, idx_V (N,6), idx_occ (M,N,5))."""
+    N, M = cfg.horizon, len(occ_points)
+    n_states = sum(2 * k * (N + 1) for k in (N0, *occ_points))
+    lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
+    idx_V = (n_states + np.arange(6 * N)).reshape(N, 6)
+    lbx[idx_V], ubx[idx_V] = -np.asarray(cfg.v_max), np.asarray(cfg.v_max)
+    k = n_states + 6 * N
+    n_lm = N * (N0 * M + sum(occ_points))
+    lbx[k : k + n_lm] = 0.0  # (19e): lambda >= 0, mu >= 0
+    k += n_lm
+    idx_occ = (k + np.arange(5 * N * M)).reshape(M, N, 5) if M else np.zeros((0, N, 5), int)
+    if M:
+        lbx[idx_occ[:, :, 4]], ubx[idx_occ[:, :, 4]] = 0.0, cfg.d_min
+    return lbx, ubx, idx_V, idx_occ
 
 
 def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
@@ -263,33 +315,11 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
     parts = [ca.vec(s) for obj in S for s in obj] + [ca.vec(V)]
     parts += [ca.vec(a) for a in lam] + [ca.vec(b) for b in mu] + [ca.vec(o) for o in occ]
     x = ca.vertcat(*parts)
-    nx = x.shape[0]
-    n_states = sum(2 * k * (N + 1) for k in npts)
-    lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
-    idx_V = (n_states + np.arange(6 * N)).reshape(N, 6)
-    lbx[idx_V], ubx[idx_V] = -np.asarray(cfg.v_max), np.asarray(cfg.v_max)
-    k = n_states + 6 * N
-    n_lm = N * (N0 * M + sum(occ_points))
-    lbx[k : k + n_lm] = 0.0  # (19e): lambda >= 0, mu >= 0
-    k += n_lm
-    idx_occ = (k + np.arange(5 * N * M)).reshape(M, N, 5) if M else np.zeros((0, N, 5), int)
-    if M:
-        lbx[idx_occ[:, :, 4]], ubx[idx_occ[:, :, 4]] = 0.0, cfg.d_min
+    lbx, ubx, idx_V, idx_occ = _reference_bounds(cfg, occ_points, x.shape[0])
     nlp = {"x": x, "p": P, "f": J, "g": ca.vertcat(*g)}
     solver = ca.nlpsol("mpc_reference", "ipopt", nlp, solver_opts)
     pred = ca.Function("pred", [x, P], [ca.horzcat(*S[0])])
-    idx_states, k = [], 0
-    for n_o in npts:  # object-major, then stage, then column-major (u0 v0 u1 v1 ...)
-        idx_states.append((k + np.arange(2 * n_o * (N + 1))).reshape(N + 1, n_o, 2))
-        k += 2 * n_o * (N + 1)
-    k += 6 * N
-    idx_lam, idx_mu = [], []
-    for _ in range(M):
-        idx_lam.append((k + np.arange(N0 * N)).reshape(N, N0))
-        k += N0 * N
-    for nj in occ_points:
-        idx_mu.append((k + np.arange(nj * N)).reshape(N, nj))
-        k += nj * N
+    idx_states, idx_lam, idx_mu = _reference_indices(N, occ_points)
     return Built(
         solver,
         lbx,
