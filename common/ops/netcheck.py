@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import signal
 import struct
 import sys
@@ -47,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from common.modes import Clock, Controller, Perception
 from common.ops.netns import (
@@ -108,44 +108,6 @@ class NetcheckOptions:
 
 
 # ---------------------------------------------------------------- scenario override file
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return (
-            repr(float(v))
-            if isinstance(v, float) and math.isfinite(v)
-            else ("inf" if v == math.inf else repr(v))
-        )
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _toml_dump(data: dict, prefix: str = "") -> str:
-    """A small TOML writer for scenario dicts (scalars, arrays, tables, arrays of tables)."""
-    scalars = {k: v for k, v in data.items() if not isinstance(v, dict) and not _is_table_array(v)}
-    out = [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
-    for k, v in data.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.append(f"\n[{name}]")
-            out.append(_toml_dump(v, name + "."))
-        elif _is_table_array(v):
-            for item in v:
-                out.append(f"\n[[{name}]]")
-                out.append(_toml_dump(item, name + "."))
-    return "\n".join(x for x in out if x)
-
-
-def _is_table_array(v) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
 def scenario_override_file(scenario: str, overrides: dict, duration_s: float | None, out_dir: Path) -> Path:
     """Write ``scenario`` with ``overrides`` merged (and the duration) to a TOML file; returns its path."""
     src = Path(load_scenario(scenario).source or scenario)
@@ -162,7 +124,7 @@ def scenario_override_file(scenario: str, overrides: dict, duration_s: float | N
     if duration_s is not None:
         data["duration_s"] = float(duration_s)
     out = Path(out_dir) / f"{data.get('name', 'scenario')}-netcheck.toml"
-    out.write_text(_toml_dump(data) + "\n")
+    out.write_text(tomli_w.dumps(data))
     load_scenario(out)  # validate now, not in three services
     return out
 
@@ -368,6 +330,184 @@ def run_netcheck(opts: NetcheckOptions, lab: NetnsLab | None = None) -> dict:
             lab.__exit__(None, None, None)
 
 
+def _robot_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:
+    R = lab.ip("robot")
+    args = [*scen, "--clock", opts.clock, "--start-wait", "30", "-c", DEPLOY_DIR / "robot.json5"]
+    args += ["-l", f"tcp/{R}:{ROBOT_PORT}", "--robot-id", opts.robot_id]
+    return lab.exec_argv("robot", sightline_command("robot", args))
+
+
+def _control_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:
+    C, R = lab.ip("control"), lab.ip("robot")
+    args = [*scen, "--clock", opts.clock, "--controller", opts.controller, "-c", DEPLOY_DIR / "control.json5"]
+    args += ["-l", f"tcp/{C}:{CMD_PORT}?rel=1", "-l", f"udp/{C}:{FEATURE_PORT}?rel=0"]
+    args += ["-e", f"tcp/{R}:{ROBOT_PORT}", "--robot-id", opts.robot_id]
+    return lab.exec_argv("control", sightline_command("control", args))
+
+
+def _probe_argv(lab: NetnsLab, keys: Keys, probe_out: Path) -> list:
+    """The feature probe, in the control host: stamps every frame on arrival (``--probe``)."""
+    C = lab.ip("control")
+    spec = {
+        "listen": [f"tcp/{C}:{PROBE_TCP_PORT}?rel=1", f"udp/{C}:{PROBE_UDP_PORT}?rel=0"],
+        "key": keys.perception_features,
+        "alive": keys.liveliness("netprobe"),
+        "out": str(probe_out),
+    }
+    return lab.exec_argv(
+        "control", [sys.executable, "-m", "common.ops.netcheck", "--probe", json.dumps(spec)]
+    )
+
+
+def _perception_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list, tcp_too: bool) -> list:
+    """The edge: UDP (best effort) to control and probe through the relays; TCP to them too when
+    nothing is impaired (the deploy/ topology); TCP to the robot and the monitor."""
+    C, R, B = lab.ip("control"), lab.ip("robot"), lab.bridge_ip
+    args = [*scen, "--pipeline", opts.perception, "-c", DEPLOY_DIR / "edge.json5"]
+    args += ["-e", f"udp/{B}:{RELAY_PORTS[0]}?rel=0", "-e", f"udp/{B}:{RELAY_PORTS[1]}?rel=0"]
+    if tcp_too:
+        args += ["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
+    args += ["-e", f"tcp/{R}:{ROBOT_PORT}", "-e", f"tcp/{B}:{MONITOR_PORT}", "--robot-id", opts.robot_id]
+    return lab.exec_argv("edge", sightline_command("perception", args))
+
+
+def _relay_argv(opts: NetcheckOptions, lab: NetnsLab, i: int, relay_loss: float) -> list:
+    """Relay i in the root namespace: bridge port RELAY_PORTS[i] -> the control host's UDP port."""
+    up = (FEATURE_PORT, PROBE_UDP_PORT)[i]
+    return [
+        sys.executable,
+        "-m",
+        "common.ops.relay",
+        "--proto",
+        "udp",
+        "--listen",
+        f"{lab.bridge_ip}:{RELAY_PORTS[i]}",
+        "--upstream",
+        f"{lab.ip('control')}:{up}",
+        "--delay-ms",
+        str(opts.delay_ms),
+        "--jitter-ms",
+        str(opts.jitter_ms),
+        "--reorder-pct",
+        str(opts.reorder_pct),
+        "--duplicate-pct",
+        str(opts.duplicate_pct),
+        "--loss-pct",
+        str(relay_loss),
+        "--seed",
+        str(11 + i),
+    ]
+
+
+def service_argv(
+    opts: NetcheckOptions,
+    lab: NetnsLab,
+    scen_file: Path,
+    keys: Keys,
+    probe_out: Path,
+    tcp_too: bool,
+    relay_loss: float,
+) -> dict[str, list]:
+    """The command line of every process of the lab run: robot, control, probe, perception, relay0/1."""
+    scen = ["--scenario", str(scen_file)]
+    return {
+        "robot": _robot_argv(opts, lab, scen),
+        "control": _control_argv(opts, lab, scen),
+        "probe": _probe_argv(lab, keys, probe_out),
+        "perception": _perception_argv(opts, lab, scen, tcp_too),
+        **{f"relay{i}": _relay_argv(opts, lab, i, relay_loss) for i in range(len(RELAY_PORTS))},
+    }
+
+
+def _bring_up(
+    opts,
+    lab: NetnsLab,
+    pg: ProcessGroup,
+    session,
+    keys: Keys,
+    argv: dict,
+    rules: list,
+    use_nft: bool,
+    info: dict,
+    work: Path,
+) -> None:
+    """Relays, probe and control first, then the edge once they listen (its UDP link must be up from the
+    start); then the loss rule: the run is impaired, the set-up is not. Raises if a service never lives."""
+    for name in ("relay0", "relay1", "probe", "control"):
+        pg.spawn(name, argv[name])
+    if rules:  # the edge must not reach the control host directly (Zenoh gossip would find it)
+        lab.set_ingress_rules("control", rules)
+    missing = _wait_alive(session, keys, ["control", "netprobe"], 90.0, pg)
+    if not missing:
+        pg.spawn("perception", argv["perception"])
+        missing = _wait_alive(session, keys, ["perception"], 60.0, pg)
+        # both of the edge's links (TCP + UDP) must be up, or best-effort frames fall back to TCP
+        if not missing and _wait_alive(session, keys, ["netprobe-udp"], 20.0, pg):
+            log.warning("the edge's UDP link did not come up: features may travel over TCP")
+            info["udp_link"] = False
+        time.sleep(0.3)
+    if missing:
+        dead = "; ".join(f"{d.name} exited {d.returncode()}: {d.log_tail(3)}" for d in pg.dead())
+        raise RuntimeError(f"no liveliness from {missing} (logs in {work}) {dead}")
+    if opts.loss_pct and use_nft:
+        ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
+        rules.append(IngressRule(ports, opts.loss_pct, "feature-loss"))
+        lab.set_ingress_rules("control", rules)
+
+
+def _supervise(
+    opts,
+    lab: NetnsLab,
+    pg: ProcessGroup,
+    monitor,
+    watch,
+    argv: dict,
+    use_nft: bool,
+    info: dict,
+    wall_limit: float,
+    t0: float,
+):
+    """Run until the robot finishes (or a service dies, the time is up, the control resumed), making the
+    cut and the control kill/restart on time; ``t0``: when the run started [monotonic s].
+    -> (cut_ns, killed_ns): when they happened (wall clock)."""
+    cut_ns = killed_ns = killed_at = None
+    while True:
+        if monitor.finished.wait(timeout=0.05):
+            info["ended_by"] = "finished"
+            break
+        t = monitor.progress_s()
+        if opts.cut_after_s is not None and cut_ns is None and t >= opts.cut_after_s:
+            cut_ns = _cut(lab, pg, lab.ip("edge"), use_nft)
+            info["cut_at_s"] = t
+            info["cut_method"] = "nftables netdev ingress" if use_nft else "relay SIGUSR1 (UDP only)"
+        if opts.kill_control_at_s is not None and killed_at is None and t >= opts.kill_control_at_s:
+            pg["control"].kill()
+            killed_at = time.monotonic()
+            killed_ns = time.time_ns()
+            info["control_killed_at_s"] = t
+        if (
+            killed_at is not None
+            and info["control_restarted_at_s"] is None
+            and time.monotonic() - killed_at >= opts.restart_control_after_s
+        ):
+            pg.spawn("control", argv["control"])
+            info["control_restarted_at_s"] = monitor.progress_s()
+            info["commands_accepted_at_restart"] = _accepted(monitor)
+        if opts.end_after_resume_s is not None and killed_ns is not None:
+            resumed = watch.resumed_after_s(killed_ns)
+            if resumed is not None and time.time_ns() - killed_ns > (resumed + opts.end_after_resume_s) * 1e9:
+                info["ended_by"] = "resumed"
+                break
+        dead = [s.name for s in pg.dead() if s.name != "control" or killed_at is None]
+        if dead:
+            info["ended_by"] = f"service_exited:{','.join(dead)}"
+            break
+        if time.monotonic() - t0 > wall_limit:
+            info["ended_by"] = "timeout"
+            break
+    return cut_ns, killed_ns
+
+
 def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     import zenoh
 
@@ -378,138 +518,27 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     scen_file = scenario_override_file(opts.scenario, opts.overrides, opts.duration_s, work)
     scenario = load_scenario(scen_file)
-    duration = scenario.duration_s
     keys = Keys(opts.robot_id)
-    E, C, R, B = lab.ip("edge"), lab.ip("control"), lab.ip("robot"), lab.bridge_ip
     use_nft = nft_unavailable_reason() is None
     loss_method = (
         "none" if not opts.loss_pct else ("nftables netdev ingress" if use_nft else "relay (no nftables)")
     )
     relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
-    zf = ["--robot-id", opts.robot_id]
     impaired = _impaired(opts)
     tcp_too = not impaired  # the deploy/ topology (TCP + UDP edge -> control) when nothing is impaired
     # impaired: everything from the edge to the control host goes through the relays (src = bridge)
-    rules = [IngressRule(f"ip saddr {E}", 100.0, "edge-direct")] if (impaired and use_nft) else []
+    rules = (
+        [IngressRule(f"ip saddr {lab.ip('edge')}", 100.0, "edge-direct")] if (impaired and use_nft) else []
+    )
     probe_out = work / "probe.json"
-    scen = ["--scenario", str(scen_file)]
-    argv = {
-        "robot": lab.exec_argv(
-            "robot",
-            sightline_command(
-                "robot",
-                [
-                    *scen,
-                    "--clock",
-                    opts.clock,
-                    "--start-wait",
-                    "30",
-                    "-c",
-                    DEPLOY_DIR / "robot.json5",
-                    "-l",
-                    f"tcp/{R}:{ROBOT_PORT}",
-                    *zf,
-                ],
-            ),
-        ),
-        "control": lab.exec_argv(
-            "control",
-            sightline_command(
-                "control",
-                [
-                    *scen,
-                    "--clock",
-                    opts.clock,
-                    "--controller",
-                    opts.controller,
-                    "-c",
-                    DEPLOY_DIR / "control.json5",
-                    "-l",
-                    f"tcp/{C}:{CMD_PORT}?rel=1",
-                    "-l",
-                    f"udp/{C}:{FEATURE_PORT}?rel=0",
-                    "-e",
-                    f"tcp/{R}:{ROBOT_PORT}",
-                    *zf,
-                ],
-            ),
-        ),
-        "probe": lab.exec_argv(
-            "control",
-            [
-                sys.executable,
-                "-m",
-                "common.ops.netcheck",
-                "--probe",
-                json.dumps(
-                    {
-                        "listen": [f"tcp/{C}:{PROBE_TCP_PORT}?rel=1", f"udp/{C}:{PROBE_UDP_PORT}?rel=0"],
-                        "key": keys.perception_features,
-                        "alive": keys.liveliness("netprobe"),
-                        "out": str(probe_out),
-                    }
-                ),
-            ],
-        ),
-        "perception": lab.exec_argv(
-            "edge",
-            sightline_command(
-                "perception",
-                [
-                    *scen,
-                    "--pipeline",
-                    opts.perception,
-                    "-c",
-                    DEPLOY_DIR / "edge.json5",
-                    "-e",
-                    f"udp/{B}:{RELAY_PORTS[0]}?rel=0",
-                    "-e",
-                    f"udp/{B}:{RELAY_PORTS[1]}?rel=0",
-                    *(
-                        ["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
-                        if tcp_too
-                        else []
-                    ),
-                    "-e",
-                    f"tcp/{R}:{ROBOT_PORT}",
-                    "-e",
-                    f"tcp/{B}:{MONITOR_PORT}",
-                    *zf,
-                ],
-            ),
-        ),
-    }
-    for i, (port, up) in enumerate(zip(RELAY_PORTS, (FEATURE_PORT, PROBE_UDP_PORT), strict=True)):
-        argv[f"relay{i}"] = [
-            sys.executable,
-            "-m",
-            "common.ops.relay",
-            "--proto",
-            "udp",
-            "--listen",
-            f"{B}:{port}",
-            "--upstream",
-            f"{C}:{up}",
-            "--delay-ms",
-            str(opts.delay_ms),
-            "--jitter-ms",
-            str(opts.jitter_ms),
-            "--reorder-pct",
-            str(opts.reorder_pct),
-            "--duplicate-pct",
-            str(opts.duplicate_pct),
-            "--loss-pct",
-            str(relay_loss),
-            "--seed",
-            str(11 + i),
-        ]
+    argv = service_argv(opts, lab, scen_file, keys, probe_out, tcp_too, relay_loss)
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    R, C, B = lab.ip("robot"), lab.ip("control"), lab.bridge_ip
     monitor_peers = [f"tcp/{R}:{ROBOT_PORT}", f"tcp/{C}:{CMD_PORT}?rel=1", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
-    conf = build_config("peer", monitor_peers, [f"tcp/{B}:{MONITOR_PORT}"])
-    session = zenoh.open(conf)
+    session = zenoh.open(build_config("peer", monitor_peers, [f"tcp/{B}:{MONITOR_PORT}"]))
     monitor = RunMonitor(session, keys, scenario, opts.controller, opts.perception, opts.clock)
     watch = _Watch(session, keys)
-    wall_limit = opts.timeout_s or (90.0 + 4.0 * duration)
+    wall_limit = opts.timeout_s or (90.0 + 4.0 * scenario.duration_s)
     t0 = time.monotonic()
     info: dict = {
         "ended_by": None,
@@ -523,67 +552,10 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     nft_counts: dict = {}
     try:
         with ProcessGroup(work, env=env) as pg:
-            for name in ("relay0", "relay1", "probe", "control"):
-                pg.spawn(name, argv[name])
-            if rules:  # the edge must not reach the control host directly (Zenoh gossip would find it)
-                lab.set_ingress_rules("control", rules)
-            # the edge connects once the control host listens: its UDP link must be up from the start
-            missing = _wait_alive(session, keys, ["control", "netprobe"], 90.0, pg)
-            if not missing:
-                pg.spawn("perception", argv["perception"])
-                missing = _wait_alive(session, keys, ["perception"], 60.0, pg)
-                # both of the edge's links (TCP + UDP) must be up, or best-effort frames fall back to TCP
-                if not missing and _wait_alive(session, keys, ["netprobe-udp"], 20.0, pg):
-                    log.warning("the edge's UDP link did not come up: features may travel over TCP")
-                    info["udp_link"] = False
-                time.sleep(0.3)
-            if missing:
-                dead = "; ".join(f"{d.name} exited {d.returncode()}: {d.log_tail(3)}" for d in pg.dead())
-                raise RuntimeError(f"no liveliness from {missing} (logs in {work}) {dead}")
-            if opts.loss_pct and use_nft:  # after the links are up: the run is impaired, the set-up is not
-                ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
-                rules.append(IngressRule(ports, opts.loss_pct, "feature-loss"))
-                lab.set_ingress_rules("control", rules)
+            _bring_up(opts, lab, pg, session, keys, argv, rules, use_nft, info, work)
             loss_on_ns = time.time_ns()  # frames captured from now on cross the loss rule
             pg.spawn("robot", argv["robot"])
-            killed_at = None
-            while True:
-                if monitor.finished.wait(timeout=0.05):
-                    info["ended_by"] = "finished"
-                    break
-                t = monitor.progress_s()
-                if opts.cut_after_s is not None and cut_ns is None and t >= opts.cut_after_s:
-                    cut_ns = _cut(lab, pg, E, use_nft)
-                    info["cut_at_s"] = t
-                    info["cut_method"] = "nftables netdev ingress" if use_nft else "relay SIGUSR1 (UDP only)"
-                if opts.kill_control_at_s is not None and killed_at is None and t >= opts.kill_control_at_s:
-                    pg["control"].kill()
-                    killed_at = time.monotonic()
-                    killed_ns = time.time_ns()
-                    info["control_killed_at_s"] = t
-                if (
-                    killed_at is not None
-                    and info["control_restarted_at_s"] is None
-                    and time.monotonic() - killed_at >= opts.restart_control_after_s
-                ):
-                    pg.spawn("control", argv["control"])
-                    info["control_restarted_at_s"] = monitor.progress_s()
-                    info["commands_accepted_at_restart"] = _accepted(monitor)
-                if opts.end_after_resume_s is not None and killed_ns is not None:
-                    resumed = watch.resumed_after_s(killed_ns)
-                    if (
-                        resumed is not None
-                        and time.time_ns() - killed_ns > (resumed + opts.end_after_resume_s) * 1e9
-                    ):
-                        info["ended_by"] = "resumed"
-                        break
-                dead = [s.name for s in pg.dead() if s.name != "control" or killed_at is None]
-                if dead:
-                    info["ended_by"] = f"service_exited:{','.join(dead)}"
-                    break
-                if time.monotonic() - t0 > wall_limit:
-                    info["ended_by"] = "timeout"
-                    break
+            cut_ns, killed_ns = _supervise(opts, lab, pg, monitor, watch, argv, use_nft, info, wall_limit, t0)
             time.sleep(0.3)
             info["logs"] = {
                 n: s.log_tail(5) for n, s in pg.services.items() if s.returncode() not in (None, 0)
@@ -596,14 +568,64 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         except NetnsError as exc:  # never hide the run's own error; the proof then fails on no counts
             log.warning("cannot read the nft counters: %s", exc)
         lab.clear_ingress_drop("control")
-        summary = monitor.summary({"wall_time_s": time.monotonic() - t0, "duration_s": duration})
+        summary = monitor.summary({"wall_time_s": time.monotonic() - t0, "duration_s": scenario.duration_s})
         watch.close()
         monitor.close()
         session.close()
     rows = json.loads(probe_out.read_text()) if probe_out.exists() else []
     relays = {name: read_relay_report(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
-    relayed = {name: (r or {}).get("forwarded") for name, r in relays.items()}
     proof, checks = _prove(opts, loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, rules)
+    run = LabRun(
+        opts,
+        lab,
+        summary,
+        watch,
+        rows,
+        proof,
+        checks,
+        loss_method,
+        cut_ns,
+        killed_ns,
+        info,
+        tcp_too,
+        rules,
+        relays,
+        work,
+    )
+    return lab_report(run)
+
+
+@dataclass(frozen=True)
+class LabRun:
+    """What one lab run left behind, for its report."""
+
+    opts: NetcheckOptions
+    lab: NetnsLab
+    summary: dict  # the RunMonitor summary
+    watch: object  # the _Watch of control/cmd and robot/state
+    rows: list  # the probe's (frame_seq, capture_ns, receive_ns) per feature frame
+    proof: dict
+    checks: list
+    loss_method: str
+    cut_ns: int | None
+    killed_ns: int | None
+    info: dict
+    tcp_too: bool
+    rules: list
+    relays: dict  # relay name -> its report
+    work: Path
+
+
+def lab_report(run: LabRun) -> dict:
+    """The netcheck report (JSON fields in docs/deploy.md) of one lab run."""
+    opts, summary, watch, rows, cut_ns, killed_ns = (
+        run.opts,
+        run.summary,
+        run.watch,
+        run.rows,
+        run.cut_ns,
+        run.killed_ns,
+    )
     received_ns = [recv for _, _, recv in rows]  # wall clock at the control host, in every clock mode
     if opts.clock == Clock.LOCKSTEP:  # capture stamps are sim time: keep the counts, not the latencies
         rows = [(seq, 0, 0) for seq, _, _ in rows]
@@ -613,25 +635,25 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
     # commands sent while the robot still ran (the control keeps answering until it is stopped)
     last_state = watch.last_state_ns()
     sent = watch.commands_sent(None if last_state is None else last_state - 20_000_000)
-    report = {
+    return {
         "scenario": summary["scenario"],
         "controller": summary["controller"],
         "clock": opts.clock,
         "impairment": {
             "loss_pct": opts.loss_pct,
-            "loss_method": loss_method,
+            "loss_method": run.loss_method,
             "delay_ms": opts.delay_ms,
             "jitter_ms": opts.jitter_ms,
             "reorder_pct": opts.reorder_pct,
             "duplicate_pct": opts.duplicate_pct,
             "cut_after_s": opts.cut_after_s,
             # what each impairment did, as its injector and the receiving host counted it
-            "proof": proof,
-            "checks": [c.as_dict() for c in checks],
+            "proof": run.proof,
+            "checks": [c.as_dict() for c in run.checks],
         },
-        "impairment_applied": not failures(checks),
-        "impairment_failures": failures(checks),
-        "nft_dropped_packets": proof.get("nft_dropped_packets"),
+        "impairment_applied": not failures(run.checks),
+        "impairment_failures": failures(run.checks),
+        "nft_dropped_packets": run.proof.get("nft_dropped_packets"),
         **probe_report(rows),
         "capture_to_command_ms": _ms_stats(watch.cmd_latency_ns),
         **(
@@ -654,14 +676,14 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "dropouts": counts.get("dropouts"),
         "watchdog_trips": counts.get("watchdog_trips"),
         "sim_time_s": summary["sim_time_s"],
-        **info,
-        "edge_to_control_links": "tcp+udp" if tcp_too else "udp",
-        "direct_path_blocked": bool(rules),
-        "relay_forwarded": relayed,  # datagrams through each relay: the feature frames took the UDP path
-        "hosts": {r: h.ip for r, h in lab.hosts.items()},
-        "log_dir": str(work),
+        **run.info,
+        "edge_to_control_links": "tcp+udp" if run.tcp_too else "udp",
+        "direct_path_blocked": bool(run.rules),
+        # datagrams through each relay: the feature frames took the UDP path
+        "relay_forwarded": {name: (r or {}).get("forwarded") for name, r in run.relays.items()},
+        "hosts": {r: h.ip for r, h in run.lab.hosts.items()},
+        "log_dir": str(run.work),
     }
-    return report
 
 
 def _impaired(opts: NetcheckOptions) -> bool:
