@@ -46,8 +46,9 @@ that row's projection keeps the others and the limits, the projection is returne
 Speed (docs/benchmarks.md ``## cbf``): h, psi, Delta and the rows are computed by one implementation,
 control_host/cbf/kernel.py (numba-compiled; plain Python if numba is missing). The usual frame (target and
 M occluders with as many points, last frame's supports) is one compiled call; pairs whose supports moved
-(and every pair on the plain path, ``use_kernel`` False) get their relaxed distance from
-common.geometry's solvers (semismooth Newton, then cold quadprog supports).
+(and every pair on the numpy reference path, ``use_kernel`` False) get their relaxed distance from
+control_host/cbf/support.py (all pairs' supports checked in one vectorised pass, semismooth Newton) and
+common/relaxed_distance.py (cold quadprog supports). Two paths, no more: the kernel and that reference.
 """
 
 from __future__ import annotations
@@ -68,11 +69,10 @@ from common.scenario import CbfSpec
 from common.validation import positive
 from control_host.cbf import kernel as cbf_kernel
 from control_host.cbf import margin as cbf_margin
-from control_host.cbf.support import check_support_pair, check_supports_stacked, projected_supports_stacked
+from control_host.cbf.support import check_supports_stacked, projected_supports_stacked
 from control_host.limits import limit_rows
 
 MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
-PAIR_LOOP_MAX = 4  # up to this many occluders the per-pair plain-float path is faster than numpy
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
 CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
@@ -435,11 +435,7 @@ class CbfFilter:
                 self._resolve_pairs(tgt, pts, ids, sol)
             return
         if n == n0:
-            if m <= PAIR_LOOP_MAX:
-                theta, w, value = self._distances_stacked(tgt, pts, ids, allp[:, :2].tolist())
-                theta, w, value = np.array(theta), np.array(w), np.array(value)
-            else:
-                theta, w, value = self._distances_vec(tgt, pts, ids)
+            theta, w, value = self._distances_vec(tgt, pts, ids)
         else:
             j = ids[0]
             val, al, be, th, *_ = solve_relaxed_batch(tgt[:, :2], pts[:, :, :2], self.params.delta1,
@@ -666,7 +662,7 @@ class CbfFilter:
 
     # -- relaxed distances (plain path and pairs the kernel could not solve) --------------------------
     def _distances_vec(self, tgt, pts, ids):
-        """Many occluders (M > PAIR_LOOP_MAX): relaxed distances with warm supports checked in one
+        """The numpy reference of the compiled kernel's distances: relaxed distances with warm supports checked in one
         vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
         p = self.params
         m, n = pts.shape[0], pts.shape[1]
@@ -711,41 +707,6 @@ class CbfFilter:
         theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
         for k, b in enumerate(bad):
             self._support[ids[b]] = np.stack((s[k], t[k]))
-
-    def _distances_stacked(self, tgt, pts, ids, xy):
-        """Relaxed distances of the target against M occluders with as many points: last frame's supports
-        checked exactly pair by pair in plain floats (check_support_pair: far fewer numpy calls), the
-        pairs whose supports moved get semismooth Newton steps (vectorised), the rest
-        solve_relaxed_batch. xy: the (x, y) of target then occluder points as a list.
-        -> theta [(x, y)] [px], weights [(alpha, beta)], value [h_tilde] [px^2], as Python lists."""
-        p = self.params
-        m, n = pts.shape[0], pts.shape[1]
-        n0 = tgt.shape[0]
-        warm = [self._support.get(j) for j in ids]
-        if all(x is not None and x.shape == (2, n) for x in warm):
-            tgt_xy = xy[:n0]
-            theta, w, value, ok_l = [], [], [], []
-            for k in range(m):
-                sa, sb = warm[k].tolist()
-                th, al, be, val, good = check_support_pair(
-                    tgt_xy, xy[n0 + k * n : n0 + (k + 1) * n], sa, sb, p.delta1, p.delta2
-                )
-                theta.append(th)
-                w.append((al, be))
-                value.append(val)
-                ok_l.append(good)
-            if all(ok_l):
-                return theta, w, value
-            theta, w, value, ok = np.array(theta), np.array(w), np.array(value), np.array(ok_l)
-            stacked = np.empty((m, 2, n, 2))
-            stacked[:, 0] = tgt[:, :2]
-            stacked[:, 1] = pts[:, :, :2]
-            self._newton_supports(stacked, ids, np.array(warm), theta, w, value, ok)
-        else:
-            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
-            ok = np.zeros(m, dtype=bool)
-        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
-        return theta.tolist(), w.tolist(), value.tolist()
 
     def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
         """Drop the warm starts of occluders that left the view."""

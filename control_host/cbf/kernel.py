@@ -44,7 +44,7 @@ def _pair(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
     A = I + Sigma_S / d1 + Sigma_T / d2, theta = A^-1 (c_S - c_T), the weight formulas
     alpha_i = 1/|S| - (eta_0^i - c_S).theta / d1, beta_l = 1/|T| + (eta_j^l - c_T).theta / d2, written to
     sol[k]; returns whether they satisfy the KKT conditions of (23) exactly (then sol[k] is its unique
-    solution). Same formulas as common.geometry.check_support_pair."""
+    solution). Same formulas as control_host.cbf.support.check_supports_stacked."""
     i1, i2 = 1.0 / d1, 1.0 / d2
     ns = nt = 0.0
     sx = sy = tx = ty = 0.0

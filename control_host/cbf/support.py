@@ -1,8 +1,8 @@
 """Warm-started support checks of the relaxed distance (23) for the CBF filter, frame to frame.
 
 The supports of alpha and beta from the last frame are checked exactly (the KKT formulas of
-:mod:`common.relaxed_distance`), for all occluders in one vectorised pass (or pair by pair in plain
-floats for 4 + 4 points); a pair that fails is re-solved by ``solve_relaxed_batch``.
+:mod:`common.relaxed_distance`), for all occluders in one vectorised pass (the numpy reference of the compiled kernel,
+control_host/cbf/kernel.py); a pair that fails is re-solved by ``solve_relaxed_batch``.
 """
 
 from __future__ import annotations
@@ -64,61 +64,3 @@ def projected_supports_stacked(points, theta, delta1: float, delta2: float) -> n
 
 
 _SIGN = np.array([-1.0, 1.0])[None, :, None, None]
-
-
-def check_support_pair(target, occluder, s_alpha, s_beta, delta1: float, delta2: float):
-    """:func:`check_supports_stacked` for one pair in plain Python floats (faster for 4 + 4 points).
-
-    target, occluder: sequences of (x, y) [px]; s_alpha, s_beta: 0/1 supports. Same support system:
-    centroids c_S, c_T, A = I + Sigma_S / d1 + Sigma_T / d2, theta = A^-1 (c_S - c_T), weight formulas
-    alpha_i = 1/|S| - (eta_0^i - c_S).theta / d1, beta_l = 1/|T| + (eta_j^l - c_T).theta / d2.
-    Returns (theta (x, y) [px], alpha list, beta list, value [px^2], ok); unchecked hot-path kernel.
-    """
-    i1, i2 = 1.0 / delta1, 1.0 / delta2
-    on_s = [q for q, s in zip(target, s_alpha, strict=False) if s]
-    on_t = [q for q, s in zip(occluder, s_beta, strict=False) if s]
-    if not on_s or not on_t:  # no support: nothing to check, the caller solves it cold
-        return (0.0, 0.0), [0.0] * len(target), [0.0] * len(occluder), 0.0, False
-    ns, nt = float(len(on_s)), float(len(on_t))
-    sx = sum([q[0] for q in on_s]) / ns
-    sy = sum([q[1] for q in on_s]) / ns
-    tx = sum([q[0] for q in on_t]) / nt
-    ty = sum([q[1] for q in on_t]) / nt
-    axx = ayy = 1.0
-    axy = 0.0
-    for x, y in on_s:
-        rx, ry = x - sx, y - sy
-        axx += rx * rx * i1
-        axy += rx * ry * i1
-        ayy += ry * ry * i1
-    for x, y in on_t:
-        rx, ry = x - tx, y - ty
-        axx += rx * rx * i2
-        axy += rx * ry * i2
-        ayy += ry * ry * i2
-    bx, by = sx - tx, sy - ty
-    det = axx * ayy - axy * axy
-    thx = (ayy * bx - axy * by) / det
-    thy = (axx * by - axy * bx) / det
-    ok = True
-    a0, b0 = 1.0 / ns, 1.0 / nt
-    alpha = []
-    for (x, y), s in zip(target, s_alpha, strict=False):
-        f = a0 - ((x - sx) * thx + (y - sy) * thy) * i1
-        if s:
-            ok = ok and f >= -KKT_TOL
-            alpha.append(f if f > 0.0 else 0.0)
-        else:
-            ok = ok and f <= KKT_TOL
-            alpha.append(0.0)
-    beta = []
-    for (x, y), s in zip(occluder, s_beta, strict=False):
-        f = b0 + ((x - tx) * thx + (y - ty) * thy) * i2
-        if s:
-            ok = ok and f >= -KKT_TOL
-            beta.append(f if f > 0.0 else 0.0)
-        else:
-            ok = ok and f <= KKT_TOL
-            beta.append(0.0)
-    value = bx * thx + by * thy + delta1 / ns + delta2 / nt
-    return (thx, thy), alpha, beta, value, ok
