@@ -90,7 +90,8 @@ def build_object_map(scenario: Scenario) -> ObjectMap:
 
 def build_cbf(scenario: Scenario):
     """CbfFilter (37) from the scenario's CBF spec and d_min."""
-    from control_host.cbf.filter import CbfFilter, CbfParams
+    from control_host.cbf.filter import CbfFilter
+    from control_host.cbf.params import CbfParams
 
     ctl, robot = scenario.control, scenario.robot
     params = CbfParams.from_spec(
@@ -354,7 +355,7 @@ class ControlCore:
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
-            from control_host.cbf.filter import PointMotion
+            from control_host.cbf.params import PointMotion
 
             res = self.cbf.filter(
                 v_nom,

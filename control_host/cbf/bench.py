@@ -33,7 +33,8 @@ import scipy.sparse as sp
 from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
 from common.machine import cpu_model
 from common.relaxed_distance import kkt_gradient
-from control_host.cbf.filter import CbfFilter, CbfParams
+from control_host.cbf.filter import CbfFilter
+from control_host.cbf.params import CbfParams
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -243,7 +243,8 @@ def _print_text(result: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from control_host.mpc.solver import Mpc, MpcParams
+    from control_host.mpc.options import MpcParams
+    from control_host.mpc.solver import Mpc
 
     data = mpc_states.load(args.occluders)
     fx, fy, cx, cy, w, h = data["intrinsics"]

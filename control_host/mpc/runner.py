@@ -60,7 +60,8 @@ def build_mpc(scenario: Scenario, deterministic: bool = True):
     ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
     was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
     """
-    from control_host.mpc.solver import Mpc, MpcParams
+    from control_host.mpc.options import MpcParams
+    from control_host.mpc.solver import Mpc
 
     ctl = scenario.control
     # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)

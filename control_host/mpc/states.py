@@ -98,7 +98,8 @@ def states(data: dict):
 
 
 def main() -> None:
-    from control_host.mpc.solver import Mpc, MpcParams
+    from control_host.mpc.options import MpcParams
+    from control_host.mpc.solver import Mpc
 
     DATA_DIR.mkdir(parents=True, exist_ok=True)
     for m in (1, 2, 3, 10):

@@ -305,7 +305,8 @@ def test_loss_on_a_port_the_frames_do_not_use_is_reported_as_not_applied(lab, tm
 
 # ---------------------------------------------------------------- the loop across namespaced hosts
 def _netcheck(lab, tmp_path, ended_by: str = "finished", **kw) -> dict:
-    from common.ops.netcheck import NetcheckOptions, run_netcheck
+    from common.ops.netcheck import run_netcheck
+    from common.ops.netcheck_lab import NetcheckOptions
 
     report = run_netcheck(NetcheckOptions(log_dir=str(tmp_path / "run"), **kw), lab=lab)
     assert report["ended_by"] == ended_by, report

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.ops.netcheck import exit_code
+from common.ops.netcheck_report import exit_code
 from common.ops.netproof import (
     check_cut,
     check_delay,

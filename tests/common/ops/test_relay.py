@@ -12,7 +12,9 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from common.ops.netcheck import probe_report, scenario_override_file, stop_time_ms  # noqa: E402
+from common.ops.netcheck_lab import scenario_override_file  # noqa: E402
+from common.ops.netcheck_report import probe_report  # noqa: E402
+from common.ops.netcheck_watch import stop_time_ms  # noqa: E402
 from common.ops.relay import Impairment, UdpRelay, start_in_thread  # noqa: E402
 from common.scenario import load_scenario  # noqa: E402
 from common.wire.session import build_config, free_tcp_port  # noqa: E402

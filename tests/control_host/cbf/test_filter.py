@@ -17,7 +17,8 @@ from common.errors import InvalidArgumentError
 from common.geometry import polygon_distance
 from common.relaxed_distance import relaxed_distance_kkt
 from common.scenario import CbfSpec
-from control_host.cbf.filter import CbfFilter, CbfParams, PointMotion
+from control_host.cbf.filter import CbfFilter
+from control_host.cbf.params import CbfParams, PointMotion
 
 INTR = CameraIntrinsics(fx=910.4, fy=905.0, cx=648.3, cy=362.5)
 SQ = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -414,7 +415,7 @@ def test_incompatible_rows_keep_the_most_urgent_exactly_and_relax_the_other():
 
 def test_estimated_model_uses_w_hat_and_per_point_error_bounds():
     """psi_0 = gamma h - dF/deta S w_hat - sum_p |dF/deta_p Sbar_p| W_p against a literal construction."""
-    from control_host.cbf.filter import PointMotion
+    from control_host.cbf.params import PointMotion
 
     rng = np.random.default_rng(4)
     target, occ = tag((600.0, 380.0), 50.0, 0.7), tag((760.0, 300.0), 35.0, 0.45)

@@ -8,8 +8,9 @@ import pytest
 
 from common.camera import CameraIntrinsics
 from common.scenario import MpcSpec
+from control_host.mpc.options import MpcParams
 from control_host.mpc.sim import KinematicWorld, closed_loop, square_tag
-from control_host.mpc.solver import Mpc, MpcParams
+from control_host.mpc.solver import Mpc
 
 try:
     from common.geometry import polygon_distance
