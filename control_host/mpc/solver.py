@@ -63,6 +63,20 @@ class MpcResult:
     depths: dict = field(default_factory=dict)  # {"target" | id: (N,Nj)} the fixed z(n|k) used [m]
 
 
+@dataclass(frozen=True)
+class _NlpSolution:
+    """What one solve of the NLP gave (x is None when it failed)."""
+
+    x: np.ndarray | None  # primal solution
+    g: np.ndarray | None  # constraint values at x
+    f: float  # objective
+    lam_x: np.ndarray | None  # bound multipliers (IPOPT; zeros after the SQP)
+    lam_g: np.ndarray | None  # constraint multipliers (IPOPT; zeros after the SQP)
+    status: str
+    iterations: int
+    how: tuple[str, ...]  # which solvers ran: sqp, sqp_inexact, ipopt_rescue, ipopt
+
+
 class Mpc:
     """``Mpc(params, intrinsics).solve(target, target_w, occluders, desired) -> MpcResult``."""
 
@@ -175,27 +189,32 @@ class Mpc:
         keep = sorted(order[: self.params.max_occluders])
         return {k: occ[k] for k in keep}, tuple(sorted(order[self.params.max_occluders :]))
 
-    def _solve(self, tgt, tw, occ_all, des, warm_start, t0) -> MpcResult:
+    def _parameters(self, tgt, tw, occ, des):
+        """The problem's parameter vector, with the fixed depths z(n|k) by Euler (11) along the previous
+        plan (Remark 2). -> (par, V_seq (N,6), objs [(centred eta, w)], preds [(N+1,Nj,3)])."""
         p, N, intr = self.params, self.params.horizon, self.intr
-        occ, culled = self._select(tgt, occ_all)
-        ids = list(occ)
-        occ_points = tuple(occ[k][0].shape[0] for k in ids)
         V_seq = shift(self._V_prev) if self._V_prev is not None else np.zeros((N, 6))
         V_seq[-1] = 0.0
-        # fixed depths z(n|k): Euler (11) with the previous plan (Remark 2); also the warm-start geometry
         objs = [(centred(tgt, intr), tw)] + [(centred(e, intr), w) for e, w in occ.values()]
-        preds = propagate_objects(objs, V_seq, p.dt, intr)
-        lay = param_layout(N, occ_points)
+        preds = propagate_objects(objs, V_seq, p.dt, intr)  # also the warm-start geometry
+        lay = param_layout(N, tuple(e.shape[0] for e, _ in occ.values()))
         par = np.empty(lay["size"].stop)
         par[lay["tgt_uv"]] = objs[0][0][:, :2].ravel()
         par[lay["tgt_w"]] = tw.ravel()
         par[lay["tgt_z"]] = preds[0][:N, :, 2].ravel()
         par[lay["desired"]] = (des - [intr.cx, intr.cy]).ravel()
-        for j in range(len(ids)):
+        for j in range(len(occ)):
             par[lay[f"occ{j}_uv"]] = objs[j + 1][0][:, :2].ravel()
             par[lay[f"occ{j}_w"]] = objs[j + 1][1].ravel()
             par[lay[f"occ{j}_z"]] = preds[j + 1][:N, :, 2].ravel()
+        return par, V_seq, objs, preds
 
+    def _solve(self, tgt, tw, occ_all, des, warm_start, t0) -> MpcResult:
+        p, N, intr = self.params, self.params.horizon, self.intr
+        occ, culled = self._select(tgt, occ_all)
+        ids = list(occ)
+        occ_points = tuple(occ[k][0].shape[0] for k in ids)
+        par, V_seq, objs, preds = self._parameters(tgt, tw, occ, des)
         warm = warm_start and p.warm_start and p.formulation == "fast" and self._prev is not None
         prob = self.problem(
             occ_points, warm=(p.warm_start and p.formulation == "fast") if warm_start else False
@@ -210,7 +229,7 @@ class Mpc:
             p.d_min,
         )
         same = warm and self._prev.same_layout(prob, ids)
-        x, g, f, lam_x, lam_g, status, iters, how = self._run(
+        sol = self._run(
             prob,
             x0,
             lam_x0,
@@ -221,22 +240,29 @@ class Mpc:
         )
         elapsed = time.perf_counter() - t0 - self._build_s
         state = (tgt, tw, occ_all, des)
+        x, iters = sol.x, sol.iterations
         if x is None:
-            return self._fallback(f"solver_failed: {status}", t0, state, iters)
-        viol = max(np.max(prob.lbg - g, initial=0.0), np.max(g - prob.ubg, initial=0.0))
+            return self._fallback(f"solver_failed: {sol.status}", t0, state, iters)
+        viol = max(np.max(prob.lbg - sol.g, initial=0.0), np.max(sol.g - prob.ubg, initial=0.0))
         if not np.all(np.isfinite(x)) or viol > 1e-4:
             return self._fallback(f"bad_solution: violation {viol:.3g}", t0, state, iters)
         if elapsed > p.time_budget_s:
             return self._fallback(f"late: {elapsed * 1e3:.1f} ms", t0, state, iters)
-        V = x[prob.idx_V]
-        blocks = x[prob.idx_occ]  # (M,N,5)
-        dual_bounds = {k: -blocks[j, :, 2] - blocks[j, :, 3] for j, k in enumerate(ids)}
-        slack = {k: blocks[j, :, 4].copy() for j, k in enumerate(ids)}
-        unavoidable = [k for k in ids if slack[k][0] >= p.d_min - 0.5]
+        unavoidable = [k for j, k in enumerate(ids) if x[prob.idx_occ][j, 0, 4] >= p.d_min - 0.5]
         if unavoidable:  # the hulls are predicted to touch at the very next stage whatever V does
             return self._fallback(
                 f"infeasible: occlusion unavoidable at stage 1 (occluders {unavoidable})", t0, state, iters
             )
+        return self._accepted(prob, sol, par, ids, objs, preds, warm, culled, t0)
+
+    def _accepted(self, prob: Built, sol: _NlpSolution, par, ids, objs, preds, warm, culled, t0) -> MpcResult:
+        """Keep an accepted solution as the next warm start and return it as an MpcResult."""
+        p, N, intr = self.params, self.params.horizon, self.intr
+        x = sol.x
+        V = x[prob.idx_V]
+        blocks = x[prob.idx_occ]  # (M,N,5)
+        dual_bounds = {k: -blocks[j, :, 2] - blocks[j, :, 3] for j, k in enumerate(ids)}
+        slack = {k: blocks[j, :, 4].copy() for j, k in enumerate(ids)}
         sqp = self._sqp.get(id(prob))
         c = np.array([intr.cx, intr.cy])
         if sqp is not None:  # the problem's own model, all objects in one zero-copy call
@@ -256,13 +282,13 @@ class Mpc:
             ids=tuple(ids),
             V=V.copy(),
             blocks={k: blocks[j].copy() for j, k in enumerate(ids)},
-            lam_x=lam_x,
-            lam_g=lam_g,
+            lam_x=sol.lam_x,
+            lam_g=sol.lam_g,
             ball={k: self._ball[j] for j, k in enumerate(ids)} if self._ball is not None else {},
             active=self._active,
         )
         self._V_prev = V.copy()
-        flags = (("warm",) if warm else ("cold",)) + how
+        flags = (("warm",) if warm else ("cold",)) + sol.how
         if culled:
             flags += ("occluders_truncated",)
         if any(np.any(s > 1e-3) for s in slack.values()):
@@ -273,13 +299,13 @@ class Mpc:
             predicted_target=pred_abs,
             dual_bounds=dual_bounds,
             slack=slack,
-            status=status,
+            status=sol.status,
             success=True,
             fallback=False,
-            iterations=iters,
+            iterations=sol.iterations,
             solve_time_s=time.perf_counter() - t0 - self._build_s,
             flags=flags,
-            objective=f,
+            objective=sol.f,
             culled=culled,
             predicted_occluders=pred_occ,
             depths=depths,
@@ -287,7 +313,7 @@ class Mpc:
 
     def _run(self, prob: Built, x0, lam_x0, lam_g0, par, ball_mult0, active_prev=None):
         """Solve: Gauss-Newton SQP (+ exact certificate polish), IPOPT if the SQP does not converge.
-        Returns (x, g, f, lam_x, lam_g, status, iterations, how-flags); x is None on failure."""
+        x is None in the result on failure."""
         p = self.params
         iters, how = 0, ()
         self._ball, self._active = None, None
@@ -308,7 +334,7 @@ class Mpc:
                     self._ball, self._active = out.ball_mult, out.active_keys
                     zx, zg = np.zeros_like(x), np.zeros_like(g)
                     how = ("sqp",) if out.converged else ("sqp", "sqp_inexact")
-                    return x, g, float(r @ r), zx, zg, f"sqp_{out.status}", iters, how
+                    return _NlpSolution(x, g, float(r @ r), zx, zg, f"sqp_{out.status}", iters, how)
             how = ("ipopt_rescue",)
             x0 = out.x  # IPOPT continues from the SQP iterate
         sol = prob.solver(
@@ -318,10 +344,9 @@ class Mpc:
         status = str(stats.get("return_status", "unknown"))
         iters += int(stats.get("iter_count", 0))
         if status not in ACCEPTED:
-            return None, None, None, None, None, status, iters, how
-        x = np.asarray(sol["x"]).ravel()
-        return (
-            x,
+            return _NlpSolution(None, None, float("nan"), None, None, status, iters, how)
+        return _NlpSolution(
+            np.asarray(sol["x"]).ravel(),
             np.asarray(sol["g"]).ravel(),
             float(sol["f"]),
             np.asarray(sol["lam_x"]).ravel(),
