@@ -155,34 +155,12 @@ def measure(
         "batching": batching,
         "lowlatency": lowlatency,
     }
-    lat = _pair(
-        {
-            "role": "recv",
-            "endpoint": endpoint,
-            "udp_port": udp_port,
-            "count": count,
-            "batching": batching,
-            "lowlatency": lowlatency,
-            "timeout_s": timeout_s,
-            "receiver": receiver,
-            "cpu": recv_cpu,
-            "rt_priority": rt_priority,
-        },
-        {
-            "role": "send",
-            "endpoint": endpoint,
-            "udp_port": udp_port,
-            "count": count,
-            "warmup": warmup,
-            "period_us": period_us,
-            "tags": tags,
-            "opts": opts,
-            "cpu": send_cpu,
-            "rt_priority": rt_priority,
-        },
-        _runtime_env(runtime),
-        timeout_s,
-    )
+    common = {"endpoint": endpoint, "udp_port": udp_port, "count": count, "rt_priority": rt_priority}
+    recv = {"role": "recv", **common, "batching": batching, "lowlatency": lowlatency}
+    recv |= {"timeout_s": timeout_s, "receiver": receiver, "cpu": recv_cpu}
+    send = {"role": "send", **common, "warmup": warmup, "period_us": period_us, "tags": tags}
+    send |= {"opts": opts, "cpu": send_cpu}
+    lat = _pair(recv, send, _runtime_env(runtime), timeout_s)
     got, sent = lat["recv"], lat["send"]
     z = _stats(got["zenoh"], count, sent["cpu"]["zenoh"])
     u = _stats(got["udp"], count, sent["cpu"]["udp"])
