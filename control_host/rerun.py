@@ -109,6 +109,70 @@ def _states(reader: BagReader) -> list[tuple[int, dict]]:
     return out
 
 
+def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, clock, controller, duration_s):
+    """Feed the recorded feature frames to ``core`` as the live service did (same frames, same "now",
+    the same camera-pose source). -> (new commands {frame_stamp_ns: twist}, the control/cmd messages
+    [(receive time [ns], message)], frames skipped, frames dropped by the core, first and last capture)."""
+    from control_host.camera_pose import CameraPoseTrack
+
+    poses = CameraPoseTrack()
+    next_state = 0
+    new: dict[int, np.ndarray] = {}
+    sent: list[tuple[int, dict]] = []  # (receive time of the frame [ns], control/cmd message)
+    skipped = dropped = 0
+    first_cap = last_cap = None
+    for m in frames:
+        dec = decoder.decode(m.payload, m.attachment)
+        if dec is None:
+            continue
+        _seq, cap, records = dec
+        first_cap = cap if first_cap is None else first_cap
+        if duration_s is not None and (cap - first_cap) * 1e-9 > duration_s:
+            break
+        if nows and cap not in nows:
+            skipped += 1  # the live service never gave this frame to its core
+            continue
+        last_cap = cap
+        while next_state < len(states) and states[next_state][0] <= cap:  # states up to the capture
+            poses.add_state(states[next_state][1])
+            next_state += 1
+        now = nows.get(cap, cap if clock == Clock.LOCKSTEP else m.log_time_ns)
+        src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
+        pose = None if src == -1 else poses.at(cap, src)
+        out = core.on_frame(records, cap, now, pose)
+        if out.publish:
+            new[cap] = np.asarray(out.twist, dtype=float)
+            msg = {"session": 0, "seq": len(sent) + 1, "stamp_ns": int(now), "frame_stamp_ns": int(cap)}
+            msg.update(twist=[float(v) for v in out.twist], controller=controller, flags=list(out.flags))
+            sent.append((m.log_time_ns, msg))
+        else:
+            dropped += 1
+    return new, sent, skipped, dropped, first_cap, last_cap
+
+
+def _comparison(new: dict, cmds: dict, first_cap: int | None, last_cap: int | None) -> dict:
+    """The new commands against the recorded ones, frame by frame (same frame_stamp_ns) [m/s, rad/s]."""
+    both = sorted(set(new) & set(cmds))
+    diff = np.array([new[k] - cmds[k] for k in both]).reshape(-1, 6)
+    per = {
+        c: {
+            "max_abs": float(np.max(np.abs(diff[:, i]))) if both else None,
+            "rms": float(np.sqrt(np.mean(diff[:, i] ** 2))) if both else None,
+        }
+        for i, c in enumerate(COMPONENTS)
+    }
+    return {
+        "commands_compared": len(both),
+        "commands_only_recorded": len(
+            [k for k in cmds if k not in new and first_cap is not None and first_cap <= k <= last_cap]
+        ),
+        "commands_only_new": len([k for k in new if k not in cmds]),
+        "max_abs_diff": float(np.max(np.abs(diff))) if both else None,
+        "rms_diff": float(np.sqrt(np.mean(diff**2))) if both else None,
+        "per_component": per,
+    }
+
+
 def rerun_bag(
     reader: BagReader,
     controller: str | None = None,
@@ -126,7 +190,6 @@ def rerun_bag(
     from tqdm import tqdm
 
     from common.wire.features import FrameDecoder
-    from control_host.camera_pose import CameraPoseTrack
     from control_host.core import ControlCore
 
     base = scenario or bag_scenario(reader)
@@ -137,54 +200,17 @@ def rerun_bag(
     cmds, nows, pose_sources = _recorded(reader)
     key = reader.key_for("/perception/features")
     frames = list(reader.messages([key])) if key else []
-    states = _states(reader)
-    poses = CameraPoseTrack()
-    next_state = 0
     core = ControlCore(sc, controller, mpc_threaded=False)
     decoder = FrameDecoder(known_ids=set(core.sizes), allow_duplicates=True)  # as control_host/service.py
-    new: dict[int, np.ndarray] = {}
-    sent: list[tuple[int, dict]] = []  # (receive time of the frame [ns], control/cmd message)
-    skipped = dropped = 0
-    first_cap = last_cap = None
     t0 = time.perf_counter()
     try:
-        for m in tqdm(frames, desc="rerun", unit="frame", disable=not progress, leave=False):
-            dec = decoder.decode(m.payload, m.attachment)
-            if dec is None:
-                continue
-            _seq, cap, records = dec
-            first_cap = cap if first_cap is None else first_cap
-            if duration_s is not None and (cap - first_cap) * 1e-9 > duration_s:
-                break
-            if nows and cap not in nows:
-                skipped += 1  # the live service never gave this frame to its core
-                continue
-            last_cap = cap
-            while next_state < len(states) and states[next_state][0] <= cap:  # states up to the capture
-                poses.add_state(states[next_state][1])
-                next_state += 1
-            now = nows.get(cap, cap if clock == Clock.LOCKSTEP else m.log_time_ns)
-            src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
-            pose = None if src == -1 else poses.at(cap, src)
-            out = core.on_frame(records, cap, now, pose)
-            if out.publish:
-                new[cap] = np.asarray(out.twist, dtype=float)
-                msg = {"session": 0, "seq": len(sent) + 1, "stamp_ns": int(now), "frame_stamp_ns": int(cap)}
-                msg.update(twist=[float(v) for v in out.twist], controller=controller, flags=list(out.flags))
-                sent.append((m.log_time_ns, msg))
-            else:
-                dropped += 1
+        frames_in = tqdm(frames, desc="rerun", unit="frame", disable=not progress, leave=False)
+        fed = _feed(
+            core, decoder, frames_in, nows, pose_sources, _states(reader), clock, controller, duration_s
+        )
     finally:
         core.close()
-    both = sorted(set(new) & set(cmds))
-    diff = np.array([new[k] - cmds[k] for k in both]).reshape(-1, 6)
-    per = {
-        c: {
-            "max_abs": float(np.max(np.abs(diff[:, i]))) if both else None,
-            "rms": float(np.sqrt(np.mean(diff[:, i] ** 2))) if both else None,
-        }
-        for i, c in enumerate(COMPONENTS)
-    }
+    new, sent, skipped, dropped, first_cap, last_cap = fed
     out = {
         "bag": str(reader.path),
         "scenario": sc.name,
@@ -199,14 +225,7 @@ def rerun_bag(
         "decode_rejected": dict(decoder.rejected),
         "commands_recorded": len(cmds),
         "commands_new": len(new),
-        "commands_compared": len(both),
-        "commands_only_recorded": len(
-            [k for k in cmds if k not in new and first_cap is not None and first_cap <= k <= last_cap]
-        ),
-        "commands_only_new": len([k for k in new if k not in cmds]),
-        "max_abs_diff": float(np.max(np.abs(diff))) if both else None,
-        "rms_diff": float(np.sqrt(np.mean(diff**2))) if both else None,
-        "per_component": per,
+        **_comparison(new, cmds, first_cap, last_cap),
         "wall_s": time.perf_counter() - t0,
     }
     if return_commands:
