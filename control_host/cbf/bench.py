@@ -18,6 +18,7 @@ block-diagonal S_j from common.camera for psi (33), and OSQP for (37) on every c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -228,28 +229,32 @@ def _stats(samples_s):
     }
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.occluders < 1 or args.states < 1:
-        raise SystemExit("--occluders and --states must be >= 1")
-    intr = CameraIntrinsics()
-    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0), margin_model=args.margin_model)
-    states = make_states(args.occluders, args.states, args.episode, args.seed)
-    ours = CbfFilter(params, intr)
-    ref = ReferenceFilter(params, intr)  # always the paper-literal filter with the heuristic Delta
-    # OSQP's C code prints "Polishing not needed ..." on stdout; keep the JSON clean (fd-level redirect)
+_COUNTS = ("qp", "osqp", "infeasible", "relaxed", "uncertified")
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """OSQP's C code prints "Polishing not needed ..." on stdout; keep the JSON clean (fd-level redirect)."""
     sys.stdout.flush()
     saved_fd = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    calibration = _osqp_calibration_us()
-    for v, tgt, occ in states[:50]:  # warm-up (imports, OSQP setup), not timed
-        ours.filter(v, tgt, occ)
-        ref.filter(v, tgt, occ)
-    ours = CbfFilter(params, intr)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved_fd, 1)
+        os.close(devnull)
+        os.close(saved_fd)
+
+
+def _timed(ours, ref, states, episode: int):
+    """Every state through both filters, timed (wall and thread CPU [s]). -> (t_ours, t_ref, c_ours,
+    c_ref, |V_ours - V_ref| per comparable state, counts of QP/OSQP/infeasible/relaxed/uncertified)."""
     t_ours, t_ref, c_ours, c_ref, dv = [], [], [], [], []
-    qp_used = osqp_used = infeasible = relaxed = uncertified = 0
+    n = dict.fromkeys(_COUNTS, 0)
     for k, (v, tgt, occ) in enumerate(states):
-        if k % args.episode == 0:  # a new episode: new occluders, cold start for both
+        if k % episode == 0:  # a new episode: new occluders, cold start for both
             ours._theta.clear()
             ours._support.clear()
         c0 = time.thread_time()
@@ -264,11 +269,11 @@ def run(args: argparse.Namespace) -> int:
         t_ref.append(t2 - t1)
         c_ours.append(c1 - c0)
         c_ref.append(c2 - c1)
-        qp_used += int(not np.array_equal(res.v_cbf, v))
-        osqp_used += int(not np.array_equal(res.v_cbf, v) and "closed_form" not in res.flags)
-        infeasible += int(res.infeasible)
-        relaxed += int("relaxed" in res.flags and not res.infeasible)
-        uncertified += int("uncertified" in res.flags)
+        n["qp"] += int(not np.array_equal(res.v_cbf, v))
+        n["osqp"] += int(not np.array_equal(res.v_cbf, v) and "closed_form" not in res.flags)
+        n["infeasible"] += int(res.infeasible)
+        n["relaxed"] += int("relaxed" in res.flags and not res.infeasible)
+        n["uncertified"] += int("uncertified" in res.flags)
         if (
             not res.infeasible
             and "relaxed" not in res.flags
@@ -276,10 +281,25 @@ def run(args: argparse.Namespace) -> int:
             and np.all(np.isfinite(v_ref))
         ):
             dv.append(float(np.max(np.abs(res.v_cbf - v_ref))))
-    sys.stdout.flush()
-    os.dup2(saved_fd, 1)
-    os.close(devnull)
-    os.close(saved_fd)
+    return t_ours, t_ref, c_ours, c_ref, dv, n
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.occluders < 1 or args.states < 1:
+        raise SystemExit("--occluders and --states must be >= 1")
+    intr = CameraIntrinsics()
+    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0), margin_model=args.margin_model)
+    states = make_states(args.occluders, args.states, args.episode, args.seed)
+    ours = CbfFilter(params, intr)
+    ref = ReferenceFilter(params, intr)  # always the paper-literal filter with the heuristic Delta
+    with _quiet_stdout():
+        calibration = _osqp_calibration_us()
+        for v, tgt, occ in states[:50]:  # warm-up (imports, OSQP setup), not timed
+            ours.filter(v, tgt, occ)
+            ref.filter(v, tgt, occ)
+        ours = CbfFilter(params, intr)
+        t_ours, t_ref, c_ours, c_ref, dv, n = _timed(ours, ref, states, args.episode)
+    qp_used, osqp_used, infeasible, relaxed, uncertified = (n[k] for k in _COUNTS)
     mine = _stats(t_ours)
     reference = _stats(t_ref)
     mine["cpu_median_us"] = round(float(np.median(c_ours)) * 1e6, 2)
