@@ -292,40 +292,14 @@ class ControlCore:
             self._mpc_due_s = None
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
 
-        if self.target_id in meas:
-            target_eta = meas[self.target_id]
-            tr = self.tracker.get(self.target_id)
-            target_w = np.asarray(tr.w, dtype=float)
-        else:
-            pred = preds.get(self.target_id)
-            unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
-            if pred is None or pred.age_s > self.est.target_timeout_s:
-                self._mpc_due_s = None  # re-plan as soon as the target is back
-                return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
-            flags.append("target_predicted")
-            target_eta, target_w = pred.eta_bar, pred.w  # the 3D prediction through the current pose
-
-        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        target = self._target(meas, preds, unseen, flags)
+        if target is None:
+            self._mpc_due_s = None  # re-plan as soon as the target is back
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
+        target_eta, target_w = target
+        occluders = self._occluders(meas, preds, unseen, t, flags)
         # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
         w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
-        for j in self.occluder_ids:
-            if j in meas:
-                tr = self.tracker.get(j)
-                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
-                continue
-            if j not in self.object_map:
-                continue  # never seen
-            pred = preds.get(j)
-            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
-            why = self.object_map.expired(j, t)
-            if why is not None:
-                self.object_map.forget(j, t, why)
-                self.tracker.forget(j)
-                flags.append(f"occluder_forgotten:{j}")
-                continue
-            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
-                flags.append(f"occluder_predicted:{j}")
-                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
         diag["known"] = self.object_map.ids()
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
@@ -352,6 +326,51 @@ class ControlCore:
                 flags.append("ibvs_scaled")
 
         # CBF-QP (37): the filter of hierarchical / ibvs-cbf; evaluated in the other modes for h_j only.
+        v_cbf, cbf_ms = self._filter(v_nom, target_eta, target_w, occluders, w_std, flags, diag)
+        command = v_cbf if self.controller.uses_cbf else v_nom
+        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+
+    def _target(self, meas: dict, preds: dict, unseen: dict, flags: list[str]):
+        """The target's (eta_bar, w) this frame: measured, else the object map's 3D prediction through the
+        current pose (flag target_predicted) up to target_timeout_s; None: lost."""
+        if self.target_id in meas:
+            tr = self.tracker.get(self.target_id)
+            return meas[self.target_id], np.asarray(tr.w, dtype=float)
+        pred = preds.get(self.target_id)
+        unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
+        if pred is None or pred.age_s > self.est.target_timeout_s:
+            return None
+        flags.append("target_predicted")
+        return pred.eta_bar, pred.w
+
+    def _occluders(self, meas: dict, preds: dict, unseen: dict, t: float, flags: list[str]) -> dict:
+        """{id: (eta_bar, w)} of the occluders to avoid: measured ones with the EKF's w, unseen known ones
+        re-projected by the object map (until its forget rule drops them)."""
+        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for j in self.occluder_ids:
+            if j in meas:
+                tr = self.tracker.get(j)
+                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
+                continue
+            if j not in self.object_map:
+                continue  # never seen
+            pred = preds.get(j)
+            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
+            why = self.object_map.expired(j, t)
+            if why is not None:
+                self.object_map.forget(j, t, why)
+                self.tracker.forget(j)
+                flags.append(f"occluder_forgotten:{j}")
+                continue
+            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
+                flags.append(f"occluder_predicted:{j}")
+                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
+        return occluders
+
+    def _filter(
+        self, v_nom, target_eta, target_w, occluders: dict, w_std: dict, flags: list[str], diag: dict
+    ):
+        """CBF-QP (37) on the nominal twist. -> (V_cbf, filter time [ms] or None where it is not in the loop)."""
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
@@ -381,8 +400,7 @@ class ControlCore:
                     flags.append("cbf_infeasible")
                 if res.nonfinite:
                     flags.append("cbf_nonfinite")
-        command = v_cbf if self.controller.uses_cbf else v_nom
-        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+        return v_cbf, cbf_ms
 
     # -- internals ------------------------------------------------------------------------------------
     def _measurements(
