@@ -1,4 +1,6 @@
-"""Sightline shared code: camera model, geometry, wire formats, key expressions, configuration."""
+"""Sightline shared code. At the root the math and configuration every service uses (camera, geometry,
+relaxed_distance, tags, scenario, modes, errors); wire/, recording/, ops/ and app/ above it
+(docs/architecture.md, "Layout and the dependency rule")."""
 
 from importlib.metadata import PackageNotFoundError, version
 

@@ -1,1 +1,1 @@
-"""MCAP recording, replay, recovery and reports."""
+"""MCAP recording, replay, recovery, the run monitor (summary, live and from a bag) and reports."""
