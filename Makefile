@@ -36,9 +36,9 @@ experiments: $(STAMP)
 montecarlo: $(STAMP)
 	$(BIN)/sightline experiments --seeds 10 --jobs 2 -o docs/results
 
-# realtime, rendered, three-static, hierarchical, three runs in a row (tests/test_realtime_convergence.py)
+# realtime, rendered, three-static, hierarchical, three runs in a row (tests/common/app/test_realtime_convergence.py)
 realtime-check: $(STAMP)
-	for i in 1 2 3; do uptime; $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_realtime_convergence.py || exit 1; done
+	for i in 1 2 3; do uptime; $(BIN)/python -m pytest -q -p no:cacheprovider tests/common/app/test_realtime_convergence.py || exit 1; done
 
 bags: $(STAMP)
 	$(BIN)/sightline bags regenerate
