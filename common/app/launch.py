@@ -162,6 +162,42 @@ def _wait_alive(session, keys: Keys, services: list[str], timeout_s: float, pg: 
     return missing
 
 
+def _service_argv(opts: RunOptions, scen_arg: str, duration: float, record: bool) -> dict[str, list[str]]:
+    """The command line of each service of the run (and of the recorder when ``record``)."""
+    run_args = (["--seed", str(opts.seed)] if opts.seed is not None else []) + (
+        ["--rig", opts.rig] if opts.rig else []
+    )
+    common_args = ["--scenario", scen_arg, "--clock", opts.clock, *run_args]
+    argv = {
+        "perception": sightline_command("perception", [*common_args, "--pipeline", opts.perception]),
+        "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
+        "robot": sightline_command(
+            "robot",
+            [*common_args, "--start-wait", "30"]
+            + (["--duration", str(duration)] if opts.duration else [])
+            + (["--lockstep-timeout", str(opts.lockstep_timeout)] if opts.lockstep_timeout else []),
+        ),
+    }
+    if record:
+        meta = [f"controller={opts.controller}", f"perception={opts.perception}", f"clock={opts.clock}"]
+        args = ["-o", opts.record, "--scenario", scen_arg, *run_args]
+        argv["record"] = sightline_command("record", args + [x for m in meta for x in ("--meta", m)])
+    return argv
+
+
+def _services_report(pg: ProcessGroup) -> dict:
+    """What each service process did (the summary's ``services``): argv, pid, exit code, log tail on failure."""
+    return {
+        n: {
+            "argv": s.argv,
+            "pid": s.pid,
+            "returncode_before_stop": s.returncode(),
+            "log_tail": s.log_tail(8) if s.returncode() not in (None, 0) else "",
+        }
+        for n, s in pg.services.items()
+    }
+
+
 def run_loop(opts: RunOptions) -> dict:
     """Run one scenario end to end; returns the summary (also written to ``opts.summary``)."""
     if opts.transport == "inproc":
@@ -180,37 +216,7 @@ def run_loop(opts: RunOptions) -> dict:
         names.remove("record")
     ports = {n: free_tcp_port() for n in names}
     log_dir = Path(opts.log_dir or tempfile.mkdtemp(prefix="sightline-run-"))
-    run_args = (["--seed", str(opts.seed)] if opts.seed is not None else []) + (
-        ["--rig", opts.rig] if opts.rig else []
-    )
-    common_args = ["--scenario", scen_arg, "--clock", opts.clock, *run_args]
-    argv = {
-        "perception": sightline_command("perception", [*common_args, "--pipeline", opts.perception]),
-        "control": sightline_command("control", [*common_args, "--controller", opts.controller]),
-        "robot": sightline_command(
-            "robot",
-            [*common_args, "--start-wait", "30"]
-            + (["--duration", str(duration)] if opts.duration else [])
-            + (["--lockstep-timeout", str(opts.lockstep_timeout)] if opts.lockstep_timeout else []),
-        ),
-    }
-    if "record" in names:
-        argv["record"] = sightline_command(
-            "record",
-            [
-                "-o",
-                opts.record,
-                "--scenario",
-                scen_arg,
-                *run_args,
-                "--meta",
-                f"controller={opts.controller}",
-                "--meta",
-                f"perception={opts.perception}",
-                "--meta",
-                f"clock={opts.clock}",
-            ],
-        )
+    argv = _service_argv(opts, scen_arg, duration, record="record" in names)
     env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     wall_limit = opts.timeout_s or (
         120.0 + 20.0 * duration * (4.0 if opts.perception == Perception.RENDERED else 1.0)
@@ -252,15 +258,7 @@ def run_loop(opts: RunOptions) -> dict:
             )
             extra["ended_by"] = _supervise(opts, pg, monitor, duration, t_wall0 + wall_limit, extra)
             time.sleep(0.3)  # let the last truth/state samples arrive before the summary
-            extra["services"] = {
-                n: {
-                    "argv": s.argv,
-                    "pid": s.pid,
-                    "returncode_before_stop": s.returncode(),
-                    "log_tail": s.log_tail(8) if s.returncode() not in (None, 0) else "",
-                }
-                for n, s in pg.services.items()
-            }
+            extra["services"] = _services_report(pg)
         if "record" in names:
             extra["recording"] = opts.record
     finally:
