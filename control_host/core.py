@@ -3,7 +3,7 @@
 Per frame (30 Hz), in this order:
   1. drop stale or out-of-order frames (older than ``estimator.stale_frame_s`` on arrival);
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
-     from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
+     from the PnP pose (``corner_depths`` of common/wire/features.py with the scenario's tag size) [m];
   3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame (the
      commands sent, taking effect ``[rig] command_latency_s`` after they were sent and followed by the
      velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame

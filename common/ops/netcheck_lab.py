@@ -106,7 +106,10 @@ def _perception_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list, tcp_too: 
     """The edge: UDP (best effort) to control and probe through the relays; TCP to them too when
     nothing is impaired (the deploy/ topology); TCP to the robot and the monitor."""
     C, R, B = lab.ip("control"), lab.ip("robot"), lab.bridge_ip
-    args = [*scen, "--pipeline", opts.perception, "-c", DEPLOY_DIR / "edge.json5"]
+    # the edge stamps each frame's publish time on the run's clock (rig latency): in lockstep capture +
+    # latency in sim time, else the control host reads a wall-clock publish stamp against a sim-time
+    # capture and drops every frame as stale
+    args = [*scen, "--clock", opts.clock, "--pipeline", opts.perception, "-c", DEPLOY_DIR / "edge.json5"]
     args += ["-e", f"udp/{B}:{RELAY_PORTS[0]}?rel=0", "-e", f"udp/{B}:{RELAY_PORTS[1]}?rel=0"]
     if tcp_too:
         args += ["-e", f"tcp/{C}:{CMD_PORT}?rel=1", "-e", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]

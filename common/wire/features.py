@@ -9,8 +9,9 @@ Record layout (``<I Q 8f 3f 4f``, 72 bytes, no padding), as the paper's UDP data
     float32 quaternion[4]        # R_camera_tag as (x, y, z, w), unit norm
 
 A frame is the concatenation of the records of one image; an empty frame is a valid heartbeat. Each
-Zenoh sample also carries a 16-byte attachment ``<Q Q`` = (frame_seq, capture_time_ns) so that an empty
-frame still says which image it answers.
+Zenoh sample also carries an attachment so that an empty frame still says which image it answers:
+24 bytes ``<Q Q Q`` = (frame_seq, capture_time_ns, published_ns) from the edge (the rig model's
+glass-to-features latency made visible), or 16 bytes ``<Q Q`` without the publish time (accepted).
 
 Decoding never trusts the payload: every failure raises :class:`DecodeError` whose ``reason`` is one
 of :data:`DECODE_REASONS` (a counter key). :class:`FrameDecoder` counts them for a service's diag.
@@ -47,7 +48,7 @@ DECODE_REASONS = (
     "bad_quaternion",  # |q| not 1 within QUAT_NORM_TOL
     "duplicate_id",  # the same tag id twice in one frame (unless allow_duplicates)
     "mixed_capture_time",  # records of one frame with different capture times
-    "bad_attachment",  # attachment missing or not 16 bytes
+    "bad_attachment",  # attachment missing or neither 16 nor 24 bytes
     "capture_mismatch",  # records' capture time differs from the attachment's
 )
 
@@ -208,6 +209,21 @@ def attachment_published_ns(b) -> int | None:
     if len(data) != ATTACHMENT_PUBLISHED_SIZE:
         return None
     return ATTACHMENT_PUBLISHED.unpack(data)[2]
+
+
+def attachment_fields(b) -> tuple[int, int, int | None] | None:
+    """(frame_seq, capture_time_ns, published_ns or None) of a 16- or 24-byte attachment, None if it is
+    neither (no checks beyond the size: for tools that read recorded attachments as they are; a
+    consumer that acts on a frame uses :func:`decode_attachment`)."""
+    try:
+        data = bytes(b)
+    except Exception:
+        return None
+    if len(data) == ATTACHMENT_PUBLISHED_SIZE:
+        return ATTACHMENT_PUBLISHED.unpack(data)
+    if len(data) == ATTACHMENT_SIZE:
+        return (*ATTACHMENT.unpack(data), None)
+    return None
 
 
 def corner_depths(record: TagRecord, size_m: float) -> np.ndarray:
