@@ -3,7 +3,7 @@
 Per frame (30 Hz), in this order:
   1. drop stale or out-of-order frames (older than ``estimator.stale_frame_s`` on arrival);
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
-     from the PnP pose (``features_wire.corner_depths`` with the scenario's tag size) [m];
+     from the PnP pose (``corner_depths`` of common/wire/features.py with the scenario's tag size) [m];
   3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame (the
      commands sent, taking effect ``[rig] command_latency_s`` after they were sent and followed by the
      velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame
@@ -18,7 +18,7 @@ Per frame (30 Hz), in this order:
      now + command latency; the MPC to the instant its plan is first used (now + the solve time rounded up
      to the next frame + command latency; lockstep: the rig's solve time, Table I by default, and the plan
      is held until then; realtime: the 80th percentile of the recent real solve times);
-  5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own thread so
+  5. nominal: the MPC (19) at 10 Hz (every 3rd frame; synchronous => deterministic, or in its own process so
      that a slow solve never delays the CBF) gives V_mpc = V(0|k); or the IBVS law for the ibvs modes;
   6. CBF-QP (37) on every frame for ``hierarchical`` and ``ibvs-cbf``: V_cbf = argmin |V - V_nom|^2
      subject to (33);
@@ -34,7 +34,7 @@ A frame in which the target's (or an occluder's) id appears twice is ambiguous: 
 Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: the paper's baseline),
 ``ibvs`` (V = -lambda L^+ e, blind to occluders), ``ibvs-cbf`` (IBVS filtered by the same CBF-QP).
 Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
-``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc_process.py, and the
+``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc/runner.py, and the
 MPC result a frame sees depends on wall-clock solve time).
 """
 
@@ -43,26 +43,23 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import threading
-import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.features_wire import TagRecord, corner_depths
+from common.modes import Controller
 from common.rig import controller_intrinsics, mpc_solve_s
 from common.scenario import Scenario
+from common.wire.features import TagRecord, corner_depths
 from control_host.camera_pose import CameraPose, advance
 from control_host.command_timeline import CommandTimeline
 from control_host.ibvs import Ibvs
+from control_host.mpc.runner import MpcOutcome, MpcRequest, MpcRunner, build_mpc
 from control_host.object_map import ObjectMap
 
 log = logging.getLogger("sightline.control")
-CONTROLLERS = ("hierarchical", "mpc", "ibvs", "ibvs-cbf")
-_USES_MPC = {"hierarchical", "mpc"}
-_USES_CBF = {"hierarchical", "ibvs-cbf"}
 ZERO6 = np.zeros(6)
 ROBOT_LIMIT_FRACTION = 0.98  # commands stay strictly inside the robot's norm limits (it rejects beyond)
 
@@ -93,7 +90,8 @@ def build_object_map(scenario: Scenario) -> ObjectMap:
 
 def build_cbf(scenario: Scenario):
     """CbfFilter (37) from the scenario's CBF spec and d_min."""
-    from control_host.cbf import CbfFilter, CbfParams
+    from control_host.cbf.filter import CbfFilter
+    from control_host.cbf.params import CbfParams
 
     ctl, robot = scenario.control, scenario.robot
     params = CbfParams.from_spec(
@@ -107,21 +105,6 @@ def build_cbf(scenario: Scenario):
     return CbfFilter(params, scenario.intrinsics)
 
 
-def build_mpc(scenario: Scenario, deterministic: bool = True):
-    """Mpc (19) from the scenario's MPC spec and d_min.
-
-    ``deterministic``: no wall-clock time budget (a solve is never declared "late" because the machine
-    was busy), so lockstep runs and ``sightline rerun`` give the same commands for the same frames.
-    """
-    from control_host.mpc import Mpc, MpcParams
-
-    ctl = scenario.control
-    # every wall-clock cap of the solver, whatever the mpc module calls it (time_budget_s, sqp_time_cap_s)
-    caps = [f.name for f in dataclasses.fields(MpcParams) if f.name.endswith(("time_budget_s", "time_cap_s"))]
-    overrides = dict.fromkeys(caps, 10.0) if deterministic else {}
-    return Mpc(MpcParams.from_spec(ctl.mpc, ctl.d_min_px, **overrides), scenario.intrinsics)
-
-
 def believed_scenario(scenario: Scenario) -> Scenario:
     """The scenario as the controller knows it: the camera intrinsics with the rig's seeded calibration
     error (common/rig.py); everything else as given."""
@@ -132,98 +115,6 @@ def believed_scenario(scenario: Scenario) -> Scenario:
     return scenario.replace(camera=cam)
 
 
-@dataclass(frozen=True)
-class MpcRequest:
-    """The MPC problem data of one 10 Hz step (the latest estimate)."""
-
-    t: float  # time of the estimate [s]
-    target_eta: np.ndarray  # (4,3) eta_bar [px, px, m]
-    target_w: np.ndarray  # (4,3) estimated point velocity [m/s]
-    occluders: dict  # {id: ((4,3) eta_bar, (4,3) w)}
-    desired: np.ndarray  # (4,2) [px]
-
-
-@dataclass(frozen=True)
-class MpcOutcome:
-    """The part of an MpcResult the core uses (plain data, safe to hand across threads)."""
-
-    t: float  # time of the estimate it was solved from [s]
-    v0: np.ndarray  # V(0|k) (6,) [m/s, rad/s]
-    success: bool
-    fallback: bool
-    status: str
-    iterations: int
-    solve_time_s: float  # wall time of the whole solve call [s]
-    error: str = ""  # exception text if the solver raised (v0 is then zero)
-
-
-class MpcRunner:
-    """Runs the MPC synchronously (deterministic) or in its own thread (latest request wins)."""
-
-    def __init__(self, mpc, threaded: bool = False):
-        self.mpc = mpc
-        self.threaded = threaded
-        self._cond = threading.Condition()
-        self._pending: MpcRequest | None = None
-        self._result: MpcOutcome | None = None
-        self._closed = False
-        self._thread = None
-        if threaded:
-            self._thread = threading.Thread(target=self._loop, name="mpc", daemon=True)
-            self._thread.start()
-
-    def solve(self, req: MpcRequest) -> MpcOutcome:
-        t0 = time.perf_counter()
-        try:
-            r = self.mpc.solve(req.target_eta, req.target_w, req.occluders, req.desired)
-        except Exception as exc:  # a solver crash must never take the control loop down
-            return MpcOutcome(
-                req.t, ZERO6.copy(), False, True, "error", 0, time.perf_counter() - t0, repr(exc)
-            )
-        return MpcOutcome(
-            req.t,
-            np.asarray(r.v0, dtype=float).copy(),
-            bool(r.success),
-            bool(r.fallback),
-            str(r.status),
-            int(r.iterations),
-            time.perf_counter() - t0,
-        )
-
-    def submit(self, req: MpcRequest) -> None:
-        if not self.threaded:
-            self._result = self.solve(req)
-            return
-        with self._cond:
-            self._pending = req  # a request not yet started is superseded by the newer one
-            self._cond.notify()
-
-    def poll(self) -> MpcOutcome | None:
-        """The newest result not returned before, or None."""
-        with self._cond:
-            out, self._result = self._result, None
-        return out
-
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self._pending is None and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                req, self._pending = self._pending, None
-            out = self.solve(req)
-            with self._cond:
-                self._result = out
-
-
 def _vec(x) -> list[float]:
     return [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
 
@@ -232,11 +123,9 @@ class ControlCore:
     """EKF + MPC + CBF-QP (or IBVS) for one scenario. Not thread-safe: call ``on_frame`` from one thread."""
 
     def __init__(self, scenario: Scenario, controller: str = "hierarchical", mpc_threaded: bool = False):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
         scenario = believed_scenario(scenario)  # the controller's calibration, not the truth (rig model)
         self.scenario = scenario
-        self.controller = controller
+        self.controller = Controller.parse(controller, "controller")
         self.intrinsics = scenario.intrinsics
         ctl = scenario.control
         self.est = ctl.estimator
@@ -254,14 +143,14 @@ class ControlCore:
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
         self.ibvs = Ibvs(self.intrinsics, self.desired, ctl.ibvs.gain, ctl.mpc.v_max)
         self.mpc_runner = None
-        if controller in _USES_MPC:
+        if self.controller.uses_mpc:
             if mpc_threaded:
                 # realtime: the MPC runs in its own process so its GIL-holding solves never delay the CBF
-                from control_host.mpc_process import MpcProcessRunner
+                from control_host.mpc.runner import MpcProcessRunner
 
                 self.mpc_runner = MpcProcessRunner(scenario)
             else:
-                self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True), threaded=False)
+                self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True))
         lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
         self._robot_limits = (ROBOT_LIMIT_FRACTION * lin, ROBOT_LIMIT_FRACTION * ang)
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
@@ -403,40 +292,14 @@ class ControlCore:
             self._mpc_due_s = None
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
 
-        if self.target_id in meas:
-            target_eta = meas[self.target_id]
-            tr = self.tracker.get(self.target_id)
-            target_w = np.asarray(tr.w, dtype=float)
-        else:
-            pred = preds.get(self.target_id)
-            unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
-            if pred is None or pred.age_s > self.est.target_timeout_s:
-                self._mpc_due_s = None  # re-plan as soon as the target is back
-                return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
-            flags.append("target_predicted")
-            target_eta, target_w = pred.eta_bar, pred.w  # the 3D prediction through the current pose
-
-        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        target = self._target(meas, preds, unseen, flags)
+        if target is None:
+            self._mpc_due_s = None  # re-plan as soon as the target is back
+            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
+        target_eta, target_w = target
+        occluders = self._occluders(meas, preds, unseen, t, flags)
         # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
         w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
-        for j in self.occluder_ids:
-            if j in meas:
-                tr = self.tracker.get(j)
-                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
-                continue
-            if j not in self.object_map:
-                continue  # never seen
-            pred = preds.get(j)
-            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
-            why = self.object_map.expired(j, t)
-            if why is not None:
-                self.object_map.forget(j, t, why)
-                self.tracker.forget(j)
-                flags.append(f"occluder_forgotten:{j}")
-                continue
-            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
-                flags.append(f"occluder_predicted:{j}")
-                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
         diag["known"] = self.object_map.ids()
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
@@ -463,10 +326,55 @@ class ControlCore:
                 flags.append("ibvs_scaled")
 
         # CBF-QP (37): the filter of hierarchical / ibvs-cbf; evaluated in the other modes for h_j only.
+        v_cbf, cbf_ms = self._filter(v_nom, target_eta, target_w, occluders, w_std, flags, diag)
+        command = v_cbf if self.controller.uses_cbf else v_nom
+        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+
+    def _target(self, meas: dict, preds: dict, unseen: dict, flags: list[str]):
+        """The target's (eta_bar, w) this frame: measured, else the object map's 3D prediction through the
+        current pose (flag target_predicted) up to target_timeout_s; None: lost."""
+        if self.target_id in meas:
+            tr = self.tracker.get(self.target_id)
+            return meas[self.target_id], np.asarray(tr.w, dtype=float)
+        pred = preds.get(self.target_id)
+        unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
+        if pred is None or pred.age_s > self.est.target_timeout_s:
+            return None
+        flags.append("target_predicted")
+        return pred.eta_bar, pred.w
+
+    def _occluders(self, meas: dict, preds: dict, unseen: dict, t: float, flags: list[str]) -> dict:
+        """{id: (eta_bar, w)} of the occluders to avoid: measured ones with the EKF's w, unseen known ones
+        re-projected by the object map (until its forget rule drops them)."""
+        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for j in self.occluder_ids:
+            if j in meas:
+                tr = self.tracker.get(j)
+                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
+                continue
+            if j not in self.object_map:
+                continue  # never seen
+            pred = preds.get(j)
+            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
+            why = self.object_map.expired(j, t)
+            if why is not None:
+                self.object_map.forget(j, t, why)
+                self.tracker.forget(j)
+                flags.append(f"occluder_forgotten:{j}")
+                continue
+            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
+                flags.append(f"occluder_predicted:{j}")
+                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
+        return occluders
+
+    def _filter(
+        self, v_nom, target_eta, target_w, occluders: dict, w_std: dict, flags: list[str], diag: dict
+    ):
+        """CBF-QP (37) on the nominal twist. -> (V_cbf, filter time [ms] or None where it is not in the loop)."""
         cbf_ms = None
         v_cbf = v_nom
         if self.cbf is not None:
-            from control_host.cbf import PointMotion
+            from control_host.cbf.params import PointMotion
 
             res = self.cbf.filter(
                 v_nom,
@@ -481,19 +389,18 @@ class ControlCore:
                     j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
                 },
             )
-            if self.controller in _USES_CBF:  # timing of the filter only where it is in the loop
+            if self.controller.uses_cbf:  # timing of the filter only where it is in the loop
                 cbf_ms = 1e3 * float(res.solve_time_s)
             diag["h"] = {str(j): float(h) for j, h in res.h.items()}
             diag["active"] = [str(j) for j, a in res.active.items() if a]
-            if self.controller in _USES_CBF:
+            if self.controller.uses_cbf:
                 v_cbf = np.asarray(res.v_cbf, dtype=float)
                 flags.extend(f"cbf_{f}" for f in res.flags)
                 if res.infeasible:
                     flags.append("cbf_infeasible")
                 if res.nonfinite:
                     flags.append("cbf_nonfinite")
-        command = v_cbf if self.controller in _USES_CBF else v_nom
-        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+        return v_cbf, cbf_ms
 
     # -- internals ------------------------------------------------------------------------------------
     def _measurements(

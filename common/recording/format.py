@@ -12,7 +12,7 @@ from pathlib import Path
 
 import msgpack
 
-from common.features_wire import attachment_fields
+from common.wire.features import attachment_fields
 
 FEATURES_ENCODING = "sightline.features.v1"
 ATTACHMENT_ENCODING = "sightline.attachment.v1"

@@ -19,7 +19,7 @@ import math
 
 import msgpack
 
-from common.features_wire import RECORD, RECORD_SIZE, attachment_fields
+from common.wire.features import RECORD, RECORD_SIZE, attachment_fields
 
 TRUTH_DECIMATION = 5  # /foxglove/distances gets every 5th truth sample (500 Hz -> 100 Hz)
 _NUM = {"type": "number"}

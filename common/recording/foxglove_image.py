@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 
 from common.camera import CameraIntrinsics
-from common.features_wire import RECORD, RECORD_SIZE, attachment_fields
+from common.wire.features import RECORD, RECORD_SIZE, attachment_fields
 
 IMAGE_TOPIC, ANNOTATIONS_TOPIC = "/camera/image", "/camera/annotations"
 FRAME_ID = "camera"
