@@ -85,6 +85,22 @@ def _check_points(a: np.ndarray, name: str) -> None:
         raise InvalidArgumentError(name, "depth z must be > 0")
 
 
+def _twist_reach(p: CbfParams) -> float:
+    """An upper bound on |V| within the robot limits and v_max [m/s, rad/s] (MAX_ABS_TWIST if unbounded)."""
+    parts = []
+    for radius, box in (
+        (p.linear_max, p.v_max[:3] if p.v_max else None),
+        (p.angular_max, p.v_max[3:] if p.v_max else None),
+    ):
+        b = (
+            [MAX_ABS_TWIST]
+            + ([radius] if radius is not None else [])
+            + ([float(np.linalg.norm(box))] if box else [])
+        )
+        parts.append(min(b))
+    return float(np.hypot(*parts))
+
+
 class _Frame:
     """One filter step's data in the kernel layout: groups of (target + occluders with as many points)."""
 
@@ -103,6 +119,7 @@ class CbfFilter:
         self.params = params
         self.intrinsics = intrinsics
         self._lim_rows, self._lim = limit_rows(params.linear_max, params.angular_max, params.v_max)
+        self._twist_reach = _twist_reach(params)
         self._qps: dict[int, _Qp] = {}
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
@@ -333,6 +350,62 @@ class CbfFilter:
         work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
         return work
 
+    def _holds(self, at: np.ndarray, v: np.ndarray, keep: np.ndarray) -> bool:
+        """Every kept row holds at v with its own Delta_j(v) (the rows of ``at``, evaluated at v)."""
+        K = cbf_kernel
+        return bool(np.all(at[keep, K.ROW : K.ROW + 6] @ v - at[keep, K.RHS] >= -CERT_TOL))
+
+    def _at_applied(self, frame, out, v, v_nom, relaxed, infeasible, flags):
+        """Delta_j depends on the twist held (margin model "bound"): the rows of the first solve use
+        Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. Both ways matter:
+
+        - up: a row that falls short at V (Delta_j(V) > Delta_j(V_nom)) must be re-solved;
+        - down: near the margin the filter slows the camera, Delta_j(V) < Delta_j(V_nom), and a row built
+          with Delta_j(V_nom) keeps the camera needlessly far (measured: 888 vs 525 px^2/s at d = 26 px).
+
+        So (Kelley's cutting planes on psi_0 + psi_1 V >= Delta_j(V)): each round adds every kept row
+        linearised at the current twist (aimed MARGIN_BACKOFF above the tangent) to the cuts of the earlier
+        rounds and solves exactly; the twist returned is the iterate nearest V_nom that every kept row
+        certifies with its own Delta_j (or, if none does, the last one, flagged ``uncertified`` by the
+        caller). Relaxed steps only get the "up" rounds on the rows they keep (a cut QP without the
+        relaxed rows would drop them). Returns (v, rows evaluated at v)."""
+        K = cbf_kernel
+        keep = np.ones(out.shape[0], dtype=bool)
+        keep[relaxed] = False
+        at = self._margins_at(frame, v)
+        soft = bool(relaxed) or infeasible
+        best = (v, at) if self._holds(at, v, keep) else None
+        if best is not None:
+            # nothing to gain unless a row that binds at v is looser with Delta_j(v) than with Delta_j(V_nom)
+            binding = keep & (out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-6)
+            gain = out[binding, K.RHS] - at[binding, K.RHS]
+            if soft or not binding.any() or float(gain.max()) < 1e-4:
+                return best
+        cut_rows = [] if best is not None else [out[keep, K.ROW : K.ROW + 6]]
+        cut_rhs = [] if best is not None else [out[keep, K.RHS]]
+        for _ in range(CERT_ROUNDS):
+            work = self._linearised(frame, out, at, v)
+            short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
+            add = short if soft else keep
+            if not np.all(np.isfinite(work[add, K.RHS])):  # a margin that could not be evaluated
+                break
+            cut_rows.append(work[add, K.ROW : K.ROW + 6])
+            cut_rhs.append(work[add, K.RHS])
+            v2 = self._exact_qp(np.vstack(cut_rows), np.concatenate(cut_rhs), v_nom)
+            if v2 is None:
+                break
+            flags.append("margin_resolve")
+            moved = float(np.abs(v2 - v).max())
+            v, at = v2, self._margins_at(frame, v2)
+            if self._holds(at, v, keep):
+                if best is None or np.linalg.norm(v - v_nom) < np.linalg.norm(best[0] - v_nom):
+                    best = (v, at)
+                if soft:
+                    break
+            if moved < 1e-7:
+                break
+        return best if best is not None else (v, at)
+
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
         K = cbf_kernel
@@ -363,34 +436,9 @@ class CbfFilter:
                 return self._zero(
                     ("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True))
                 )
-        # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
         at = out
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
-            cut_rows, cut_rhs = [out[:, K.ROW : K.ROW + 6]], [out[:, K.RHS]]
-            for _ in range(CERT_ROUNDS):
-                at = self._margins_at(frame, v)
-                short = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL
-                short[relaxed] = False
-                if not short.any():
-                    break
-                # Delta_j depends on the twist: add the rows linearised at v (cutting planes, kept across
-                # rounds so the iterate cannot return where it fell short) and re-solve exactly
-                work = self._linearised(frame, out, at, v)
-                if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
-                    break
-                cut_rows.append(work[short, K.ROW : K.ROW + 6])
-                cut_rhs.append(work[short, K.RHS])
-                keep = np.ones(out.shape[0], dtype=bool)
-                keep[relaxed] = False
-                rows_all = np.vstack([cut_rows[0][keep]] + cut_rows[1:])
-                rhs_all = np.concatenate([cut_rhs[0][keep]] + cut_rhs[1:])
-                v2 = self._exact_qp(rows_all, rhs_all, v_nom)
-                if v2 is None:
-                    break
-                v = v2
-                flags.append("margin_resolve")
-            else:
-                at = self._margins_at(frame, v)
+            v, at = self._at_applied(frame, out, v, v_nom, relaxed, infeasible, flags)
         rows = at[:, K.ROW : K.ROW + 6]
         resid = rows @ v - at[:, K.RHS]
         certified = dict(zip(ids, (resid >= -CERT_TOL).tolist(), strict=True))
@@ -421,6 +469,7 @@ class CbfFilter:
             psi0=dict(zip(ids, cols[K.PSI0], strict=True)),
             psi1={j: at[k, K.PSI1 : K.PSI1 + 6].copy() for k, j in enumerate(ids)},
             certified=certified,
+            robust=dict(zip(ids, cols[K.ROBUST], strict=True)),
         )
 
     def _solve_qp(self, out, v_nom, flags):
@@ -468,6 +517,11 @@ class CbfFilter:
         import quadprog
 
         ms = len(soft)
+        # a relaxed row asking for more than any twist within the limits can give (|row| = 1, so row . V <=
+        # |V|) pulls V the same way with a target at that reach; a larger one only breaks quadprog's
+        # conditioning (theta ~ 0: psi_1 ~ 0, the normalised rhs ~ 1e14) and would lose the step
+        rhs = rhs.copy()
+        rhs[soft] = np.minimum(rhs[soft], self._twist_reach + 1.0)
         G = np.diag(np.r_[np.full(6, 2.0), np.full(ms, 2.0 * self.params.slack_penalty)])
         a = np.r_[2.0 * v_nom, np.zeros(ms)]
         cons = [np.hstack((rows[soft], np.eye(ms))), np.hstack((np.zeros((ms, 6)), np.eye(ms)))]

@@ -117,3 +117,4 @@ class CbfResult:
     psi0: dict[int, float] = field(default_factory=dict)  # [px^2/s]
     psi1: dict[int, np.ndarray] = field(default_factory=dict)  # (6,)
     certified: dict[int, bool] = field(default_factory=dict)  # psi0 + psi1 v_cbf >= margin holds
+    robust: dict[int, float] = field(default_factory=dict)  # robust (W) term inside psi0 [px^2/s]
