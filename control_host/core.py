@@ -298,8 +298,8 @@ class ControlCore:
             return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
         target_eta, target_w = target
         occluders = self._occluders(meas, preds, unseen, t, flags)
-        # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
-        w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
+        # the EKF's velocity covariance of the tags measured in this frame (the CBF's estimated model)
+        w_std = {j: self.tracker.get(j).w_cov for j in meas if self.tracker.get(j) is not None}
         diag["known"] = self.object_map.ids()
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
@@ -382,11 +382,11 @@ class ControlCore:
                 {j: eta for j, (eta, _w) in occluders.items()},
                 # measured tags: the EKF's w_hat and sigma; predicted ones (object map): none, so the
                 # estimated model uses the paper's (0, W) for them
-                target_motion=PointMotion(target_w, w_std[self.target_id])
+                target_motion=PointMotion(target_w, w_cov=w_std[self.target_id])
                 if self.target_id in w_std
                 else None,
                 occluder_motion={
-                    j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
+                    j: PointMotion(w, w_cov=w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
                 },
             )
             if self.controller.uses_cbf:  # timing of the filter only where it is in the loop

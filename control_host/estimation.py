@@ -206,6 +206,7 @@ class TrackedTag:
     last_seen_s: float  # time of the last measurement [s]
     age_s: float  # tracker time - last_seen_s [s]
     w_std: np.ndarray | None = None  # (N,) sqrt of the largest eigenvalue of each point's w covariance [m/s]
+    w_cov: np.ndarray | None = None  # (N,3,3) each point's w covariance [m^2/s^2]
 
 
 class TagTracker:
@@ -271,12 +272,12 @@ class TagTracker:
         if track is None:
             return None
         seen = self._seen[int(tag_id)]
+        cov = np.stack([f.kf.P[3:, 3:] for f in track])
         return TrackedTag(
             eta_bar=np.stack([f.eta_bar for f in track]),
             w=np.stack([f.w for f in track]),
             last_seen_s=seen,
             age_s=max(0.0, self.t_s - seen),
-            w_std=np.sqrt(
-                np.maximum(np.linalg.eigvalsh(np.stack([f.kf.P[3:, 3:] for f in track]))[:, -1], 0.0)
-            ),
+            w_std=np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0.0)),
+            w_cov=cov,
         )

@@ -13,7 +13,8 @@ Layout (all float64, C-contiguous; written in place, nothing allocated per call)
                        u_y^2, u_x, u_y, 1); columns 0-5 the u-row, 6-11 the v-row (cbf.CbfFilter._jcoef)
     prm   (13,)        cx, cy [px], delta1, delta2, h_offset [px^2], gamma [1/s], W [m/s], margin, T [s],
                        fx, fy [px], margin model (0 none, 1 heuristic, 2 bound), velocity model (0 paper, 1 est.)
-    motion (P,4)       per point w_hat (3) [m/s] and its error bound W_p [m/s]
+    motion (P,10)      per point w_hat (3) [m/s], its error bound W_p [m/s] (ball) and the error
+                       ellipsoid's shape Q11, Q22, Q33, Q12, Q13, Q23 [m^2/s^2] (margin.MOTION_COLS)
     lim   (K,6), (K,)  polyhedral speed limits: lim_rows . V <= lim (control_host/limits.py)
     sol   (M,4+N0+N)   theta_x, theta_y [px], h_tilde [px^2], alpha (N0), beta (N), how (1 warm, 2 new, 0 not)
     out   (M,OUT_COLS) h [px^2], psi_0 [px^2/s], Delta [px^2/s], |psi_1|, rhs, lhs, row (6), psi_1 (6),
@@ -149,9 +150,11 @@ def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
     """h (32), psi_0 / psi_1 (33), the robust term and the normalised row of (37) (then _margins: Delta_j,
     rhs, lhs at a twist).
 
-    motion (P,4): per point (w_hat (3) [m/s], W_p [m/s]) -- the paper's model passes w_hat = 0, W_p = W.
+    motion (P,10): per point (w_hat (3) [m/s], W_p [m/s], Q (6) [m^2/s^2]) -- the paper's model passes
+    w_hat = 0, W_p = W, Q = 0.
     prm[12] (velocity model): 0 the paper's psi_0 = gamma h - W sqrt(N0 + Nj) |dF/deta S_j| (33a);
-    1 estimated: psi_0 = gamma h - dF/deta S_j w_hat - sum_p |dF/deta_p Sbar_p| W_p (per point)."""
+    1 estimated: psi_0 = gamma h - dF/deta S_j w_hat - sum_p (|g_p| W_p + sqrt(g_p Q_p g_p^T)),
+    g_p = dF/deta_p Sbar_p (per point: the support function of the ball plus the ellipsoid)."""
     cx, cy, h_off, gamma, w_bound = prm[0], prm[1], prm[4], prm[5], prm[6]
     estimated = prm[12] != 0.0
     p_all = allp.shape[0]
@@ -201,7 +204,14 @@ def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
             q += wt * wt * gs2
             if estimated:  # theta^T Sbar_p = g[:3]
                 known += wt * (g[0] * motion[p, 0] + g[1] * motion[p, 1] + g[2] * motion[p, 2])
-                rob += abs(wt) * math.sqrt(gs2) * motion[p, 3]
+                gq = (
+                    g[0] * g[0] * motion[p, 4]
+                    + g[1] * g[1] * motion[p, 5]
+                    + g[2] * g[2] * motion[p, 6]
+                    + 2.0
+                    * (g[0] * g[1] * motion[p, 7] + g[0] * g[2] * motion[p, 8] + g[1] * g[2] * motion[p, 9])
+                )
+                rob += abs(wt) * (math.sqrt(gs2) * motion[p, 3] + math.sqrt(max(gq, 0.0)))
         h = sol[k, 2] - h_off  # (32)
         out[k, H] = h
         if estimated:
@@ -327,7 +337,7 @@ def warm_up() -> None:
     v = np.zeros(6)
     coef = np.zeros((9, 12))
     prm = np.array([0.0, 0.0, 0.1, 0.1, 400.2, 5.0, 0.0, 0.0, 1.0 / 30.0, 900.0, 900.0, 2.0, 0.0])
-    motion = np.zeros((4, 4))
+    motion = np.zeros((4, cbf_margin.MOTION_COLS))
     lim_rows, lim = np.zeros((1, 6)), np.ones(1)
     sol, jac, out, vout = np.empty((1, 8)), np.empty((4, 15)), np.empty((1, OUT_COLS)), np.empty(6)
     pt = np.empty((4, cbf_margin.PT_COLS))

@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 
 PT_COLS = 3  # point_hold output per point: a_u, a_v [px/s], e [px/s]
+# a point's motion row: w_hat (3) [m/s], W_p [m/s], Q11, Q22, Q33, Q12, Q13, Q23 [m^2/s^2] (point_hold)
+MOTION_COLS = 10
 # the kernel's per-pair output row (control_host/cbf/kernel.py): h [px^2], psi_0 [px^2/s], Delta [px^2/s],
 # |psi_1|, rhs, lhs, normalised row (6), psi_1 (6), robust term of psi_0 [px^2/s]
 OUT_COLS = 19
@@ -32,7 +34,9 @@ BOOTSTRAP_ITERS = 12
 
 def point_hold(allp, v, motion, fx, fy, cx, cy, period, pt):
     """Per point p of allp (P,3) (u [px], v [px], z [m]): pt[p] = (a_u, a_v, e_p) for the held twist v (6,)
-    [m/s, rad/s], estimated point velocity motion[p, :3] [m/s] and its error bound motion[p, 3] [m/s].
+    [m/s, rad/s] and the motion row of the point (MOTION_COLS): estimated velocity w_hat [m/s], the
+    error set {b + q : |b| <= W_p, q^T Q^-1 q <= 1} (ball radius W_p [m/s] plus the ellipsoid of shape Q
+    [m^2/s^2], e.g. k^2 the EKF's velocity covariance; Q = 0: the ball alone).
     Returns False (and e_p = inf) if some point's region cannot be bootstrapped (depth would reach 0)."""
     ok = True
     for p in range(allp.shape[0]):
@@ -48,6 +52,9 @@ def point_hold(allp, v, motion, fx, fy, cx, cy, period, pt):
         pt[p, 0] = -fx * v1 * iz + x * v3 * iz + x * y * o1 / fy - (fx + x * x / fx) * o2 + fx / fy * y * o3
         pt[p, 1] = -fy * v2 * iz + y * v3 * iz + (fy + y * y / fy) * o1 - x * y * o2 / fx - fy / fx * x * o3
         wb = motion[p, 3]
+        q11, q22, q33 = motion[p, 4], motion[p, 5], motion[p, 6]
+        q12, q13, q23 = abs(motion[p, 7]), abs(motion[p, 8]), abs(motion[p, 9])
+        wz = wb + math.sqrt(max(q33, 0.0))  # |e_z| <= W_p + sqrt(Q33) [m/s]
         av1, av2, av3, ao1, ao2, ao3 = abs(v1), abs(v2), abs(v3), abs(o1), abs(o2), abs(o3)
         r_px = 0.0  # region half-width in u and v [px]
         r_z = 0.0  # in depth [m]
@@ -77,9 +84,16 @@ def point_hold(allp, v, motion, fx, fy, cx, cy, period, pt):
             )
             sa, sc = fx * fx + xx * xx, fy * fy + yy * yy  # Sbar Sbar^T z^2 = [[sa, sb], [sb, sc]]
             bb = wb * math.sqrt(0.5 * (sa + sc) + math.hypot(0.5 * (sa - sc), xx * yy)) * izl  # |Sbar|_2 W_p
+            # ellipsoid: |Sbar q| <= sqrt(lambda_max(Sbar Q Sbar^T)), Sbar = M / z, M = [[-fx, 0, x], [0, -fy, y]];
+            # M Q M^T's entries bounded by absolute values on the region (E11, E22 >= diagonal, E12 >= |off|)
+            # and lambda_max(A) = max_u u^T A u <= lambda_max(E) (u -> (|u1|, |u2|)) for such bounds
+            e11 = fx * fx * q11 + 2.0 * fx * xx * q13 + xx * xx * q33
+            e22 = fy * fy * q22 + 2.0 * fy * yy * q23 + yy * yy * q33
+            e12 = fx * fy * q12 + fx * yy * q13 + fy * xx * q23 + xx * yy * q33
+            bb += math.sqrt(max(0.5 * (e11 + e22) + math.hypot(0.5 * (e11 - e22), e12), 0.0)) * izl
             sx = au + bb  # |u_dot| on the region [px/s]
             sy = avv + bb
-            sz = av3 + yy * zh * ao1 / fy + xx * zh * ao2 / fx + wb  # |z_dot| [m/s]
+            sz = av3 + yy * zh * ao1 / fy + xx * zh * ao2 / fx + wz  # |z_dot| [m/s]
             if period * max(sx, sy) <= r_px and period * sz <= r_z:
                 held = True
                 break

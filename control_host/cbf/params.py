@@ -32,7 +32,7 @@ class CbfParams:
     velocity_model: str = "paper"  # "paper" (scalar W) | "estimated" (w_hat known, W_p bounds its error)
     margin_model: str = "bound"  # "bound" | "heuristic" | "none"
     w_error: float = 0.005  # estimated model: configured bound on |w - w_hat| of every point [m/s]
-    w_sigma: float = 0.0  # estimated model: + w_sigma x the EKF's velocity std of the point
+    w_sigma: float = 0.0  # estimated model: + the w_sigma-sigma ellipsoid of the EKF's velocity covariance
     w_trust_std: float = 0.05  # estimated model: points whose EKF velocity std exceeds this use (0, W) [m/s]
     linear_max: float | None = None  # robot limit |v| [m/s] (inner polytope in the QP)
     angular_max: float | None = None  # robot limit |omega| [rad/s]
@@ -101,6 +101,7 @@ class PointMotion:
 
     w_hat: np.ndarray  # (N,3) estimated point velocity, camera frame [m/s]
     w_std: np.ndarray | None = None  # (N,) standard deviation of that estimate [m/s]
+    w_cov: np.ndarray | None = None  # (N,3,3) its covariance [m^2/s^2] (the EKF's; preferred to w_std)
 
 
 @dataclass(frozen=True)
