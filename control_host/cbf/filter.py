@@ -74,6 +74,8 @@ FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds 
 CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
 MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
+RELAX_ROUNDS = 1  # re-solves with Delta_j at the returned twist, when it is smaller than at V_nom
+RELAX_MIN_GAIN = 1e-2  # ... and only if a binding row's rhs drops by this much [m/s, rad/s] (normalised)
 
 
 def _check_points(a: np.ndarray, name: str) -> None:
@@ -349,11 +351,21 @@ class CbfFilter:
         step = 1e-5  # [m/s, rad/s]
         d0 = at[:, K.DELTA]
         grad = np.empty((d0.shape[0], 6))
-        for i in range(6):
-            e = v.copy()
-            e[i] += step
-            with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
-                grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+        e = v.copy()
+        with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
+            if len(frame.groups) == 1:  # the usual frame: one scratch copy, no stacking
+                allp, n0, m, n, motion, sol, jac, _out, pt = frame.groups[0]
+                o = out.copy()
+                for i in range(6):
+                    e[i] += step
+                    K.margins(allp, n0, m, n, e, self._kprm, motion, sol, jac, o, pt)
+                    grad[:, i] = (o[:, K.DELTA] - d0) / step
+                    e[i] = v[i]
+            else:
+                for i in range(6):
+                    e[i] += step
+                    grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+                    e[i] = v[i]
         grad = np.where(np.isfinite(grad), grad, 0.0)
         work = out.copy()
         row = out[:, K.PSI1 : K.PSI1 + 6] - grad
@@ -365,61 +377,87 @@ class CbfFilter:
         work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
         return work
 
-    def _holds(self, at: np.ndarray, v: np.ndarray, keep: np.ndarray) -> bool:
-        """Every kept row holds at v with its own Delta_j(v) (the rows of ``at``, evaluated at v)."""
+    def _holds(self, at: np.ndarray, v: np.ndarray, keep: np.ndarray | None) -> bool:
+        """Every kept row (keep None: every row) holds at v with its own Delta_j(v) (``at``: rows at v)."""
         K = cbf_kernel
-        return bool(np.all(at[keep, K.ROW : K.ROW + 6] @ v - at[keep, K.RHS] >= -CERT_TOL))
+        resid = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS]
+        return bool(np.all((resid if keep is None else resid[keep]) >= -CERT_TOL))
 
     def _at_applied(self, frame, out, v, v_nom, relaxed, infeasible, flags):
         """Delta_j depends on the twist held (margin model "bound"): the rows of the first solve use
         Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. Both ways matter:
 
-        - up: a row that falls short at V (Delta_j(V) > Delta_j(V_nom)) must be re-solved;
+        - up: a row that falls short at V (Delta_j(V) > Delta_j(V_nom)) is linearised at V (a cutting plane
+          aimed MARGIN_BACKOFF above the tangent) and the QP solved again with the cuts, up to CERT_ROUNDS;
         - down: near the margin the filter slows the camera, Delta_j(V) < Delta_j(V_nom), and a row built
           with Delta_j(V_nom) keeps the camera needlessly far (measured: 888 vs 525 px^2/s at d = 26 px).
+          Fixed point: solve again with every Delta_j held at its value at V and keep the new twist only
+          if every kept row certifies it with its own Delta_j and it is nearer V_nom (RELAX_ROUNDS).
 
-        So (Kelley's cutting planes on psi_0 + psi_1 V >= Delta_j(V)): each round adds every kept row
-        linearised at the current twist (aimed MARGIN_BACKOFF above the tangent) to the cuts of the earlier
-        rounds and solves exactly; the twist returned is the iterate nearest V_nom that every kept row
-        certifies with its own Delta_j (or, if none does, the last one, flagged ``uncertified`` by the
-        caller). Relaxed steps only get the "up" rounds on the rows they keep (a cut QP without the
-        relaxed rows would drop them). Returns (v, rows evaluated at v)."""
+        The twist returned is certified by every kept row, or (no round got there) the last one, flagged
+        ``uncertified`` by the caller. Relaxed steps get only the "up" rounds. Returns (v, rows at v)."""
         K = cbf_kernel
+        at = self._margins_at(frame, v)
+        if not (relaxed or infeasible):
+            if self._holds(at, v, None):
+                return self._relax_margins(frame, out, at, v, v_nom, flags)
         keep = np.ones(out.shape[0], dtype=bool)
         keep[relaxed] = False
-        at = self._margins_at(frame, v)
-        soft = bool(relaxed) or infeasible
-        best = (v, at) if self._holds(at, v, keep) else None
-        if best is not None:
-            # nothing to gain unless a row that binds at v is looser with Delta_j(v) than with Delta_j(V_nom)
-            binding = keep & (out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-6)
-            gain = out[binding, K.RHS] - at[binding, K.RHS]
-            if soft or not binding.any() or float(gain.max()) < 1e-4:
-                return best
-        cut_rows = [] if best is not None else [out[keep, K.ROW : K.ROW + 6]]
-        cut_rhs = [] if best is not None else [out[keep, K.RHS]]
+        if self._holds(at, v, keep):
+            return v, at
+        cut_rows, cut_rhs = [out[keep, K.ROW : K.ROW + 6]], [out[keep, K.RHS]]
         for _ in range(CERT_ROUNDS):
-            work = self._linearised(frame, out, at, v)
             short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
-            add = short if soft else keep
-            if not np.all(np.isfinite(work[add, K.RHS])):  # a margin that could not be evaluated
+            work = self._linearised(frame, out, at, v)
+            if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
                 break
-            cut_rows.append(work[add, K.ROW : K.ROW + 6])
-            cut_rhs.append(work[add, K.RHS])
+            cut_rows.append(work[short, K.ROW : K.ROW + 6])
+            cut_rhs.append(work[short, K.RHS])
             v2 = self._exact_qp(np.vstack(cut_rows), np.concatenate(cut_rhs), v_nom)
             if v2 is None:
                 break
             flags.append("margin_resolve")
-            moved = float(np.abs(v2 - v).max())
             v, at = v2, self._margins_at(frame, v2)
             if self._holds(at, v, keep):
-                if best is None or np.linalg.norm(v - v_nom) < np.linalg.norm(best[0] - v_nom):
-                    best = (v, at)
-                if soft:
-                    break
-            if moved < 1e-7:
                 break
-        return best if best is not None else (v, at)
+        return v, at
+
+    def _relax_margins(self, frame, out, at, v, v_nom, flags):
+        """The "down" rounds of _at_applied from a certified (v, at) (no row relaxed)."""
+        K = cbf_kernel
+        binding = out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-6
+        gain = np.where(binding, out[:, K.RHS] - at[:, K.RHS], -np.inf)
+        if float(gain.max()) < RELAX_MIN_GAIN:
+            return v, at
+        dist = float(np.linalg.norm(v - v_nom))
+        for _ in range(RELAX_ROUNDS):
+            v2 = self._closest(at[:, K.ROW : K.ROW + 6], at[:, K.RHS], v_nom)
+            if v2 is None:
+                break
+            at2 = self._margins_at(frame, v2)
+            d2 = float(np.linalg.norm(v2 - v_nom))
+            if not (self._holds(at2, v2, None) and d2 < dist - 1e-9):
+                break
+            flags.append("margin_relaxed")
+            v, at, dist = v2, at2, d2
+        return v, at
+
+    def _closest(self, rows, rhs, v_nom):
+        """(37) for given normalised rows: the kernel's closed form when one row is violated at V_nom and
+        its projection keeps the others and the limits, else exactly (quadprog); None if inconsistent."""
+        K = cbf_kernel
+        work = np.zeros((rows.shape[0], K.OUT_COLS))
+        work[:, K.ROW : K.ROW + 6] = rows
+        work[:, K.RHS] = rhs
+        work[:, K.LHS] = rows @ v_nom - rhs
+        work[:, K.NORM] = 1.0
+        vout = np.empty(6)
+        code, _ = K.screen(rows.shape[0], v_nom, work, self._lim_rows, self._lim, True, FEAS_TOL, vout)
+        if code == 0:
+            return v_nom.copy()
+        if code == 1:
+            return vout
+        return self._exact_qp(rows, rhs, v_nom)
 
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
