@@ -74,8 +74,6 @@ FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds 
 CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
 MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
-RELAX_ROUNDS = 1  # re-solves with Delta_j at the returned twist, when it is smaller than at V_nom
-RELAX_MIN_GAIN = 1e-2  # ... and only if a binding row's rhs drops by this much [m/s, rad/s] (normalised)
 
 
 def _check_points(a: np.ndarray, name: str) -> None:
@@ -377,37 +375,23 @@ class CbfFilter:
         work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
         return work
 
-    def _holds(self, at: np.ndarray, v: np.ndarray, keep: np.ndarray | None) -> bool:
-        """Every kept row (keep None: every row) holds at v with its own Delta_j(v) (``at``: rows at v)."""
-        K = cbf_kernel
-        resid = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS]
-        return bool(np.all((resid if keep is None else resid[keep]) >= -CERT_TOL))
-
-    def _at_applied(self, frame, out, v, v_nom, relaxed, infeasible, flags):
+    def _at_applied(self, frame, out, v, v_nom, relaxed, flags):
         """Delta_j depends on the twist held (margin model "bound"): the rows of the first solve use
-        Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. Both ways matter:
-
-        - up: a row that falls short at V (Delta_j(V) > Delta_j(V_nom)) is linearised at V (a cutting plane
-          aimed MARGIN_BACKOFF above the tangent) and the QP solved again with the cuts, up to CERT_ROUNDS;
-        - down: near the margin the filter slows the camera, Delta_j(V) < Delta_j(V_nom), and a row built
-          with Delta_j(V_nom) keeps the camera needlessly far (measured: 888 vs 525 px^2/s at d = 26 px).
-          Fixed point: solve again with every Delta_j held at its value at V and keep the new twist only
-          if every kept row certifies it with its own Delta_j and it is nearer V_nom (RELAX_ROUNDS).
-
-        The twist returned is certified by every kept row, or (no round got there) the last one, flagged
-        ``uncertified`` by the caller. Relaxed steps get only the "up" rounds. Returns (v, rows at v)."""
+        Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. A kept row that falls short
+        at V is linearised at V (a cutting plane aimed MARGIN_BACKOFF above the tangent, because Delta is
+        convex-like in V) and the QP solved again exactly with all cuts kept, up to CERT_ROUNDS; the caller
+        flags ``uncertified`` if a kept row still falls short. (Lowering Delta_j(V_nom) to Delta_j(V) when the
+        filter slows the camera rides ~2 px closer -- 25.1 vs 27.3 px in three-static -- but the cutting-plane
+        rounds it needs cost 3.5x in the bench; docs/cbf-ablation.md.) Returns (v, rows evaluated at v)."""
         K = cbf_kernel
-        at = self._margins_at(frame, v)
-        if not (relaxed or infeasible):
-            if self._holds(at, v, None):
-                return self._relax_margins(frame, out, at, v, v_nom, flags)
         keep = np.ones(out.shape[0], dtype=bool)
         keep[relaxed] = False
-        if self._holds(at, v, keep):
-            return v, at
+        at = self._margins_at(frame, v)
         cut_rows, cut_rhs = [out[keep, K.ROW : K.ROW + 6]], [out[keep, K.RHS]]
         for _ in range(CERT_ROUNDS):
             short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
+            if not short.any():
+                break
             work = self._linearised(frame, out, at, v)
             if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
                 break
@@ -418,46 +402,7 @@ class CbfFilter:
                 break
             flags.append("margin_resolve")
             v, at = v2, self._margins_at(frame, v2)
-            if self._holds(at, v, keep):
-                break
         return v, at
-
-    def _relax_margins(self, frame, out, at, v, v_nom, flags):
-        """The "down" rounds of _at_applied from a certified (v, at) (no row relaxed)."""
-        K = cbf_kernel
-        binding = out[:, K.ROW : K.ROW + 6] @ v - out[:, K.RHS] <= 1e-6
-        gain = np.where(binding, out[:, K.RHS] - at[:, K.RHS], -np.inf)
-        if float(gain.max()) < RELAX_MIN_GAIN:
-            return v, at
-        dist = float(np.linalg.norm(v - v_nom))
-        for _ in range(RELAX_ROUNDS):
-            v2 = self._closest(at[:, K.ROW : K.ROW + 6], at[:, K.RHS], v_nom)
-            if v2 is None:
-                break
-            at2 = self._margins_at(frame, v2)
-            d2 = float(np.linalg.norm(v2 - v_nom))
-            if not (self._holds(at2, v2, None) and d2 < dist - 1e-9):
-                break
-            flags.append("margin_relaxed")
-            v, at, dist = v2, at2, d2
-        return v, at
-
-    def _closest(self, rows, rhs, v_nom):
-        """(37) for given normalised rows: the kernel's closed form when one row is violated at V_nom and
-        its projection keeps the others and the limits, else exactly (quadprog); None if inconsistent."""
-        K = cbf_kernel
-        work = np.zeros((rows.shape[0], K.OUT_COLS))
-        work[:, K.ROW : K.ROW + 6] = rows
-        work[:, K.RHS] = rhs
-        work[:, K.LHS] = rows @ v_nom - rhs
-        work[:, K.NORM] = 1.0
-        vout = np.empty(6)
-        code, _ = K.screen(rows.shape[0], v_nom, work, self._lim_rows, self._lim, True, FEAS_TOL, vout)
-        if code == 0:
-            return v_nom.copy()
-        if code == 1:
-            return vout
-        return self._exact_qp(rows, rhs, v_nom)
 
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
@@ -491,7 +436,7 @@ class CbfFilter:
                 )
         at = out
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
-            v, at = self._at_applied(frame, out, v, v_nom, relaxed, infeasible, flags)
+            v, at = self._at_applied(frame, out, v, v_nom, relaxed, flags)
         rows = at[:, K.ROW : K.ROW + 6]
         resid = rows @ v - at[:, K.RHS]
         certified = dict(zip(ids, (resid >= -CERT_TOL).tolist(), strict=True))
