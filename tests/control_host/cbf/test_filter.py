@@ -482,3 +482,16 @@ def test_estimated_model_with_the_ekf_covariance_uses_its_ellipsoid():
     assert res2.robust[1] == pytest.approx(robust2, rel=1e-7)
     bad = f.filter(np.zeros(6), target, {1: occ}, PointMotion(w0, w_cov=-cov[:4]), {})
     assert bad.nonfinite and "bad_target_motion" in bad.flags  # not a covariance: rejected, zero twist
+
+
+def test_an_occluder_centred_on_the_target_is_relaxed_not_a_solver_failure():
+    """theta = 0 (a small occluder exactly centred on the target, d = 0): psi_1 ~ 0, so the normalised row's
+    rhs is ~1e14; relaxing it must still give a finite twist within the limits, flagged infeasible (not
+    the 'solver_failed' stop it was: the hypothesis case of the literal-construction test)."""
+    params = CbfParams(d_min=20.0, margin=50.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
+    f = CbfFilter(params, INTR)
+    target, occ = tag((300.0, 150.0), 59.0, 0.3125), tag((300.0 + 1e-9, 150.0 + 1e-9), 10.0, 0.28125)
+    res = f.filter(np.zeros(6), target, {3: occ, 5: occ + [300.0, 0.0, 0.0]})
+    assert not res.nonfinite and "solver_failed" not in res.flags, res.flags
+    assert res.h[3] < 0.0 and res.slack[3] > 0.0 and not res.certified[3]
+    assert np.all(np.isfinite(res.v_cbf)) and np.all(np.abs(res.v_cbf) <= np.asarray(params.v_max) + 1e-9)
