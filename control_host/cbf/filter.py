@@ -49,6 +49,8 @@ M occluders with as many points, last frame's supports) is one compiled call; pa
 (and every pair on the numpy reference path, ``use_kernel`` False) get their relaxed distance from
 control_host/cbf/support.py (all pairs' supports checked in one vectorised pass, semismooth Newton) and
 common/relaxed_distance.py (cold quadprog supports). Two paths, no more: the kernel and that reference.
+Modules: the distances control_host/cbf/distances.py, the QP solves and the relaxation
+control_host/cbf/qp.py, the margin control_host/cbf/margin.py; this one builds the rows and certifies.
 """
 
 from __future__ import annotations
@@ -61,17 +63,14 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.relaxed_distance import solve_relaxed_batch
 from control_host.cbf import kernel as cbf_kernel
 from control_host.cbf import margin as cbf_margin
+from control_host.cbf.distances import RelaxedDistances
 from control_host.cbf.params import MARGIN_MODELS, VELOCITY_MODELS, CbfParams, CbfResult, PointMotion
-from control_host.cbf.qp import _Qp
-from control_host.cbf.support import check_supports_stacked, projected_supports_stacked
+from control_host.cbf.qp import CERT_TOL, MAX_ABS_TWIST, QpSolve, _Qp, _twist_reach
 from control_host.limits import limit_rows
 
-MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
-CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
 MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
 
@@ -85,22 +84,6 @@ def _check_points(a: np.ndarray, name: str) -> None:
         raise InvalidArgumentError(name, "depth z must be > 0")
 
 
-def _twist_reach(p: CbfParams) -> float:
-    """An upper bound on |V| within the robot limits and v_max [m/s, rad/s] (MAX_ABS_TWIST if unbounded)."""
-    parts = []
-    for radius, box in (
-        (p.linear_max, p.v_max[:3] if p.v_max else None),
-        (p.angular_max, p.v_max[3:] if p.v_max else None),
-    ):
-        b = (
-            [MAX_ABS_TWIST]
-            + ([radius] if radius is not None else [])
-            + ([float(np.linalg.norm(box))] if box else [])
-        )
-        parts.append(min(b))
-    return float(np.hypot(*parts))
-
-
 class _Frame:
     """One filter step's data in the kernel layout: groups of (target + occluders with as many points)."""
 
@@ -112,7 +95,7 @@ class _Frame:
         return self.groups[0][7] if len(self.groups) == 1 else np.vstack([g[7] for g in self.groups])
 
 
-class CbfFilter:
+class CbfFilter(RelaxedDistances, QpSolve):
     """Stateful (warm starts) safety filter; one instance per controller."""
 
     def __init__(self, params: CbfParams, intrinsics: CameraIntrinsics):
@@ -298,42 +281,6 @@ class CbfFilter:
             raise FloatingPointError("non-finite CBF constraint")
         return frame, code
 
-    def _distances(self, allp, tgt, n0, m, n, ids, key, sol) -> None:
-        """sol[k] = (theta, h_tilde, alpha, beta, how) of every pair: the compiled support check / search
-        when use_kernel (equal point counts), else (and for pairs it could not solve) common.geometry."""
-        K = cbf_kernel
-        pts = allp[n0:].reshape(m, n, 3)
-        if self.use_kernel and n == n0:
-            _s, _j, sup, _p = self._kbuf[key]
-            copied = self._ksup[key]
-            warm = [self._support.get(j) for j in ids]
-            have = all(x is not None and x.shape == (2, n0) for x in warm)
-            if have and any(a is not b for a, b in zip(warm, copied, strict=True)):
-                for k, x in enumerate(warm):
-                    sup[k] = x
-                copied[:] = warm
-            K.supports(allp, n0, m, n, sup, have, self.params.delta1, self.params.delta2, sol)
-            for k, h in enumerate(sol[:, -1].tolist()):
-                if h == 2.0:
-                    copied[k] = self._support[ids[k]] = sup[k].copy()
-            if (sol[:, -1] == 0.0).any():
-                self._resolve_pairs(tgt, pts, ids, sol)
-            return
-        if n == n0:
-            theta, w, value = self._distances_vec(tgt, pts, ids)
-        else:
-            j = ids[0]
-            val, al, be, th, *_ = solve_relaxed_batch(tgt[:, :2], pts[:, :, :2], self.params.delta1,
-                                                      self.params.delta2, theta0=self._theta.get(j), refine=1)  # fmt: skip
-            self._theta[j] = th[0]
-            theta, value = th, val
-            sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = al, be
-            sol[:, :2], sol[:, 2], sol[:, -1] = theta, value, 1.0
-            return
-        sol[:, :2], sol[:, 2] = theta, value
-        sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = w[:, 0], w[:, 1]
-        sol[:, -1] = 1.0
-
     def _margins_at(self, frame: _Frame, v: np.ndarray) -> np.ndarray:
         """(M, OUT_COLS) copy of the rows with Delta, rhs and lhs at the twist v (the applied one)."""
         outs = []
@@ -470,90 +417,6 @@ class CbfFilter:
             robust=dict(zip(ids, cols[K.ROBUST], strict=True)),
         )
 
-    def _solve_qp(self, out, v_nom, flags):
-        """(37) with the normalised rows of out: OSQP, quadprog if OSQP does not certify it; if the rows
-        are incompatible, the prioritised relaxation. Returns (v, infeasible, relaxed row indices)."""
-        K = cbf_kernel
-        rows_n = np.ascontiguousarray(out[:, K.ROW : K.ROW + 6])
-        rhs_n = np.ascontiguousarray(out[:, K.RHS])
-        res = self._qp(rows_n.shape[0]).solve(rows_n, rhs_n, v_nom, self._v_prev)
-        if res.info.status_val in (1, 2):  # solved / solved inaccurate
-            v = np.asarray(res.x[:6], dtype=float)
-            if float((rows_n @ v - rhs_n).min()) >= -CERT_TOL * 0.1 and K.in_limits(
-                v, self._lim_rows, self._lim, 1e-12
-            ):
-                return v, False, []
-        v = self._exact_qp(rows_n, rhs_n, v_nom)  # OSQP unsure (or infeasible): settle it exactly
-        if v is not None:
-            flags.append("qp_fallback")
-            return v, False, []
-        return self._prioritised(out, rows_n, rhs_n, v_nom)
-
-    def _prioritised(self, out, rows_n, rhs_n, v_nom):
-        """Incompatible rows: rank them by urgency -- time to h = 0 at V_nom (h / -hdot, hdot the worst
-        case at V_nom; 0 for rows already at h <= 0), then h -- and keep greedily every row that is
-        compatible (with the limits) with the more urgent rows kept; relax the others by the minimum
-        squared amount. Returns (v, infeasible (no row kept), relaxed row indices)."""
-        K = cbf_kernel
-        m = rows_n.shape[0]
-        h = out[:, K.H]
-        rate = out[:, K.PSI0] - self.params.gamma * h + out[:, K.PSI1 : K.PSI1 + 6] @ v_nom
-        tau = np.where(h <= 0.0, 0.0, np.where(rate < 0.0, h / np.maximum(-rate, 1e-12), np.inf))
-        hard: list[int] = []
-        for r in np.lexsort((h, tau)).tolist():  # most urgent first
-            trial = sorted(hard + [r])
-            if self._exact_qp(rows_n[trial], rhs_n[trial], v_nom) is not None:
-                hard = trial
-        soft = [r for r in range(m) if r not in hard]
-        v = self._min_violation(rows_n, rhs_n, v_nom, np.array(hard, dtype=int), np.array(soft, dtype=int))
-        return v, not hard, soft
-
-    def _min_violation(self, rows, rhs, v_nom, hard, soft) -> np.ndarray | None:
-        """min |V - V_nom|^2 + rho |s|^2 s.t. rows[hard] V >= rhs, rows[soft] V + s >= rhs, s >= 0, limits.
-
-        Solved exactly by quadprog (dense Goldfarb-Idnani); None if the hard rows and limits conflict."""
-        import quadprog
-
-        ms = len(soft)
-        # a relaxed row asking for more than any twist within the limits can give (|row| = 1, so row . V <=
-        # |V|) pulls V the same way with a target at that reach; a larger one only breaks quadprog's
-        # conditioning (theta ~ 0: psi_1 ~ 0, the normalised rhs ~ 1e14) and would lose the step
-        rhs = rhs.copy()
-        rhs[soft] = np.minimum(rhs[soft], self._twist_reach + 1.0)
-        G = np.diag(np.r_[np.full(6, 2.0), np.full(ms, 2.0 * self.params.slack_penalty)])
-        a = np.r_[2.0 * v_nom, np.zeros(ms)]
-        cons = [np.hstack((rows[soft], np.eye(ms))), np.hstack((np.zeros((ms, 6)), np.eye(ms)))]
-        b = [rhs[soft], np.zeros(ms)]
-        if len(hard):
-            cons.append(np.hstack((rows[hard], np.zeros((len(hard), ms)))))
-            b.append(rhs[hard])
-        if self._lim_rows.shape[0]:
-            cons.append(np.hstack((-self._lim_rows, np.zeros((self._lim_rows.shape[0], ms)))))
-            b.append(-self._lim)
-        try:
-            x = quadprog.solve_qp(G, a, np.vstack(cons).T, np.concatenate(b))[0]
-        except ValueError:
-            return None
-        v = np.asarray(x[:6], dtype=float)
-        return v if np.all(np.isfinite(v)) else None
-
-    def _exact_qp(self, rows, rhs, v_nom) -> np.ndarray | None:
-        """(37) by quadprog (dense dual active set, exact); None if the constraints are inconsistent."""
-        import quadprog
-
-        cons, b = [rows], [rhs]
-        if self._lim_rows.shape[0]:
-            cons.append(-self._lim_rows)
-            b.append(-self._lim)
-        C = np.vstack(cons)
-        if C.shape[0] == 0:
-            return v_nom.copy()
-        try:
-            x = quadprog.solve_qp(2.0 * np.eye(6), 2.0 * v_nom, C.T, np.concatenate(b))[0]
-        except ValueError:
-            return None
-        return x if np.all(np.isfinite(x)) else None
-
     def _zero(self, flags, t0, h=None) -> CbfResult:
         return CbfResult(
             v_cbf=np.zeros(6),
@@ -564,71 +427,3 @@ class CbfFilter:
             flags=tuple(flags),
             solve_time_s=time.perf_counter() - t0,
         )
-
-    # -- relaxed distances (plain path and pairs the kernel could not solve) --------------------------
-    def _distances_vec(self, tgt, pts, ids):
-        """The numpy reference of the compiled kernel's distances: relaxed distances with warm supports checked in one
-        vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
-        p = self.params
-        m, n = pts.shape[0], pts.shape[1]
-        stacked = np.empty((m, 2, n, 2))
-        stacked[:, 0] = tgt[:, :2]
-        stacked[:, 1] = pts[:, :, :2]
-        warm = [self._support.get(j) for j in ids]
-        if all(x is not None and x.shape == (2, n) for x in warm):
-            mask = np.array(warm)
-            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
-            self._newton_supports(stacked, ids, mask, theta, w, value, ok)
-        else:
-            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
-            ok = np.zeros(m, dtype=bool)
-        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
-        return theta, w, value
-
-    def _newton_supports(self, stacked, ids, mask, theta, w, value, ok) -> None:
-        """Pairs whose warm supports moved (ok False): two semismooth Newton steps from the new theta
-        (local, no line search), in place; pairs that then pass keep their new supports."""
-        p = self.params
-        moved = ~ok
-        for _ in range(2):
-            if ok.all():
-                break
-            bad = np.flatnonzero(~ok)
-            mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
-            th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
-            theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-        for k in np.flatnonzero(moved & ok):
-            self._support[ids[k]] = mask[k]
-
-    def _cold_supports(self, tgt, pts, ids, theta, w, value, ok) -> None:
-        """New occluders or a jump (ok still False): cold solve with quadprog supports, in place."""
-        if ok.all():
-            return
-        p = self.params
-        bad = np.flatnonzero(~ok)
-        val, al, be, th, s, t, *_ = solve_relaxed_batch(
-            tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
-        )
-        theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
-        for k, b in enumerate(bad):
-            self._support[ids[b]] = np.stack((s[k], t[k]))
-
-    def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
-        """Drop the warm starts of occluders that left the view."""
-        for store in (self._theta, self._support):
-            if not store.keys() <= occ.keys():
-                for j in [j for j in store if j not in occ]:
-                    del store[j]
-
-    def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
-        """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
-        degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
-        the new supports are stored as the plain path does."""
-        n, n0 = pts.shape[1], tgt.shape[0]
-        theta, value = sol[:, :2].copy(), sol[:, 2].copy()
-        w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
-        self._cold_supports(tgt, pts, ids, theta, w, value, sol[:, 3 + n0 + n] > 0.0)
-        sol[:, :2] = theta
-        sol[:, 2] = value
-        sol[:, 3 : 3 + n0] = w[:, 0]
-        sol[:, 3 + n0 : 3 + n0 + n] = w[:, 1]
