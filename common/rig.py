@@ -12,10 +12,10 @@ Every controller gets the same rig. Every random draw is seeded from the run see
 Where each field acts:
 * ``edge_latency_s`` + jitter: perception_edge (the features of a frame captured at t are published at
   t + latency: lockstep stamps it, realtime really waits); the publish stamp travels in the attachment;
-* ``mpc_solve``: control_host/core.py (a plan acts only once it exists);
+* ``mpc_solve``: control_host/mpc_schedule.py (a plan acts only once it exists);
 * ``command_latency_s``: robot_sim/sim.py (a command stamped at t is applied at t + latency);
 * ``corner_noise_px``, ``depth_noise_rel``: perception_edge/pipeline.py, on top of what the detector gives;
-* ``focal_error_rel``, ``principal_point_error_px``: the controller's intrinsics (control_host/core.py);
+* ``focal_error_rel``, ``principal_point_error_px``: the controller's intrinsics (control_host/builders.py `believed_scenario`);
 * ``mount_*``: the robot's belief of where the camera sits on the flange (robot_sim/sim.py);
 * the FR3 velocity-tracking dynamics are ``[robot] gain`` (1/gain = 50 ms time constant by default).
 """

@@ -36,32 +36,34 @@ Modes: ``hierarchical`` (MPC + CBF, the paper), ``mpc`` (V(0|k) sent directly: t
 Same inputs in the same order give the same outputs (``sightline rerun`` relies on it) unless
 ``mpc_threaded`` is on (realtime: the MPC then runs in its own process, control_host/mpc/runner.py, and the
 MPC result a frame sees depends on wall-clock solve time).
+
+Where the pieces live: the parts built from the scenario (builders.py), the frame's measurements
+(measurements.py), the MPC's timing (mpc_schedule.py), the diag record (diag.py).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
-from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from common.modes import Controller
-from common.rig import controller_intrinsics, mpc_solve_s
+from common.rig import mpc_solve_s
 from common.scenario import Scenario
-from common.wire.features import TagRecord, corner_depths
+from common.wire.features import TagRecord
+from control_host.builders import believed_scenario, build_cbf, build_object_map, build_tracker, robot_limits
 from control_host.camera_pose import CameraPose, advance
 from control_host.command_timeline import CommandTimeline
+from control_host.diag import ControlDiag, vec
 from control_host.ibvs import Ibvs
-from control_host.mpc.runner import MpcOutcome, MpcRequest, MpcRunner, build_mpc
-from control_host.object_map import ObjectMap
+from control_host.measurements import measure, repeated_ids
+from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
+from control_host.mpc_schedule import MpcSchedule
 
 log = logging.getLogger("sightline.control")
 ZERO6 = np.zeros(6)
-ROBOT_LIMIT_FRACTION = 0.98  # commands stay strictly inside the robot's norm limits (it rejects beyond)
 
 
 @dataclass(frozen=True)
@@ -70,53 +72,18 @@ class ControlOutput:
 
     twist: np.ndarray  # (6,) camera twist to command, camera frame [m/s, rad/s]
     flags: tuple[str, ...]  # what was unusual about this frame (target_lost, stale_frame, ...)
-    diag: dict = field(default_factory=dict)  # the control/diag message body (see docs/protocol.md)
+    diag: ControlDiag  # the control/diag message (docs/protocol.md; ``diag.to_wire()`` is its body)
     publish: bool = True  # False: the frame was dropped (stale/out of order); send no command
 
 
-# -- adapters to the core/mpc teammates' modules (imported lazily: IBVS alone needs neither) --------------
-def build_tracker(scenario: Scenario):
-    """TagTracker (Remark 1 EKF per corner) from the scenario's estimator spec."""
-    from control_host.estimation import TagTracker
+@dataclass(frozen=True)
+class _Nominal:
+    """Step 5's result: the nominal twist and what the MPC reported for this frame."""
 
-    return TagTracker(scenario.intrinsics, scenario.control.estimator, target_id=scenario.target.id)
-
-
-def build_object_map(scenario: Scenario) -> ObjectMap:
-    """ObjectMap (object permanence in the world frame) with the estimator's measurement noise."""
-    est = scenario.control.estimator
-    return ObjectMap(scenario.intrinsics, scenario.control.object_map, est.pixel_noise, est.depth_noise)
-
-
-def build_cbf(scenario: Scenario):
-    """CbfFilter (37) from the scenario's CBF spec and d_min."""
-    from control_host.cbf.filter import CbfFilter
-    from control_host.cbf.params import CbfParams
-
-    ctl, robot = scenario.control, scenario.robot
-    params = CbfParams.from_spec(
-        ctl.cbf,
-        ctl.d_min_px,
-        sample_period_s=1.0 / scenario.camera.rate_hz,
-        # the robot's limits as rows of (37), strictly inside what the robot accepts
-        linear_max=ROBOT_LIMIT_FRACTION * robot.max_linear_speed,
-        angular_max=ROBOT_LIMIT_FRACTION * robot.max_angular_speed,
-    )
-    return CbfFilter(params, scenario.intrinsics)
-
-
-def believed_scenario(scenario: Scenario) -> Scenario:
-    """The scenario as the controller knows it: the camera intrinsics with the rig's seeded calibration
-    error (common/rig.py); everything else as given."""
-    intr = controller_intrinsics(scenario.intrinsics, scenario.rig, scenario.seed)
-    if intr is scenario.intrinsics or intr == scenario.intrinsics:
-        return scenario
-    cam = dataclasses.replace(scenario.camera, fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy)
-    return scenario.replace(camera=cam)
-
-
-def _vec(x) -> list[float]:
-    return [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
+    v_nom: np.ndarray  # (6,) [m/s, rad/s]
+    mpc_ms: float | None = None  # a solve finished for this frame: its time [ms]
+    mpc_status: str | None = None
+    mpc_iterations: int | None = None
 
 
 class ControlCore:
@@ -151,11 +118,9 @@ class ControlCore:
                 self.mpc_runner = MpcProcessRunner(scenario)
             else:
                 self.mpc_runner = MpcRunner(build_mpc(scenario, deterministic=True))
-        lin, ang = scenario.robot.max_linear_speed, scenario.robot.max_angular_speed
-        self._robot_limits = (ROBOT_LIMIT_FRACTION * lin, ROBOT_LIMIT_FRACTION * ang)
+        self._robot_limits = robot_limits(scenario)  # (linear [m/s], angular [rad/s])
         self._last_twist = ZERO6.copy()  # V(k-1): the last command sent, drives the EKF prediction
         self._last_capture_ns: int | None = None
-        self._mpc_due_s: float | None = None  # sim/wall time [s] at which the next MPC solve is due
         self._v_mpc = ZERO6.copy()
         self.frames = 0
         # delay compensation (command_timeline.py): what the commands already sent do to the camera
@@ -163,11 +128,15 @@ class ControlCore:
         self.command_latency_s = rig.command_latency_s
         self.timeline = CommandTimeline(rig.command_latency_s, 1.0 / scenario.robot.gain)
         self.mpc_threaded = mpc_threaded
-        # lockstep: the plan of a solve started at t_n exists at t_n + this (Table I or the rig's value);
-        # realtime: an estimate of the real solve time (a high percentile of the recent ones) [s]
-        self.mpc_solve_s = mpc_solve_s(rig, len(scenario.occluders), scenario.moving_occluders)
-        self._solve_times: list[float] = []
-        self._mpc_held: list[tuple[float, MpcOutcome]] = []  # lockstep: (exists at [s], outcome), in order
+        # lockstep: the plan of a solve started at t_n exists at t_n + the rig's solve time (Table I);
+        # realtime: estimated from the recent real solve times (mpc_schedule.py)
+        self.mpc_schedule = MpcSchedule(
+            self.mpc_runner,
+            mpc_threaded,
+            mpc_solve_s(rig, len(scenario.occluders), scenario.moving_occluders),
+            self.frame_period_s,
+            ctl.mpc.dt,
+        )
         self._last_t: float | None = None  # capture time of the previous frame [s]
         self.duplicate_frames = 0  # frames not servoed on: an id it uses appeared twice
 
@@ -205,15 +174,8 @@ class ControlCore:
         try:
             return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose)
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
-            diag = {
-                "t": capture_ns * 1e-9,
-                "stamp_ns": int(now_ns),
-                "frame_stamp_ns": int(capture_ns),
-                "controller": self.controller,
-            }
-            return self._finish(
-                ZERO6, ZERO6, ZERO6, None, None, [f"internal_error:{type(exc).__name__}"], diag
-            )
+            diag = ControlDiag(capture_ns * 1e-9, int(now_ns), int(capture_ns), self.controller)
+            return self._stop(diag, [f"internal_error:{type(exc).__name__}"])
 
     def _estimate(self, t: float, meas: dict[int, np.ndarray]) -> None:
         # Remark 1 with the twist the camera really had since the last frame (commands act late and the
@@ -252,12 +214,7 @@ class ControlCore:
     ) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
-        diag = {
-            "t": t,
-            "stamp_ns": int(now_ns),
-            "frame_stamp_ns": int(capture_ns),
-            "controller": self.controller,
-        }
+        diag = ControlDiag(t, int(now_ns), int(capture_ns), self.controller)
         if self._last_capture_ns is not None and capture_ns <= self._last_capture_ns:
             return self._dropped("out_of_order", diag)
         if (now_ns - capture_ns) * 1e-9 > self.est.stale_frame_s:
@@ -265,11 +222,11 @@ class ControlCore:
         self._last_capture_ns = capture_ns
         self.frames += 1
 
-        meas, bad = self._measurements(records, flags)
-        diag["seen"] = sorted(meas)
+        meas, bad = measure(records, self.sizes, flags)
+        diag = diag.replace(seen=tuple(sorted(meas)))
         if bad:
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["nonfinite_input"], diag)
-        hold = self._repeated_ids(records, meas, flags, diag)
+            return self._stop(diag, flags + ["nonfinite_input"])
+        hold, diag = self._repeated_ids(records, meas, flags, diag)
 
         # Remark 1: propagate with the twist applied over the last period, then correct.
         try:
@@ -282,53 +239,66 @@ class ControlCore:
 
         # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
         pose = self._frame_pose(capture_ns, camera_pose, flags)
-        diag["camera_pose_stamp_ns"] = int(pose.source_ns)
         for tag_id, eta in meas.items():
             self.object_map.observe(tag_id, eta, pose, t)
         preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
         unseen: dict[str, str] = {}
-        diag["unseen"] = unseen
         if hold:  # an id the control law uses appears twice: which tag is it? Hold still.
-            self._mpc_due_s = None
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
+            self.mpc_schedule.replan()
+            return self._stop(diag.replace(camera_pose_stamp_ns=int(pose.source_ns), unseen=unseen), flags)
 
+        diag = diag.replace(camera_pose_stamp_ns=int(pose.source_ns))
         target = self._target(meas, preds, unseen, flags)
         if target is None:
-            self._mpc_due_s = None  # re-plan as soon as the target is back
-            return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags + ["target_lost"], diag)
+            self.mpc_schedule.replan()  # re-plan as soon as the target is back
+            return self._stop(diag.replace(unseen=unseen), flags + ["target_lost"])
         target_eta, target_w = target
         occluders = self._occluders(meas, preds, unseen, t, flags)
+        diag = diag.replace(unseen=unseen)
         # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
         w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
-        diag["known"] = self.object_map.ids()
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
         # t_now + command latency, the MPC's plan only from the frame after its solve: predict to those
         # instants with the twist being applied meanwhile (eq. 5, command_timeline.py).
         t_now = now_ns * 1e-9
-        lag_s = t_now - t
-        diag["latency_ms"] = 1e3 * lag_s
         t_act = t_now + self.command_latency_s
         target_eta, occluders = self._predict_all(target_eta, target_w, occluders, t, t_act)
-        diag["predicted_ms"] = 1e3 * (t_act - t)
+        diag = diag.replace(
+            known=tuple(self.object_map.ids()), latency_ms=1e3 * (t_now - t), predicted_ms=1e3 * (t_act - t)
+        )
 
-        # Nominal input.
-        mpc_ms = None
-        if self.mpc_runner is not None:
-            t_plan = t_act + self._plan_wait_s()  # continue from the CBF's prediction: one pass, not two
-            m_eta, m_occ = self._predict_all(target_eta, target_w, occluders, t_act, t_plan)
-            mpc_ms = self._update_mpc(t, t_now, m_eta, target_w, m_occ, flags, diag)
-            v_nom = self._v_mpc
-        else:
+        nominal = self._nominal(t, t_now, t_act, target_eta, target_w, occluders, flags)
+        diag = diag.replace(mpc_status=nominal.mpc_status, mpc_iterations=nominal.mpc_iterations)
+        # CBF-QP (37): the filter of hierarchical / ibvs-cbf; evaluated in the other modes for h_j only.
+        v_cbf, cbf_ms, diag = self._filter(nominal.v_nom, target_eta, target_w, occluders, w_std, flags, diag)
+        command = v_cbf if self.controller.uses_cbf else nominal.v_nom
+        return self._finish(command, nominal.v_nom, v_cbf, nominal.mpc_ms, cbf_ms, flags, diag)
+
+    def _nominal(self, t, t_now, t_act, target_eta, target_w, occluders, flags: list[str]) -> _Nominal:
+        """Step 5: V_mpc = V(0|k) of the latest usable plan (features predicted to when it is first used;
+        continued from the CBF's prediction: one pass, not two), or the IBVS law."""
+        if self.mpc_runner is None:
             step = self.ibvs.step(target_eta)
-            v_nom = step.twist
             if step.scaled:
                 flags.append("ibvs_scaled")
-
-        # CBF-QP (37): the filter of hierarchical / ibvs-cbf; evaluated in the other modes for h_j only.
-        v_cbf, cbf_ms = self._filter(v_nom, target_eta, target_w, occluders, w_std, flags, diag)
-        command = v_cbf if self.controller.uses_cbf else v_nom
-        return self._finish(command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag)
+            return _Nominal(step.twist)
+        t_plan = t_act + self.mpc_schedule.plan_wait_s()
+        m_eta, m_occ = self._predict_all(target_eta, target_w, occluders, t_act, t_plan)
+        request = MpcRequest(t, m_eta.copy(), target_w.copy(), dict(m_occ), self.desired)
+        result = self.mpc_schedule.step(t, t_now, request)
+        if result is None:
+            return _Nominal(self._v_mpc)
+        if result.error:
+            flags.append("mpc_error")
+            self._v_mpc = ZERO6.copy()
+        else:
+            self._v_mpc = np.asarray(result.v0, dtype=float)
+            if not result.success:
+                flags.append("mpc_failed")
+            if result.fallback:
+                flags.append("mpc_fallback")
+        return _Nominal(self._v_mpc, 1e3 * result.solve_time_s, result.status, result.iterations)
 
     def _target(self, meas: dict, preds: dict, unseen: dict, flags: list[str]):
         """The target's (eta_bar, w) this frame: measured, else the object map's 3D prediction through the
@@ -368,96 +338,47 @@ class ControlCore:
         return occluders
 
     def _filter(
-        self, v_nom, target_eta, target_w, occluders: dict, w_std: dict, flags: list[str], diag: dict
-    ):
-        """CBF-QP (37) on the nominal twist. -> (V_cbf, filter time [ms] or None where it is not in the loop)."""
-        cbf_ms = None
-        v_cbf = v_nom
-        if self.cbf is not None:
-            from control_host.cbf.params import PointMotion
+        self, v_nom, target_eta, target_w, occluders: dict, w_std: dict, flags: list[str], diag: ControlDiag
+    ) -> tuple[np.ndarray, float | None, ControlDiag]:
+        """CBF-QP (37) on the nominal twist. -> (V_cbf, filter time [ms] or None where it is not in the
+        loop, the diag with h_j and the active rows)."""
+        from control_host.cbf.params import PointMotion
 
-            res = self.cbf.filter(
-                v_nom,
-                target_eta,
-                {j: eta for j, (eta, _w) in occluders.items()},
-                # measured tags: the EKF's w_hat and sigma; predicted ones (object map): none, so the
-                # estimated model uses the paper's (0, W) for them
-                target_motion=PointMotion(target_w, w_std[self.target_id])
-                if self.target_id in w_std
-                else None,
-                occluder_motion={
-                    j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
-                },
-            )
-            if self.controller.uses_cbf:  # timing of the filter only where it is in the loop
-                cbf_ms = 1e3 * float(res.solve_time_s)
-            diag["h"] = {str(j): float(h) for j, h in res.h.items()}
-            diag["active"] = [str(j) for j, a in res.active.items() if a]
-            if self.controller.uses_cbf:
-                v_cbf = np.asarray(res.v_cbf, dtype=float)
-                flags.extend(f"cbf_{f}" for f in res.flags)
-                if res.infeasible:
-                    flags.append("cbf_infeasible")
-                if res.nonfinite:
-                    flags.append("cbf_nonfinite")
-        return v_cbf, cbf_ms
+        res = self.cbf.filter(
+            v_nom,
+            target_eta,
+            {j: eta for j, (eta, _w) in occluders.items()},
+            # measured tags: the EKF's w_hat and sigma; predicted ones (object map): none, so the
+            # estimated model uses the paper's (0, W) for them
+            target_motion=PointMotion(target_w, w_std[self.target_id]) if self.target_id in w_std else None,
+            occluder_motion={j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std},
+        )
+        diag = diag.replace(
+            h={str(j): float(h) for j, h in res.h.items()},
+            active=tuple(str(j) for j, a in res.active.items() if a),
+        )
+        if not self.controller.uses_cbf:  # timing and flags of the filter only where it is in the loop
+            return v_nom, None, diag
+        flags.extend(f"cbf_{f}" for f in res.flags)
+        if res.infeasible:
+            flags.append("cbf_infeasible")
+        if res.nonfinite:
+            flags.append("cbf_nonfinite")
+        return np.asarray(res.v_cbf, dtype=float), 1e3 * float(res.solve_time_s), diag
 
     # -- internals ------------------------------------------------------------------------------------
-    def _measurements(
-        self, records: Sequence[TagRecord], flags: list[str]
-    ) -> tuple[dict[int, np.ndarray], bool]:
-        meas: dict[int, np.ndarray] = {}
-        bad = False
-        for rec in records:
-            size = self.sizes.get(rec.tag_id)
-            if size is None:
-                flags.append(f"unknown_tag:{rec.tag_id}")
-                continue
-            try:
-                corners = np.asarray(rec.corners, dtype=float).reshape(4, 2)  # [px]
-                depth = np.asarray(corner_depths(rec, size), dtype=float).reshape(4)  # [m]
-            except Exception:  # a malformed record: count it, never crash
-                bad = True
-                continue
-            if not (np.all(np.isfinite(corners)) and np.all(np.isfinite(depth))) or np.any(depth <= 0.0):
-                bad = True
-                continue
-            meas[rec.tag_id] = np.column_stack((corners, depth))
-        return meas, bad
-
-    def _plan_wait_s(self) -> float:
-        """From now until the plan of a solve started now is first used: the first frame after it exists."""
-        solve = self.mpc_solve_s
-        if self.mpc_threaded and self._solve_times:
-            solve = float(np.percentile(self._solve_times, 80))
-        return math.ceil(solve / self.frame_period_s - 1e-6) * self.frame_period_s
-
-    def _poll_mpc(self, t_now: float) -> MpcOutcome | None:
-        """The newest plan that exists at ``t_now`` (lockstep: held for the rig's solve time)."""
-        result = self.mpc_runner.poll()
-        if self.mpc_threaded:
-            if result is not None:
-                self._solve_times = (self._solve_times + [result.solve_time_s])[-20:]
-            return result
-        if result is not None:
-            self._mpc_held.append((t_now + self.mpc_solve_s, result))
-        out = None
-        while self._mpc_held and t_now >= self._mpc_held[0][0] - 1e-9:
-            out = self._mpc_held.pop(0)[1]  # the newest plan that exists by now wins
-        return out
-
-    def _repeated_ids(self, records: Sequence[TagRecord], meas: dict, flags: list[str], diag: dict) -> bool:
+    def _repeated_ids(
+        self, records: Sequence[TagRecord], meas: dict, flags: list[str], diag: ControlDiag
+    ) -> tuple[bool, ControlDiag]:
         """Ids reported more than once in this frame (several physical tags with one id) are ambiguous:
         they are not measured (removed from ``meas``), flagged ``duplicate_target`` /
-        ``duplicate_occluder:<id>``, counted in ``duplicate_frames``; True if the frame must not be
-        servoed on (the target or an occluder is ambiguous)."""
-        counts = Counter(int(r.tag_id) for r in records)
-        repeated = sorted(i for i, n in counts.items() if n > 1 and i in self.sizes)
+        ``duplicate_occluder:<id>``, counted in ``duplicate_frames``. -> (True if the frame must not be
+        servoed on (the target or an occluder is ambiguous), the diag with ``duplicate_ids``)."""
+        repeated = repeated_ids(records, self.sizes)
         if not repeated:
-            return False
+            return False, diag
         for i in repeated:
             meas.pop(i, None)
-        diag["duplicate_ids"] = repeated
         if self.target_id in repeated:
             flags.append("duplicate_target")
         flags.extend(f"duplicate_occluder:{j}" for j in repeated if j in self.occluder_ids)
@@ -466,30 +387,7 @@ class ControlCore:
             log.warning(
                 "frame with repeated tag ids %s (%d so far): holding still", repeated, self.duplicate_frames
             )
-        return True
-
-    def _update_mpc(self, t, t_now, target_eta, target_w, occluders, flags, diag) -> float | None:
-        """Start/collect the 10 Hz MPC solve; keeps ``self._v_mpc`` = the latest V(0|k)."""
-        if self._mpc_due_s is None or t >= self._mpc_due_s - 0.5 * self.frame_period_s:
-            self._mpc_due_s = t + self.scenario.control.mpc.dt
-            self.mpc_runner.submit(
-                MpcRequest(t, target_eta.copy(), target_w.copy(), dict(occluders), self.desired)
-            )
-        result = self._poll_mpc(t_now)
-        if result is None:
-            return None
-        if result.error:
-            flags.append("mpc_error")
-            self._v_mpc = ZERO6.copy()
-        else:
-            self._v_mpc = np.asarray(result.v0, dtype=float)
-            if not result.success:
-                flags.append("mpc_failed")
-            if result.fallback:
-                flags.append("mpc_fallback")
-        diag["mpc_status"] = result.status
-        diag["mpc_iterations"] = result.iterations
-        return 1e3 * result.solve_time_s
+        return True, diag.replace(duplicate_ids=tuple(repeated))
 
     def _predict_all(self, target_eta, target_w, occluders, t0: float, t1: float):
         """Target and occluder eta_bar from t0 to t1 under the modelled twist, in one stacked call."""
@@ -502,11 +400,16 @@ class ControlCore:
         out = {j: (ahead[4 * (k + 1) : 4 * (k + 2)], occluders[j][1]) for k, j in enumerate(ids)}
         return ahead[:4], out
 
-    def _dropped(self, reason: str, diag: dict) -> ControlOutput:
-        diag.update(flags=[reason], v_mpc=_vec(ZERO6), v_cbf=_vec(ZERO6), mpc_ms=None, cbf_ms=None)
+    def _dropped(self, reason: str, diag: ControlDiag) -> ControlOutput:
+        diag = diag.replace(flags=(reason,), v_mpc=vec(ZERO6), v_cbf=vec(ZERO6))
         return ControlOutput(twist=ZERO6.copy(), flags=(reason,), diag=diag, publish=False)
 
-    def _finish(self, command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag) -> ControlOutput:
+    def _stop(self, diag: ControlDiag, flags: list[str]) -> ControlOutput:
+        """A zero twist for this frame (held, target lost, unusable input, internal error)."""
+        return self._finish(ZERO6, ZERO6, ZERO6, None, None, flags, diag)
+
+    def _finish(self, command, v_nom, v_cbf, mpc_ms, cbf_ms, flags, diag: ControlDiag) -> ControlOutput:
+        """Step 7, the final guard, and the diag of an answered frame."""
         command = np.asarray(command, dtype=float)
         if not np.all(np.isfinite(command)):
             command = ZERO6.copy()
@@ -515,20 +418,20 @@ class ControlCore:
             command = ZERO6.copy()  # only a stop may change the command after the filter
             flags.append("robot_limit_stop")
         self._last_twist = command.copy()
-        self.timeline.record(diag["stamp_ns"] * 1e-9, command)
+        self.timeline.record(diag.stamp_ns * 1e-9, command)
         v_nom = np.where(np.isfinite(v_nom), v_nom, 0.0)
         v_cbf = np.where(np.isfinite(v_cbf), v_cbf, 0.0)
-        diag.update(
-            v_mpc=_vec(self._v_mpc if self.mpc_runner is not None else v_nom),
-            v_nominal=_vec(v_nom),
-            v_cbf=_vec(v_cbf),
-            twist=_vec(command),
+        diag = diag.replace(
+            h=diag.h if diag.h is not None else {},
+            active=diag.active if diag.active is not None else (),
+            v_mpc=vec(self._v_mpc if self.mpc_runner is not None else v_nom),
+            v_nominal=vec(v_nom),
+            v_cbf=vec(v_cbf),
+            twist=vec(command),
             mpc_ms=mpc_ms,
             cbf_ms=cbf_ms,
-            flags=list(flags),
+            flags=tuple(flags),
         )
-        diag.setdefault("h", {})
-        diag.setdefault("active", [])
         return ControlOutput(twist=command, flags=tuple(flags), diag=diag, publish=True)
 
     def _within_robot_limits(self, twist: np.ndarray) -> bool:

@@ -112,13 +112,15 @@ def _states(reader: BagReader) -> list[tuple[int, dict]]:
 def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, clock, controller, duration_s):
     """Feed the recorded feature frames to ``core`` as the live service did (same frames, same "now",
     the same camera-pose source). -> (new commands {frame_stamp_ns: twist}, the control/cmd messages
-    [(receive time [ns], message)], frames skipped, frames dropped by the core, first and last capture)."""
+    [(receive time [ns], message)], the core's diags {frame_stamp_ns: ControlDiag}, frames skipped,
+    frames dropped by the core, first and last capture)."""
     from control_host.camera_pose import CameraPoseTrack
 
     poses = CameraPoseTrack()
     next_state = 0
     new: dict[int, np.ndarray] = {}
     sent: list[tuple[int, dict]] = []  # (receive time of the frame [ns], control/cmd message)
+    diags = {}
     skipped = dropped = 0
     first_cap = last_cap = None
     for m in frames:
@@ -140,6 +142,7 @@ def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, c
         src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
         pose = None if src == -1 else poses.at(cap, src)
         out = core.on_frame(records, cap, now, pose)
+        diags[cap] = out.diag
         if out.publish:
             new[cap] = np.asarray(out.twist, dtype=float)
             msg = {"session": 0, "seq": len(sent) + 1, "stamp_ns": int(now), "frame_stamp_ns": int(cap)}
@@ -147,7 +150,7 @@ def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, c
             sent.append((m.log_time_ns, msg))
         else:
             dropped += 1
-    return new, sent, skipped, dropped, first_cap, last_cap
+    return new, sent, diags, skipped, dropped, first_cap, last_cap
 
 
 def _comparison(new: dict, cmds: dict, first_cap: int | None, last_cap: int | None) -> dict:
@@ -182,9 +185,11 @@ def rerun_bag(
     progress: bool = False,
     return_commands: bool = False,
     output: str | Path | None = None,
+    return_diags: bool = False,
 ) -> dict:
     """Rerun the bag's feature frames through a fresh ControlCore; returns the comparison summary
-    (plus ``commands`` {frame_stamp_ns: twist (6,)} of the rerun if ``return_commands``). ``output``:
+    (plus ``commands`` {frame_stamp_ns: twist (6,)} of the rerun if ``return_commands``, ``diags``
+    {frame_stamp_ns: ControlDiag} if ``return_diags``). ``output``:
     also write the new commands, as the control service would have sent them, to a bag there (for
     ``sightline bag diff``)."""
     from tqdm import tqdm
@@ -210,7 +215,7 @@ def rerun_bag(
         )
     finally:
         core.close()
-    new, sent, skipped, dropped, first_cap, last_cap = fed
+    new, sent, diags, skipped, dropped, first_cap, last_cap = fed
     out = {
         "bag": str(reader.path),
         "scenario": sc.name,
@@ -230,6 +235,8 @@ def rerun_bag(
     }
     if return_commands:
         out["commands"] = new
+    if return_diags:
+        out["diags"] = diags
     if output is not None:
         out["output"] = str(_write_commands(reader, output, sc, controller, sets, sent))
     return out

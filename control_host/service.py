@@ -170,16 +170,15 @@ class ControlNode:
         out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
         if not out.publish:
             self._count_drop(out.flags, (now_ns - capture_ns) * 1e-9)
+        diag = out.diag
         if out.publish:
             self._last_capture_ns = capture_ns
             self._last_frame_wall = time.monotonic()
             sent_ns = now_ns if self.clock == Clock.LOCKSTEP else time.time_ns()
             self._send(out.twist, sent_ns, capture_ns, list(out.flags))
             # latency breakdown (monitor: latency_ms): capture -> published -> received -> command
-            out.diag["published_ns"] = published_ns
-            out.diag["received_ns"] = int(received_ns)
-            out.diag["command_ns"] = int(sent_ns)
-        self._publish_diag(out.diag)
+            diag = diag.with_latency(published_ns, received_ns, sent_ns)
+        self._publish_diag(diag.to_wire())
 
     def _count_drop(self, flags: tuple[str, ...], age_s: float) -> None:
         """Count a dropped frame and warn while it happens (the first, then at most once a second)."""

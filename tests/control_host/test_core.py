@@ -60,7 +60,7 @@ def test_same_inputs_give_the_same_commands(hierarchical_run):
     for a, b in zip(outputs, again, strict=True):
         assert np.array_equal(a.twist, b.twist)
         assert a.flags == b.flags
-    assert sum(o.diag["mpc_ms"] is not None for o in outputs) == 15  # 10 Hz of 30 Hz frames
+    assert sum(o.diag.mpc_ms is not None for o in outputs) == 15  # 10 Hz of 30 Hz frames
 
 
 def test_every_output_is_finite_and_within_robot_limits(hierarchical_run):
@@ -71,8 +71,8 @@ def test_every_output_is_finite_and_within_robot_limits(hierarchical_run):
         assert np.all(np.isfinite(out.twist))
         assert np.linalg.norm(out.twist[:3]) < SCENARIO.robot.max_linear_speed
         assert np.linalg.norm(out.twist[3:]) < SCENARIO.robot.max_angular_speed
-        assert _finite(out.diag)
-        assert set(out.diag["h"]) == {str(t.id) for t in SCENARIO.occluders}
+        assert _finite(out.diag.to_wire())
+        assert set(out.diag.h) == {str(t.id) for t in SCENARIO.occluders}
         moved += np.linalg.norm(out.twist) > 1e-4
     assert moved > len(outputs) // 2  # it does servo
 
@@ -153,9 +153,9 @@ def test_late_frames_are_predicted_to_now_in_realtime(hierarchical_run):
         assert np.linalg.norm(core.on_frame(r0, c0, c0).twist) > 0  # a non-zero command is being applied
     a = on_time.on_frame(r1, c1, c1)
     b = late.on_frame(r1, c1, c1 + 50_000_000)  # processed 50 ms after capture
-    assert a.diag["latency_ms"] == 0.0 and b.diag["latency_ms"] == pytest.approx(50.0)
+    assert a.diag.latency_ms == 0.0 and b.diag.latency_ms == pytest.approx(50.0)
     assert b.publish and not np.allclose(a.twist, b.twist)
-    assert b.diag["predicted_ms"] == pytest.approx(50.0 + 1e3 * SCENARIO.rig.command_latency_s)
+    assert b.diag.predicted_ms == pytest.approx(50.0 + 1e3 * SCENARIO.rig.command_latency_s)
     # how well the prediction matches the real arm: tests/control_host/test_command_timeline.py
 
 
@@ -223,9 +223,9 @@ def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
         out = core.on_frame(
             [r for r in recs if not (hide and r.tag_id == 0)], fr.capture_ns, fr.capture_ns, pose
         )
-        assert (out.diag["camera_pose_stamp_ns"] == -1) == (k < 20)
+        assert (out.diag.camera_pose_stamp_ns == -1) == (k < 20)
         if hide:
-            assert "target_predicted" in out.flags and out.diag["unseen"] == {"0": "missed"}
+            assert "target_predicted" in out.flags and out.diag.unseen == {"0": "missed"}
             uv, _z, _d = sim.image_truth()
             pred = core.object_map.predict({}, core._pose, fr.capture_ns * 1e-9, exact=(0,))[0]
             assert np.abs(pred.eta_bar[:, :2] - uv[0]).max() < 1.0
@@ -250,7 +250,7 @@ def test_repeated_target_or_occluder_id_holds_still_then_servoing_resumes(hierar
     twin = dataclasses.replace(target, corners=tuple((u + 60.0, v) for u, v in target.corners))
     out = core.on_frame([*recs2, twin], cap2, cap2)  # a second tag with the target's id
     assert out.publish and np.array_equal(out.twist, np.zeros(6))
-    assert "duplicate_target" in out.flags and out.diag["duplicate_ids"] == [SCENARIO.target.id]
+    assert "duplicate_target" in out.flags and out.diag.duplicate_ids == (SCENARIO.target.id,)
     assert core.duplicate_frames == 1 and np.array_equal(core.last_twist, np.zeros(6))
     occluder = next(r for r in recs3 if r.tag_id != SCENARIO.target.id)
     out = core.on_frame([*recs3, occluder], cap3, cap3)  # an ambiguous occluder: no safety guarantee
