@@ -1,7 +1,8 @@
 """Scenarios: TOML files describing the world, the task and every controller parameter.
 
 A scenario is parsed into frozen dataclasses. The schema rejects unknown keys and bad values with a
-:class:`ScenarioError` naming the dotted key (``occluders[1].motion.velocity``). Units are in the field
+:class:`ScenarioError` naming the dotted key (``occluders[1].motion.velocity``); the value ranges are in
+common/scenario_checks.py. Units are in the field
 comments; documented for users in docs/scenarios.md. Shipped scenarios live in ``common/scenarios``.
 """
 
@@ -17,12 +18,12 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.camera import DISTORTION_LENGTHS, CameraIntrinsics
+from common import scenario_checks as checks
+from common.camera import CameraIntrinsics
 from common.errors import ScenarioError
-from common.rig import RigSpec, rig_preset, rig_problems, rig_with_preset
+from common.rig import RigSpec, rig_preset, rig_with_preset
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
-MOTION_TYPES = ("static", "linear", "drag")
 
 
 @dataclass(frozen=True)
@@ -72,9 +73,6 @@ class TagSpec:
     position: tuple[float, ...] = (0.0, 0.0, 0.0)  # world position of the tag centre [m]
     rpy_deg: tuple[float, ...] = (0.0, 0.0, 0.0)  # world orientation, roll-pitch-yaw (XYZ fixed axes) [deg]
     motion: MotionSpec = field(default_factory=MotionSpec)
-
-
-MPC_SOLVERS = ("sqp", "ipopt")  # [control.mpc] solver
 
 
 @dataclass(frozen=True)
@@ -214,128 +212,18 @@ class Scenario:
         return any(t.motion.type != "static" for t in self.occluders)
 
 
-# --- checks beyond types: (dotted key relative to the section, predicate, message) -------------------
-def _check_camera(obj: CameraSpec, bad) -> None:
-    for k in ("fx", "fy", "width", "height", "rate_hz"):
-        if getattr(obj, k) <= 0:
-            bad(k, "must be > 0")
-    if len(obj.distortion) not in DISTORTION_LENGTHS:
-        bad(
-            "distortion",
-            f"needs {', '.join(map(str, DISTORTION_LENGTHS[1:]))} coefficients (k1, k2, p1, p2, k3, ...)",
-        )
-
-
-def _check_robot(obj: RobotSpec, bad) -> None:
-    if len(obj.q0) != 7:
-        bad("q0", f"needs 7 joint angles, got {len(obj.q0)}")
-    for k in ("watchdog_s", "max_linear_speed", "max_angular_speed", "gain"):
-        if getattr(obj, k) <= 0:
-            bad(k, "must be > 0")
-    if len(obj.camera_mount) not in (0, 6):
-        bad("camera_mount", "needs 6 numbers: x, y, z [m], roll, pitch, yaw [deg] (or none)")
-
-
-def _check_motion(obj: MotionSpec, bad) -> None:
-    if obj.type not in MOTION_TYPES:
-        bad("type", f"must be one of {', '.join(MOTION_TYPES)}, got {obj.type!r}")
-    if len(obj.velocity) != 3:
-        bad("velocity", "needs 3 components [m/s]")
-    if obj.stop_s < obj.start_s:
-        bad("stop_s", "must be >= start_s")
-    if obj.speed_sigma < 0 or obj.correlation_s <= 0:
-        bad("speed_sigma", "speed_sigma must be >= 0 and correlation_s > 0")
-
-
-def _check_tag(obj: TagSpec, bad) -> None:
-    if not 0 <= obj.id < 587:
-        bad("id", "tag36h11 ids are 0..586")
-    if obj.size_m <= 0:
-        bad("size_m", "must be > 0")
-    if len(obj.position) != 3:
-        bad("position", "needs 3 components [m]")
-    if len(obj.rpy_deg) != 3:
-        bad("rpy_deg", "needs 3 components [deg]")
-
-
-def _check_mpc(obj: MpcSpec, bad) -> None:
-    if obj.horizon < 1:
-        bad("horizon", "must be >= 1")
-    if obj.dt <= 0:
-        bad("dt", "must be > 0")
-    if len(obj.r) != 6 or min(obj.r) <= 0:
-        bad("r", "needs 6 positive weights")
-    if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
-        bad("v_max", "needs 6 positive bounds")
-    if obj.q <= 0 or obj.q_terminal <= 0 or obj.slack_penalty <= 0:
-        bad("q", "q, q_terminal and slack_penalty must be > 0")
-    if obj.max_occluders < 0:
-        bad("max_occluders", "must be >= 0")
-    if obj.solver not in MPC_SOLVERS:
-        bad("solver", f"must be one of {', '.join(MPC_SOLVERS)}, got {obj.solver!r}")
-
-
-def _check_cbf(obj: CbfSpec, bad) -> None:
-    for k in ("gamma", "delta1", "delta2"):
-        if getattr(obj, k) <= 0:
-            bad(k, "must be > 0")
-    if obj.W < 0 or obj.margin < 0:
-        bad("W", "W and margin must be >= 0")
-    if obj.velocity_model not in ("paper", "estimated"):
-        bad("velocity_model", f"must be paper or estimated, got {obj.velocity_model!r}")
-    if obj.margin_model not in ("bound", "heuristic", "none"):
-        bad("margin_model", f"must be bound, heuristic or none, got {obj.margin_model!r}")
-    if not (
-        min(obj.w_error, obj.w_sigma, obj.w_trust_std) >= 0
-        and math.isfinite(obj.w_error + obj.w_sigma + obj.w_trust_std)
-    ):
-        bad("w_error", "w_error, w_sigma and w_trust_std must be finite and >= 0")
-    if len(obj.v_max) != 6 or min(obj.v_max) <= 0:
-        bad("v_max", "needs 6 positive bounds")
-
-
-def _check_object_map(obj: ObjectMapSpec, bad) -> None:
-    if obj.forget_after_frames < 1:
-        bad("forget_after_frames", "must be >= 1")
-    for k in ("moving_keep_s", "static_speed", "accel_std", "uncertainty_sigmas"):
-        if not getattr(obj, k) > 0:
-            bad(k, "must be > 0")
-
-
-def _check_control(obj: ControlSpec, bad) -> None:
-    if obj.d_min_px <= 0:
-        bad("d_min_px", "must be > 0")
-    if len(obj.desired_px) != 4 or any(len(c) != 2 for c in obj.desired_px):
-        bad("desired_px", "needs 4 corners [[u, v], ...] (TL TR BR BL) [px]")
-
-
-def _check_rig(obj: RigSpec, bad) -> None:
-    for key, msg in rig_problems(obj):
-        bad(key, msg)
-
-
-def _check_scenario(obj: Scenario, bad) -> None:
-    if obj.duration_s <= 0:
-        bad("duration_s", "must be > 0")
-    ids = [t.id for t in obj.tags]
-    if len(set(ids)) != len(ids):
-        bad("occluders", f"tag ids must be unique, got {ids}")
-    if obj.target.id != 0:
-        bad("target.id", "the target is tag 0 (as in the paper)")
-
-
 _CHECKS = {
-    CameraSpec: _check_camera,
-    RobotSpec: _check_robot,
-    MotionSpec: _check_motion,
-    TagSpec: _check_tag,
-    MpcSpec: _check_mpc,
-    CbfSpec: _check_cbf,
-    ObjectMapSpec: _check_object_map,
-    ControlSpec: _check_control,
-    RigSpec: _check_rig,
-    Scenario: _check_scenario,
-}  # the checks of each spec type (in this order)
+    CameraSpec: checks.camera,
+    RobotSpec: checks.robot,
+    MotionSpec: checks.motion,
+    TagSpec: checks.tag,
+    MpcSpec: checks.mpc,
+    CbfSpec: checks.cbf,
+    ObjectMapSpec: checks.object_map,
+    ControlSpec: checks.control,
+    RigSpec: checks.rig,
+    Scenario: checks.scenario,
+}  # the range checks of each spec type (common/scenario_checks.py)
 
 
 def _check(obj, path: str, source: str) -> None:
