@@ -32,7 +32,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "scenarios": ("common.scenario", "list the shipped scenarios (or validate a scenario file)"),
     "robot": ("robot_sim.service", "the MuJoCo FR3 robot service"),
     "perception": (
-        "perception_edge.service",
+        "perception_edge.command",
         "the perception edge: render/detect or synthetic, publish features",
     ),
     "calibrate": (

@@ -111,8 +111,9 @@ def run_inproc(opts) -> dict:
 
     from control_host.core import ControlCore
     from control_host.service import ControlNode
+    from perception_edge.command import make_pipeline
     from perception_edge.delay import DelayedPublisher
-    from perception_edge.service import PerceptionService, make_pipeline
+    from perception_edge.service import PerceptionService
     from robot_sim.service import RobotNode
     from robot_sim.sim import Simulation
 
