@@ -17,10 +17,11 @@ its own bookkeeping); 10-15 warm iterations miss the 8 ms goal. Here:
   feasible with delta = 0, so their multipliers are zero at a KKT point of (19)); a pair enters as
   soon as it comes within the margin, and a rejected full step that carried left-out pairs below the
   margin is solved again with them. Far-from-active FOV rows / twist bounds are left out too (full
-  QP re-solved if the reduced step violates one of them).
+  QP re-solved if the reduced step violates one of them: control_host/mpc/screening.py).
 * Worst cases (docs/benchmarks.md ## mpc): where an occluder is being passed the Gauss-Newton steps
   shrink geometrically (linear convergence); from the 3rd iteration on a full step that continues the
-  previous one is extrapolated (2x, 4x, merit-checked).
+  previous one is extrapolated (to the merit parabola's minimiser and twice that, merit-checked:
+  control_host/mpc/extrapolation.py).
 """
 
 from __future__ import annotations
@@ -32,29 +33,15 @@ import numpy as np
 
 from control_host.mpc.casadi_fn import FnBuffer
 from control_host.mpc.certificates import exact_certificates
+from control_host.mpc.extrapolation import EXTRAPOLATE_FROM_ITER, continues, step_factors
 from control_host.mpc.problem import N0, Built, param_layout
 from control_host.mpc.qp import StageShift, row_keys, solve_qp
+from control_host.mpc.screening import eye_rows, satisfies, screen_rows
 
 PROX_NU = 1e-2  # proximal weight on nu [1/unit^2]
 PROX_XZ = 1e-6  # proximal weight on xi, zeta [1/px^2]
 SCREEN_MARGIN_PX = 3.0  # a (occluder, stage) pair enters the QP when its bound is within this of d_min [px]
 RESTRICT_MIN_PAIRS = 30  # from this many (occluder, stage) pairs on, trial points search near pairs only
-SCREEN_SIMPLE_ROWS = True  # leave far-from-active FOV rows and twist bounds out of the QP (see _screen_rows)
-FOV_SCREEN_PX = 50.0  # a FOV row enters the QP when its margin is below this [px]
-V_SCREEN_FRAC = 0.25  # a twist bound enters the QP when the margin is below this fraction of its range
-EXTRAPOLATE_FROM_ITER = 3  # extrapolate from this iteration on (most solves converge in 2-3 full steps),
-# only along a step that continues the previous one (see _aligned):
-EXTRAPOLATE_MIN_COS = 0.9  # it points the way of the previous full step (cosine) ...
-EXTRAPOLATE_MIN_RATIO = 0.3  # ... and is not much shorter than it (fast convergence: nothing to gain)
-QUAD_T_MAX = 8.0  # longest extrapolated step, to the merit parabola's minimiser [multiples of the QP step]
-QUAD_T_MIN = 1.25  # shorter minimisers are not tried (one polish + merit each)
-
-
-def eye_rows(n: int, mask: np.ndarray) -> np.ndarray:
-    """Rows of the n x n identity selected by a boolean mask."""
-    out = np.zeros((int(np.count_nonzero(mask)), n))
-    out[np.arange(out.shape[0]), np.flatnonzero(mask)] = 1.0
-    return out
 
 
 @dataclass(frozen=True)
@@ -175,12 +162,8 @@ class GaussNewtonSqp:
     def _extrapolate(self, x1, phi1, f1, viol1, xv, d, var, lbx, ubx, p, rho, factors):
         """Longer steps along an accepted full QP step d while the merit keeps decreasing.
 
-        Why: where an occluder is being passed the Gauss-Newton model (no curvature of the distance
-        in the rotation of nu) under-predicts the step: successive full steps point the same way and
-        shrink by a factor ~0.6, i.e. linear convergence over 15-30 iterations. Trying longer steps
-        (see _factors; accepted only if the merit is lower and no constraint gets more violated)
-        follows that valley in a few iterations. The QP, the certificates and the stopping test are unchanged, so a
-        converged point is the same KKT point of (19)."""
+        Why, and which lengths: control_host/mpc/extrapolation.py. A longer step is accepted only if
+        the merit is lower and no constraint gets more violated."""
         best, phi_best, f_best, viol_best = x1, phi1, f1, viol1
         for factor in factors:
             x_try = best.copy()
@@ -191,60 +174,6 @@ class GaussNewtonSqp:
                 break
             best, phi_best, f_best, viol_best = x_try, phi, f, viol
         return best, f_best, viol_best
-
-    @staticmethod
-    def _factors(phi0: float, phi1: float, slope: float) -> tuple[float, ...]:
-        """Step lengths to try beyond an accepted full step: the minimiser t* of the parabola through
-        the merit at t = 0 (value phi0, slope = grad . d) and t = 1 (phi1), and 2 t*; none if t* is
-        close to 1. Why not fixed 2x, 4x: measured, t* reaches the valley's minimum in one try (M = 3
-        states 102 / 188: 19 -> 17 / 12 -> 10 iterations to convergence)."""
-        curv = 2.0 * (phi1 - phi0 - slope)  # phi(t) ~ phi0 + slope t + curv t^2 / 2
-        t_star = QUAD_T_MAX if curv <= 0.0 else min(-slope / curv, QUAD_T_MAX)
-        return (t_star, 2.0 * t_star) if t_star > QUAD_T_MIN else ()
-
-    @staticmethod
-    def _aligned(d, d_prev) -> bool:
-        """Is the full step d a continuation of the previous full step (the slow, linearly converging
-        valley that extrapolation follows)? Measured: without this test 9 of 10 extrapolation tries
-        were rejected, each costing a certificate polish and a merit evaluation."""
-        if d_prev is None:
-            return False
-        n0, n1 = float(np.linalg.norm(d_prev)), float(np.linalg.norm(d))
-        if n0 == 0.0 or n1 == 0.0:
-            return False
-        return float(d @ d_prev) >= EXTRAPOLATE_MIN_COS * n0 * n1 and n1 >= EXTRAPOLATE_MIN_RATIO * n0
-
-    def _screen_rows(self, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf):
-        """Masks (lo rows, hi rows, lower bounds, upper bounds) of the QP: FOV rows (19i) farther than
-        FOV_SCREEN_PX from their bound and twist bounds (19h) farther than V_SCREEN_FRAC of their range
-        are left out. Why: quadprog's cost per active-set step is O(n m) in the number m of rows, and
-        ~60 % of the rows are FOV and twist bounds that are far from active. Not a different QP: if
-        the step of the reduced QP violates a left-out row, the full QP is solved instead (a solution
-        of a relaxation that satisfies all constraints is the solution of the full QP)."""
-        self._all_rows = (lo, hi, blo, bhi)
-        if not SCREEN_SIMPLE_ROWS:
-            return self._all_rows
-        k_lo, k_hi = lo.copy(), hi.copy()
-        k_lo[:nf] &= (gs[:nf] - lbg[:nf]) < FOV_SCREEN_PX
-        k_hi[:nf] &= (ubg[:nf] - gs[:nf]) < FOV_SCREEN_PX
-        nV = 6 * self.N  # the twist entries come first in var
-        rng = np.where(blo & bhi, ubx - lbx, np.inf)
-        k_blo, k_bhi = blo.copy(), bhi.copy()
-        k_blo[:nV] &= (xv[:nV] - lbx[:nV]) < V_SCREEN_FRAC * rng[:nV]
-        k_bhi[:nV] &= (ubx[:nV] - xv[:nV]) < V_SCREEN_FRAC * rng[:nV]
-        return (k_lo, k_hi, k_blo, k_bhi)
-
-    @staticmethod
-    def _satisfies(d, Jg, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, tol=1e-9) -> bool:
-        """Does the step d satisfy every linearised row and bound of the full QP?"""
-        lin = gs + Jg @ d
-        xn = xv + d
-        return bool(
-            np.all(lin[lo] >= lbg[lo] - tol)
-            and np.all(lin[hi] <= ubg[hi] + tol)
-            and np.all(xn[blo] >= lbx[blo] - tol)
-            and np.all(xn[bhi] <= ubx[bhi] + tol)
-        )
 
     def _merit(self, x, p, rho):
         """(f + rho viol, f, viol) at x, which must be the last polished x: f = (19a) + p sum delta^2
@@ -308,7 +237,8 @@ class GaussNewtonSqp:
         lo, hi = np.isfinite(lbg), np.isfinite(ubg)
         xv, lbx, ubx = x[var], b.lbx[var], b.ubx[var]
         blo, bhi = np.isfinite(lbx), np.isfinite(ubx)
-        keep = self._screen_rows(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf)
+        all_rows = (lo, hi, blo, bhi)
+        keep = screen_rows(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, nf, nV)  # screening.py
         s = 1.0 / np.sqrt(np.diag(H))  # Jacobi scaling d = s * d_s
         Hs, gs_ = H * s[:, None] * s[None, :], -grad * s
         while True:
@@ -329,11 +259,9 @@ class GaussNewtonSqp:
             except (ValueError, np.linalg.LinAlgError) as exc:  # inconsistent linearised constraints
                 return f"qp_failed: {exc}"
             d = d_s * s
-            if keep is self._all_rows or self._satisfies(
-                d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi
-            ):
+            if keep is all_rows or satisfies(d, Jg_s, gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi):
                 break
-            keep = self._all_rows = (lo, hi, blo, bhi)  # a screened row binds: the full QP
+            keep = all_rows  # a screened row binds: the full QP
         # multipliers of the ball rows (upper-side rows of the active blocks) for the next Hessian
         n_lo = np.count_nonzero(k_lo)
         hi_idx = np.flatnonzero(k_hi)
@@ -401,8 +329,8 @@ class GaussNewtonSqp:
                 self._polish(x_try, p, full=False)
                 phi, f_try, viol = self._merit(x_try, p, rho)
             dV = d[: 6 * N]
-            if alpha == 1.0 and it >= EXTRAPOLATE_FROM_ITER and self._aligned(dV, d_prev):
-                factors = self._factors(phi0, phi, st.slope)
+            if alpha == 1.0 and it >= EXTRAPOLATE_FROM_ITER and continues(dV, d_prev):
+                factors = step_factors(phi0, phi, st.slope)
                 if factors:
                     x_try, f_try, viol = self._extrapolate(
                         x_try, phi, f_try, viol, xv, d, var, lbx, ubx, p, rho, factors

@@ -232,8 +232,13 @@ def test_screening_far_fov_rows_and_twist_bounds_does_not_change_the_qp_solution
 
     params = _no_wall_caps(mpc_params)
     runs = {}
+
+    def every_row(gs, lbg, ubg, lo, hi, xv, lbx, ubx, blo, bhi, n_fov, n_twist):
+        return (lo, hi, blo, bhi)  # the full QP: every FOV row and twist bound kept
+
+    screened = mpc_sqp.screen_rows
     for screen in (True, False):
-        monkeypatch.setattr(mpc_sqp, "SCREEN_SIMPLE_ROWS", screen)
+        monkeypatch.setattr(mpc_sqp, "screen_rows", screened if screen else every_row)
         mpc, world, out = Mpc(params, INTR), _occluder_world(), []
         for _ in range(12):
             tgt, tw = world.observe(0)
