@@ -26,6 +26,7 @@ Output (``--json``): {"1280x720": {"render_ms": {"median", "p99"}, "detect_pnp_m
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -67,81 +68,102 @@ def _err_stats(x) -> dict:
     return {"median": float(np.median(a)), "max": float(a.max()), "mean": float(a.mean())} if a.size else {}
 
 
+def _corner_errors(dets, truth: dict) -> list[float]:
+    """Distance of each detected corner of a tag in ``truth`` to its true corner [px]."""
+    return [e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)]
+
+
+class _Timer:
+    """Wall and thread-CPU times of one measured step [ms] (CPU: what one core spends, without the waits
+    of a shared machine)."""
+
+    def __init__(self):
+        self.wall_ms: list[float] = []
+        self.cpu_ms: list[float] = []
+
+    @contextlib.contextmanager
+    def measure(self):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        yield
+        self.wall_ms.append((time.perf_counter() - t0) * 1e3)
+        self.cpu_ms.append((time.thread_time() - c0) * 1e3)
+
+
+class _References:
+    """The same-process references on the same frames: the detector's ``full`` strategy (+ the edge's
+    undistortion) and OpenCV ArUco with CORNER_REFINE_SUBPIX."""
+
+    def __init__(self):
+        self.full = TagDetector(SIZES, strategy="full")
+        p = cv2.aruco.DetectorParameters()
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+        self.subpix = cv2.aruco.ArucoDetector(dictionary, p)
+        self.full_time, self.subpix_time = _Timer(), _Timer()
+        self.full_err: list[float] = []
+        self.subpix_err: list[float] = []
+
+    def measure(self, img: np.ndarray, intr: CameraIntrinsics, truth: dict) -> None:
+        with self.full_time.measure():
+            fd = undistort_detections(self.full.detect(img, intr), intr, SIZES, 0.1)
+        self.full_err += _corner_errors(fd, truth)
+        with self.subpix_time.measure():
+            corners, ids, _ = self.subpix.detectMarkers(img)
+        for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
+            if int(i) in truth:
+                ideal = intr.undistort_pixels(c.reshape(4, 2))
+                self.subpix_err += list(np.linalg.norm(ideal - truth[int(i)], axis=1))
+
+    def report(self) -> dict:
+        return {
+            "reference_full_strategy": {
+                "detect_pnp_ms": _stats(self.full_time.wall_ms),
+                "detect_pnp_cpu_ms": _stats(self.full_time.cpu_ms),
+                "corner_error_px": _err_stats(self.full_err),
+            },
+            "reference_aruco_subpix": {
+                "detect_ms": _stats(self.subpix_time.wall_ms),
+                "detect_cpu_ms": _stats(self.subpix_time.cpu_ms),
+                "corner_error_px": _err_stats(self.subpix_err),
+            },
+        }
+
+
 def bench_resolution(intr: CameraIntrinsics, frames: int, spec: PerceptionSpec) -> dict:
+    """Render + tracked detect/PnP of the moving four-tag scene at ``intr``, references every 4th frame."""
     renderer = TagRenderer(spec, seed=1)
     tracked = TagDetector(SIZES, strategy="tracked")
-    full = TagDetector(SIZES, strategy="full")
-    p = cv2.aruco.DetectorParameters()
-    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    subpix = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), p)
-    render_ms, detect_ms, full_ms, subpix_ms, full_cpu = [], [], [], [], []
-    render_cpu, detect_cpu = (
-        [],
-        [],
-    )  # thread CPU time: what one core spends, without the waits of a shared machine
-    err, full_err, subpix_err, subpix_cpu = [], [], [], []
+    refs = _References()
+    render, detect = _Timer(), _Timer()
+    err: list[float] = []
     expected = found = 0
     for k in range(frames):
         view = parse_world(four_tag_scene(intr, stamp_ns=k * 33_333_333, phase=2 * np.pi * k / 90))
         truth = {v.tag.tag_id: v.corners_px for v in tag_visibility(view) if v.visible(0.0)}
-        c0, t0 = time.thread_time(), time.perf_counter()
-        img = renderer.render(view)
-        c1, t1 = time.thread_time(), time.perf_counter()
-        dets = tracked.detect(img, intr)
-        if intr.distorted:  # the edge's undistortion + distortion-aware PnP is part of its per-frame cost
-            dets = undistort_detections(dets, intr, SIZES, 0.1)
-        c2, t2 = time.thread_time(), time.perf_counter()
-        render_cpu.append((c1 - c0) * 1e3)
-        detect_cpu.append((c2 - c1) * 1e3)
-        render_ms.append((t1 - t0) * 1e3)
-        detect_ms.append((t2 - t1) * 1e3)
+        with render.measure():
+            img = renderer.render(view)
+        with detect.measure():
+            dets = tracked.detect(img, intr)
+            if intr.distorted:  # the edge's undistortion + distortion-aware PnP is part of its per-frame cost
+                dets = undistort_detections(dets, intr, SIZES, 0.1)
         expected += len(truth)
         found += sum(d.tag_id in truth for d in dets)
-        err += [
-            e for d in dets if d.tag_id in truth for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)
-        ]
+        err += _corner_errors(dets, truth)
         if k % 4 == 0:  # references on every 4th frame (keeps the run short)
-            c0, t0 = time.thread_time(), time.perf_counter()
-            fd = undistort_detections(full.detect(img, intr), intr, SIZES, 0.1)
-            full_ms.append((time.perf_counter() - t0) * 1e3)
-            full_cpu.append((time.thread_time() - c0) * 1e3)
-            subpix_t0 = time.thread_time()
-            full_err += [
-                e
-                for d in fd
-                if d.tag_id in truth
-                for e in np.linalg.norm(d.corners - truth[d.tag_id], axis=1)
-            ]
-            t0 = time.perf_counter()
-            corners, ids, _ = subpix.detectMarkers(img)
-            subpix_ms.append((time.perf_counter() - t0) * 1e3)
-            subpix_cpu.append((time.thread_time() - subpix_t0) * 1e3)
-            for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=False):
-                if int(i) in truth:
-                    ideal = intr.undistort_pixels(c.reshape(4, 2))
-                    subpix_err += list(np.linalg.norm(ideal - truth[int(i)], axis=1))
+            refs.measure(img, intr, truth)
     return {
-        "render_ms": _stats(render_ms),
-        "detect_pnp_ms": _stats(detect_ms),
+        "render_ms": _stats(render.wall_ms),
+        "detect_pnp_ms": _stats(detect.wall_ms),
         "corner_error_px": _err_stats(err),
-        "render_cpu_ms": _stats(render_cpu),
-        "detect_pnp_cpu_ms": _stats(detect_cpu),
+        "render_cpu_ms": _stats(render.cpu_ms),
+        "detect_pnp_cpu_ms": _stats(detect.cpu_ms),
         "frames": frames,
         "tags_expected": expected,
         "detected_fraction": found / max(1, expected),
         "detector": "OpenCV ArUco tag36h11, 1/2+1/4-res pyramid + tracked ROIs + full search every "
         f"{tracked.full_every} frames, edge-fit corners, IPPE_SQUARE",
         "full_searches": tracked.stats.full_searches,
-        "reference_full_strategy": {
-            "detect_pnp_ms": _stats(full_ms),
-            "detect_pnp_cpu_ms": _stats(full_cpu),
-            "corner_error_px": _err_stats(full_err),
-        },
-        "reference_aruco_subpix": {
-            "detect_ms": _stats(subpix_ms),
-            "detect_cpu_ms": _stats(subpix_cpu),
-            "corner_error_px": _err_stats(subpix_err),
-        },
+        **refs.report(),
         "machine": {
             "nproc": os.cpu_count(),
             "cpu": cpu_model(),

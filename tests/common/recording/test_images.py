@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from common.recording.report import make_report
@@ -25,8 +26,12 @@ ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 N = 12
 
 
-def test_recorded_images_open_in_foxglove_and_feed_the_report(tmp_path):
-    sc, images, _truth = _scenario_frames("three-static", N)
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A video through ``sightline perception --publish-images`` into ``sightline record``: (the camera's
+    frames, the bag, {capture [ns]: image message}, {capture [ns]: annotations message})."""
+    tmp_path = tmp_path_factory.mktemp("images")
+    _sc, images, _truth = _scenario_frames("three-static", N)
     video = tmp_path / "cam.mp4"
     w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (1280, 720), False)
     for img in images:
@@ -51,36 +56,46 @@ def test_recorded_images_open_in_foxglove_and_feed_the_report(tmp_path):
         rec.send_signal(signal.SIGINT)
         rec.communicate(timeout=20)
     assert rec.returncode == 0
+    frames, notes = _read_images(bag)
+    return images, bag, frames, notes
 
+
+def _read_images(bag: Path) -> tuple[dict, dict]:
+    """{capture [ns]: message} of /camera/image and /camera/annotations; checks schemas and stamps."""
     with open(bag, "rb") as f:
         reader = make_reader(f)
-        summary = reader.get_summary()
-        schemas = {s.name for s in summary.schemas.values()}
+        schemas = {s.name for s in reader.get_summary().schemas.values()}
         assert {"foxglove.CompressedImage", "foxglove.ImageAnnotations"} <= schemas
         frames, notes = {}, {}
         for schema, channel, message in reader.iter_messages(topics=["/camera/image", "/camera/annotations"]):
             assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
             obj = json.loads(message.data)
             t = message.publish_time  # the capture time (the features' attachment, the image's stamp_ns)
-            stamps = (
-                [obj["timestamp"]]
-                if channel.topic == "/camera/image"
-                else [p["timestamp"] for p in obj["points"]]
-            )
+            image = channel.topic == "/camera/image"
+            stamps = [obj["timestamp"]] if image else [p["timestamp"] for p in obj["points"]]
             assert all(ts["sec"] * 1_000_000_000 + ts["nsec"] == t for ts in stamps)
-            (frames if channel.topic == "/camera/image" else notes)[t] = obj
+            (frames if image else notes)[t] = obj
+    return frames, notes
+
+
+def _jpeg(msg: dict) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(base64.b64decode(msg["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+
+
+def test_recorded_images_are_the_camera_frames_downscaled(recorded):
+    images, _bag, frames, _notes = recorded
     assert len(frames) == N
     first = frames[min(frames)]
     assert first["format"] == "jpeg" and first["frame_id"] == "camera"
-    jpeg = cv2.imdecode(np.frombuffer(base64.b64decode(first["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    jpeg = _jpeg(first)
     assert jpeg.shape == (360, 640)
     # the recorded frame is the camera's (the video frame the edge read), downscaled
-    assert (
-        np.corrcoef(jpeg.ravel(), cv2.resize(images[0], (640, 360), interpolation=cv2.INTER_AREA).ravel())[
-            0, 1
-        ]
-        > 0.95
-    )
+    ref = cv2.resize(images[0], (640, 360), interpolation=cv2.INTER_AREA)
+    assert np.corrcoef(jpeg.ravel(), ref.ravel())[0, 1] > 0.95
+
+
+def test_recorded_annotations_land_on_the_tags(recorded):
+    _images, _bag, frames, notes = recorded
     # annotations paired with the images by capture time: 3 quads (target + 2 visible occluders), their zones, ids
     assert len(notes) >= N - 1 and set(notes) <= set(frames)
     t = max(notes)
@@ -92,7 +107,7 @@ def test_recorded_images_open_in_foxglove_and_feed_the_report(tmp_path):
     assert len(zones) == len(quads) - 1  # every occluder, not the target
     # a quad's points land on the tag in the JPEG's pixels: just inside each corner is the black border
     # (one cell of eight), just outside the white quiet zone
-    img = cv2.imdecode(np.frombuffer(base64.b64decode(frames[t]["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    img = _jpeg(frames[t])
     for q in quads:
         pts = np.array([[p["x"], p["y"]] for p in q["points"]]) - 0.5  # Foxglove's origin: the pixel's corner
         centre = pts.mean(axis=0)
@@ -100,6 +115,9 @@ def test_recorded_images_open_in_foxglove_and_feed_the_report(tmp_path):
         outside = [img[int(round(y)), int(round(x))] for x, y in pts - 0.06 * (centre - pts)]
         assert max(inside) < 90 < 160 < min(outside), (inside, outside)
 
+
+def test_the_report_video_is_drawn_on_the_recorded_frames(recorded, tmp_path):
+    images, bag, _frames, _notes = recorded
     out = make_report(bag, tmp_path / "report")
     assert out["video_source"] == "recorded images"
     cap = cv2.VideoCapture(out["video"])
