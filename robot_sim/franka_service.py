@@ -13,7 +13,6 @@ through a camera source (``sightline perception --source realsense``).
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -21,9 +20,9 @@ import numpy as np
 
 from common.lifecycle import stop_on_signals
 from common.tags import matrix_to_quat
-from common.wire import protocol
 from common.wire.session import config_from_args, keys_from_args
 from robot_sim.franka import DriverError, FrankaArm
+from robot_sim.link import RobotLink
 from robot_sim.watchdog import STOPPED_SPEED, WATCHDOG_OK, WATCHDOG_STOPPING, Watchdog, command_gate
 
 log = logging.getLogger("sightline.robot.franka")
@@ -35,31 +34,17 @@ class FrankaNode:
         self.session, self.keys, self.arm, self.dry_run = session, keys, arm, dry_run
         self.gate, self.watchdog = command_gate(robot_spec), Watchdog(robot_spec.watchdog_s)
         self.stop = threading.Event()
-        self.commands: queue.Queue[bytes] = queue.Queue(256)
         self.applied = np.zeros(6)
         self.faulted = False  # a reflex / motion error happened
-        self.state_pub = session.declare_publisher(keys.robot_state)
-        self.events_pub = session.declare_publisher(keys.robot_events)
-        self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
-        self.token = session.liveliness().declare_token(keys.liveliness("robot"))
-
-    def _on_cmd(self, sample) -> None:
-        try:
-            self.commands.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            self.gate.count("rejected_queue_full")
+        self.link = RobotLink(session, keys)  # control/cmd in, robot/state + robot/events out, alive/robot
 
     def event(self, name: str, detail="") -> None:
-        self.events_pub.put(
-            protocol.pack({"t": time.time(), "stamp_ns": time.time_ns(), "event": name, "detail": detail})
+        self.link.publish_event(
+            {"t": time.time(), "stamp_ns": time.time_ns(), "event": name, "detail": detail}
         )
 
     def _drain(self, state) -> None:
-        while True:
-            try:
-                payload = self.commands.get_nowait()
-            except queue.Empty:
-                return
+        for payload in self.link.pending():
             cmd, reason = self.gate.accept_payload(payload, time.time_ns())
             if cmd is None:
                 self.event("command_rejected", reason)
@@ -75,7 +60,7 @@ class FrankaNode:
             self.applied = np.asarray(cmd.twist)
 
     def _state_message(self, s) -> dict:
-        c = dict(self.gate.counters)
+        c = self.link.add_counters(dict(self.gate.counters))  # + commands dropped before validation
         c["watchdog_trips"] = self.watchdog.trips
         return {
             "t": time.time(),
@@ -112,16 +97,12 @@ class FrankaNode:
                 self.event("robot_error", error)
                 log.error("FR3 motion error: %s", error)
             if now >= next_state:
-                self.state_pub.put(protocol.pack(self._state_message(s)))
+                self.link.publish_state(self._state_message(s))
                 next_state += STATE_PERIOD_S
             time.sleep(max(0.0, min(0.002, next_state - time.monotonic())))
 
     def close(self) -> None:
-        for ent in (self.token, self.sub, self.state_pub, self.events_pub):
-            try:
-                ent.undeclare()
-            except Exception:
-                pass
+        self.link.close()
 
 
 def run_franka(args, scenario) -> int:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import threading
 import time
 
@@ -31,12 +30,12 @@ from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol
 from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
+from robot_sim.link import RobotLink
 from robot_sim.sim import STEP_NS, Simulation
 
 log = logging.getLogger("sightline.robot")
 TRUTH_EVERY = 2  # physics steps between truth messages (500 Hz)
 STATE_EVERY = 10  # physics steps between state messages (100 Hz)
-MAX_QUEUE = 256  # commands buffered between the Zenoh thread and the sim loop
 # realtime: a sim further behind the wall clock than this skips the difference (counted as a slip), so its
 # stamps never lag the wall clock by more (a starved process must not make every frame look stale)
 MAX_BEHIND_NS = 50_000_000
@@ -93,39 +92,26 @@ class RobotNode:
         self.session, self.keys, self.sim = session, keys, sim
         self.lockstep_timeout_s = lockstep_timeout_s
         self.stop = threading.Event()
-        self.commands: queue.Queue[bytes] = queue.Queue(MAX_QUEUE)
-        self.overflow = 0
         rt = dict(express=True, priority=zenoh.Priority.REAL_TIME)
         self.world_pub = session.declare_publisher(keys.robot_world, **rt)
-        self.state_pub = session.declare_publisher(keys.robot_state)
         self.truth_pub = session.declare_publisher(keys.robot_truth)
-        self.events_pub = session.declare_publisher(keys.robot_events)
-        self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
-        self.token = session.liveliness().declare_token(keys.liveliness("robot"))
-
-    # Zenoh thread: only enqueue
-    def _on_cmd(self, sample) -> None:
-        try:
-            self.commands.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            self.overflow += 1
+        self.link = RobotLink(session, keys)  # control/cmd in, robot/state + robot/events out, alive/robot
 
     # --- publishing -----------------------------------------------------------------------------
     def _publish_tick(self, sim: Simulation) -> None:
         if sim.steps % TRUTH_EVERY == 0:
             self.truth_pub.put(protocol.pack(sim.truth_message()))
         if sim.steps % STATE_EVERY == 0:
-            self.state_pub.put(protocol.pack(self._state()))
+            self.link.publish_state(self._state())
 
     def _state(self) -> dict:
         msg = self.sim.state_message()
-        if self.overflow:
-            msg["counters"]["rejected_queue_full"] = self.overflow  # commands dropped before validation
+        self.link.add_counters(msg["counters"])  # commands dropped before validation
         return msg
 
     def _flush_events(self) -> None:
         while self.sim.events:
-            self.events_pub.put(protocol.pack(self.sim.events.pop(0)))
+            self.link.publish_event(self.sim.events.pop(0))
 
     def event(self, name: str, detail="") -> None:
         self.sim._event(name, detail)
@@ -133,11 +119,7 @@ class RobotNode:
 
     def _drain(self) -> None:
         """Apply every queued command (validated; rejections counted and reported)."""
-        while True:
-            try:
-                payload = self.commands.get_nowait()
-            except queue.Empty:
-                return
+        for payload in self.link.pending():
             self.sim.receive_command(payload)
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
@@ -163,9 +145,8 @@ class RobotNode:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break
-                try:
-                    payload = self.commands.get(timeout=min(remaining, 0.1))
-                except queue.Empty:
+                payload = self.link.wait(min(remaining, 0.1))
+                if payload is None:
                     continue
                 try:
                     msg = protocol.unpack(payload)
@@ -209,13 +190,14 @@ class RobotNode:
     def spin(self, clock: str) -> None:
         (self.spin_lockstep if clock == Clock.LOCKSTEP else self.spin_realtime)()
         if self.sim.finished:
-            self.state_pub.put(protocol.pack(self._state()))
+            self.link.publish_state(self._state())
             self.event("finished", {"t": self.sim.time_s, "counters": self.sim.counters()})
         else:
             self.event("stopped", "signal")
 
     def close(self) -> None:
-        for ent in (self.token, self.sub, self.world_pub, self.state_pub, self.truth_pub, self.events_pub):
+        self.link.close()
+        for ent in (self.world_pub, self.truth_pub):
             try:
                 ent.undeclare()
             except Exception:  # already gone with the session
