@@ -22,6 +22,7 @@ reports (RealSense: intrinsics and distortion of the stream profile), else None 
 
 from __future__ import annotations
 
+import abc
 import glob
 import os
 import time
@@ -59,18 +60,19 @@ def parse_source(spec: str) -> tuple[str, str]:
     return kind, arg
 
 
-class FrameSource:
+class FrameSource(abc.ABC):
     """Base: ``read()`` -> next :class:`Frame` or None at the end; ``close()``."""
 
     live = True  # a live camera: keep the newest frame only
     camera: CameraIntrinsics | None = None
     size: tuple[int, int] | None = None  # (width, height) [px] when known before the first frame
 
+    @abc.abstractmethod
     def read(self) -> Frame | None:
-        raise NotImplementedError
+        """The next frame (blocking until it is there), or None at the end of a file source."""
 
-    def close(self) -> None:
-        pass
+    def close(self) -> None:  # noqa: B027 -- a source with nothing to release need not override it
+        """Release the device or file."""
 
 
 class _Paced:

@@ -168,3 +168,13 @@ def test_video_source_errors_are_one_line(tmp_path):
     # a camera source without a camera model
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8), np.uint8))
     assert "--camera-info" in _one_line_error(["perception", "--source", f"images:{tmp_path}/*.png"])
+
+
+def test_a_source_must_implement_read():
+    from perception_edge.sources import FrameSource
+
+    class NoRead(FrameSource):
+        pass
+
+    with pytest.raises(TypeError, match="read"):
+        NoRead()
