@@ -20,6 +20,7 @@ already near the border). Cost (19a) plus p * sum delta^2 (Remark 2).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import casadi as ca
@@ -89,7 +90,7 @@ def _cost_terms(tgt_states, V, desired, cfg: ProblemConfig):
     return ca.dot(r, r)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Built:
     """A built problem: the solver plus the index maps the runtime needs to pack and unpack."""
 
@@ -167,6 +168,17 @@ def _sqp_functions(x, P, V, occ, tgt, desired, fov, occ_g, occ_states, gvec, cfg
     return gn, gb, fr, geo
 
 
+def _built(name, x, P, J, g, lbg, ubg, bounds, predicted, occ_points, solver_opts: dict) -> Built:
+    """IPOPT on the NLP min J(x; P) s.t. lbg <= g <= ubg, ``bounds`` = (lbx, ubx, idx_V, idx_occ), and
+    the target's predicted points (the stage matrices ``predicted``) as a function of (x, p): the part of
+    a Built both transcriptions share."""
+    lbx, ubx, idx_V, idx_occ = bounds
+    solver = ca.nlpsol(name, "ipopt", {"x": x, "p": P, "f": J, "g": g}, solver_opts)
+    pred = ca.Function("pred", [x, P], [ca.horzcat(*predicted)])
+    lbg, ubg = np.concatenate(lbg), np.concatenate(ubg)
+    return Built(solver, lbx, ubx, lbg, ubg, occ_points, P.shape[0], idx_V, idx_occ, [], pred)
+
+
 def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dict) -> Built:
     N, M = cfg.horizon, len(occ_points)
     lay = param_layout(N, occ_points)
@@ -207,30 +219,13 @@ def build_fast(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts: dic
         occ_g.append(ca.vertcat(*g[g_first:]))
 
     x = ca.vertcat(ca.vec(V), *[ca.vec(o) for o in occ])
-    lbx, ubx, idx_V, idx_occ = _fast_bounds(cfg, M, x.shape[0])
     gvec = ca.vertcat(*g)
-    nlp = {"x": x, "p": P, "f": J, "g": gvec}
-    solver = ca.nlpsol("mpc_fast", "ipopt", nlp, solver_opts)
-    pred = ca.Function("pred", [x, P], [ca.horzcat(*tgt)])
+    built = _built(
+        "mpc_fast", x, P, J, gvec, lbg, ubg, _fast_bounds(cfg, M, x.shape[0]), tgt, occ_points, solver_opts
+    )
     gn, gb, fr, geo = _sqp_functions(x, P, V, occ, tgt, desired, fov, occ_g, occ_states, gvec, cfg)
-    return Built(
-        solver,
-        lbx,
-        ubx,
-        np.concatenate(lbg),
-        np.concatenate(ubg),
-        occ_points,
-        lay["size"].stop,
-        idx_V,
-        idx_occ,
-        g_blocks,
-        pred,
-        gn,
-        gb,
-        fr,
-        geo,
-        slack_penalty=cfg.slack_penalty,
-        cfg=cfg,
+    return dataclasses.replace(
+        built, idx_g_stage=g_blocks, gn=gn, gb=gb, fr=fr, geo=geo, slack_penalty=cfg.slack_penalty, cfg=cfg
     )
 
 
@@ -315,28 +310,7 @@ def build_reference(cfg: ProblemConfig, occ_points: tuple[int, ...], solver_opts
     parts = [ca.vec(s) for obj in S for s in obj] + [ca.vec(V)]
     parts += [ca.vec(a) for a in lam] + [ca.vec(b) for b in mu] + [ca.vec(o) for o in occ]
     x = ca.vertcat(*parts)
-    lbx, ubx, idx_V, idx_occ = _reference_bounds(cfg, occ_points, x.shape[0])
-    nlp = {"x": x, "p": P, "f": J, "g": ca.vertcat(*g)}
-    solver = ca.nlpsol("mpc_reference", "ipopt", nlp, solver_opts)
-    pred = ca.Function("pred", [x, P], [ca.horzcat(*S[0])])
+    bounds = _reference_bounds(cfg, occ_points, x.shape[0])
+    built = _built("mpc_reference", x, P, J, ca.vertcat(*g), lbg, ubg, bounds, S[0], occ_points, solver_opts)
     idx_states, idx_lam, idx_mu = _reference_indices(N, occ_points)
-    return Built(
-        solver,
-        lbx,
-        ubx,
-        np.concatenate(lbg),
-        np.concatenate(ubg),
-        occ_points,
-        lay["size"].stop,
-        idx_V,
-        idx_occ,
-        [],
-        pred,
-        None,
-        None,
-        None,
-        None,
-        idx_states,
-        idx_lam,
-        idx_mu,
-    )
+    return dataclasses.replace(built, idx_states=idx_states, idx_lam=idx_lam, idx_mu=idx_mu)
