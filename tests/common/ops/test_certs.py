@@ -93,41 +93,25 @@ def test_profiles_share_one_access_control_table():
     assert tables["robot"]["enabled"] is True and tables["robot"]["default_permission"] == "deny"
 
 
-def test_control_certificate_moves_the_robot(pki, robot):
-    base, certs, _ = pki
+@pytest.mark.parametrize(
+    ("issuer", "role", "own_acl", "links", "got"),
+    [
+        # the control certificate moves the robot
+        pytest.param("ours", "control", True, 1, 5, id="control-moves-the-robot"),
+        # authenticated: TLS accepts it; the robot's access control drops its commands
+        pytest.param("ours", "edge", False, 1, 0, id="edge-cannot-command-even-without-its-own-acl"),
+        # a valid certificate whose name is no role gets nothing
+        pytest.param("ours", "intruder", False, 1, 0, id="unknown-name-gets-nothing"),
+        # a certificate from another CA cannot even connect
+        pytest.param("rogue", "control", False, 0, 0, id="another-ca-cannot-connect"),
+    ],
+)
+def test_who_can_command_the_robot(pki, robot, issuer, role, own_acl, links, got):
+    base, certs, rogue = pki
     _, port, received = robot
-    links, got = _send_commands(
-        _attacker_conf(base, certs.directory, "control", port, acl=True), "control", received
-    )
-    assert links == 1 and got == 5
-
-
-def test_edge_certificate_cannot_command_even_without_its_own_acl(pki, robot):
-    base, certs, _ = pki
-    _, port, received = robot
-    links, got = _send_commands(
-        _attacker_conf(base, certs.directory, "edge", port, acl=False), "edge", received
-    )
-    assert links == 1  # authenticated: TLS accepted it; the robot's access control drops its commands
-    assert got == 0
-
-
-def test_valid_certificate_with_unknown_name_gets_nothing(pki, robot):
-    base, certs, _ = pki
-    _, port, received = robot
-    links, got = _send_commands(
-        _attacker_conf(base, certs.directory, "intruder", port, acl=False), "x", received
-    )
-    assert links == 1 and got == 0
-
-
-def test_certificate_from_another_ca_cannot_connect(pki, robot):
-    base, _, rogue = pki
-    _, port, received = robot
-    links, got = _send_commands(
-        _attacker_conf(base, rogue.directory, "control", port, acl=False), "rogue", received
-    )
-    assert links == 0 and got == 0
+    directory = (certs if issuer == "ours" else rogue).directory
+    conf = _attacker_conf(base, directory, role, port, acl=own_acl)
+    assert _send_commands(conf, f"{issuer}-{role}", received) == (links, got)
 
 
 def test_peer_without_certificate_cannot_connect(pki, robot):
