@@ -26,14 +26,17 @@ from common.rig import RigSpec, rig_preset, rig_with_preset
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
 
 
+_D435I = CameraIntrinsics()  # the default camera: RealSense D435i colour, 1280x720
+
+
 @dataclass(frozen=True)
 class CameraSpec:
-    fx: float = 910.4  # [px]
-    fy: float = 910.0  # [px]
-    cx: float = 648.3  # [px]
-    cy: float = 362.5  # [px]
-    width: int = 1280  # [px]
-    height: int = 720  # [px]
+    fx: float = _D435I.fx  # [px]
+    fy: float = _D435I.fy  # [px]
+    cx: float = _D435I.cx  # [px]
+    cy: float = _D435I.cy  # [px]
+    width: int = _D435I.width  # [px]
+    height: int = _D435I.height  # [px]
     rate_hz: float = 30.0  # camera frame rate [Hz]
     # lens distortion, OpenCV model (k1, k2, p1, p2[, k3, ...]) []; the renderer applies it, the edge
     # undistorts the corners; empty or all zero: a pinhole camera

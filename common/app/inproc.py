@@ -106,9 +106,6 @@ class LocalBus:
 
 def run_inproc(opts) -> dict:
     """One lockstep run of ``opts`` (common.app.launch.RunOptions) in this process; returns the summary."""
-    import json
-    from pathlib import Path
-
     from control_host.core import ControlCore
     from control_host.service import ControlNode
     from perception_edge.command import make_pipeline
@@ -166,10 +163,9 @@ def run_inproc(opts) -> dict:
     monitor.close()
     bus.close()
     if opts.summary:
-        from common.app.summary_json import _json_default
+        from common.app.summary_json import write_summary
 
-        Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
-        Path(opts.summary).write_text(json.dumps(summary, indent=1, default=_json_default))
+        write_summary(opts.summary, summary)
     return summary
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import json
 import logging
 import math
 import shlex
@@ -25,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.app.summary_json import _json_default
+from common.app.summary_json import write_summary
 from common.modes import Clock, Controller, Perception
 from common.ops.procs import ProcessGroup, sightline_command
 from common.recording.monitor import RunMonitor
@@ -266,8 +265,7 @@ def run_loop(opts: RunOptions) -> dict:
         monitor.close()
         session.close()
         if opts.summary:
-            Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
-            Path(opts.summary).write_text(json.dumps(summary, indent=1, default=_json_default))
+            write_summary(opts.summary, summary)
     return summary
 
 

@@ -130,12 +130,7 @@ def bag_scenario(reader: BagReader, override: str | None = None):
 
 def recorded_controller(reader: BagReader) -> str:
     """The controller that produced the bag's commands (metadata, else the commands' own field)."""
-    c = reader.info.get("controller")
-    if c:
-        return c
-    for _m, msg in reader.decoded("/control/cmd")[:1]:
-        return str(msg.get("controller", ""))
-    return ""
+    return _info_or_first(reader, "controller", "/control/cmd", "controller")
 
 
 def clock_of(reader: BagReader) -> str:
@@ -156,11 +151,16 @@ def clock_of(reader: BagReader) -> str:
 
 def perception_of(reader: BagReader) -> str:
     """``rendered`` / ``synthetic``: metadata, else the perception/diag messages' ``mode``."""
-    p = reader.info.get("perception")
-    if p:
-        return p
-    for _m, msg in reader.decoded("/perception/diag")[:1]:
-        return str(msg.get("mode", ""))
+    return _info_or_first(reader, "perception", "/perception/diag", "mode")
+
+
+def _info_or_first(reader: BagReader, info_key: str, topic: str, field: str) -> str:
+    """The bag's metadata ``info_key``, else ``field`` of the first message on ``topic``, else ""."""
+    value = reader.info.get(info_key)
+    if value:
+        return value
+    for _m, msg in reader.decoded(topic)[:1]:
+        return str(msg.get(field, ""))
     return ""
 
 
