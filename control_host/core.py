@@ -38,7 +38,8 @@ Same inputs in the same order give the same outputs (``sightline rerun`` relies 
 MPC result a frame sees depends on wall-clock solve time).
 
 Where the pieces live: the parts built from the scenario (builders.py), the frame's measurements
-(measurements.py), the MPC's timing (mpc_schedule.py), the diag record (diag.py).
+(measurements.py), object permanence's poses and unseen tags (permanence.py), the MPC's timing
+(mpc_schedule.py), the diag record (diag.py).
 """
 
 from __future__ import annotations
@@ -54,13 +55,14 @@ from common.rig import mpc_solve_s
 from common.scenario import Scenario
 from common.wire.features import TagRecord
 from control_host.builders import believed_scenario, build_cbf, build_object_map, build_tracker, robot_limits
-from control_host.camera_pose import CameraPose, advance
+from control_host.camera_pose import CameraPose
 from control_host.command_timeline import CommandTimeline
 from control_host.diag import ControlDiag, vec
 from control_host.ibvs import Ibvs
 from control_host.measurements import measure, repeated_ids
 from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
 from control_host.mpc_schedule import MpcSchedule
+from control_host.permanence import FramePoses, occluders_now, target_now
 
 log = logging.getLogger("sightline.control")
 ZERO6 = np.zeros(6)
@@ -103,8 +105,7 @@ class ControlCore:
         self.frame_period_s = 1.0 / scenario.camera.rate_hz
         self.tracker = build_tracker(scenario)
         self.object_map = build_object_map(scenario)
-        self._pose: CameraPose | None = None  # camera pose of the last frame
-        self._pose_is_odometry = False  # the map is anchored in a dead-reckoned frame (no robot/state yet)
+        self.poses = FramePoses(self.object_map)  # the camera pose of each frame (object permanence)
         self.cbf = build_cbf(
             scenario
         )  # filters in hierarchical/ibvs-cbf; gives h_j for the diag in all modes
@@ -185,30 +186,6 @@ class ControlCore:
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
-    def _frame_pose(self, capture_ns: int, given: CameraPose | None, flags: list[str]) -> CameraPose:
-        """The pose the map uses for this frame (see on_frame); re-anchors a dead-reckoned map once a real
-        pose arrives (x_world = R_real R_odo^T (x_odo - p_odo) + p_real)."""
-        last = self._pose
-        if given is not None:
-            if self._pose_is_odometry and last is not None:
-                odo = self._dead_reckon(last, capture_ns)
-                R = given.R_wc @ odo.R_wc.T
-                self.object_map.reanchor(R, given.p_wc - R @ odo.p_wc)
-            self._pose_is_odometry = False
-            pose = given
-        else:  # not a command flag (the command is as valid): the diag says it (camera_pose_stamp_ns -1)
-            if last is None:
-                self._pose_is_odometry = True
-                pose = CameraPose(np.eye(3), np.zeros(3), capture_ns, -1)
-            else:
-                pose = self._dead_reckon(last, capture_ns)
-        self._pose = pose
-        return pose
-
-    def _dead_reckon(self, last: CameraPose, capture_ns: int) -> CameraPose:
-        R, p = advance(last.R_wc, last.p_wc, self._last_twist, (capture_ns - last.t_ns) * 1e-9)
-        return CameraPose(R, p, capture_ns, -1)
-
     def _on_frame(
         self, records: Sequence[TagRecord], capture_ns: int, now_ns: int, camera_pose: CameraPose | None
     ) -> ControlOutput:
@@ -238,7 +215,7 @@ class ControlCore:
         self._last_t = t
 
         # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
-        pose = self._frame_pose(capture_ns, camera_pose, flags)
+        pose = self.poses.pose(capture_ns, camera_pose, self._last_twist)
         for tag_id, eta in meas.items():
             self.object_map.observe(tag_id, eta, pose, t)
         preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
@@ -248,12 +225,15 @@ class ControlCore:
             return self._stop(diag.replace(camera_pose_stamp_ns=int(pose.source_ns), unseen=unseen), flags)
 
         diag = diag.replace(camera_pose_stamp_ns=int(pose.source_ns))
-        target = self._target(meas, preds, unseen, flags)
+        timeout_s = self.est.target_timeout_s
+        target = target_now(self.target_id, meas, preds, self.tracker, timeout_s, unseen, flags)
         if target is None:
             self.mpc_schedule.replan()  # re-plan as soon as the target is back
             return self._stop(diag.replace(unseen=unseen), flags + ["target_lost"])
         target_eta, target_w = target
-        occluders = self._occluders(meas, preds, unseen, t, flags)
+        occluders = occluders_now(
+            self.occluder_ids, meas, preds, self.tracker, self.object_map, t, unseen, flags
+        )
         diag = diag.replace(unseen=unseen)
         # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
         w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
@@ -299,43 +279,6 @@ class ControlCore:
             if result.fallback:
                 flags.append("mpc_fallback")
         return _Nominal(self._v_mpc, 1e3 * result.solve_time_s, result.status, result.iterations)
-
-    def _target(self, meas: dict, preds: dict, unseen: dict, flags: list[str]):
-        """The target's (eta_bar, w) this frame: measured, else the object map's 3D prediction through the
-        current pose (flag target_predicted) up to target_timeout_s; None: lost."""
-        if self.target_id in meas:
-            tr = self.tracker.get(self.target_id)
-            return meas[self.target_id], np.asarray(tr.w, dtype=float)
-        pred = preds.get(self.target_id)
-        unseen[str(self.target_id)] = pred.reason if pred is not None else "out_of_view"
-        if pred is None or pred.age_s > self.est.target_timeout_s:
-            return None
-        flags.append("target_predicted")
-        return pred.eta_bar, pred.w
-
-    def _occluders(self, meas: dict, preds: dict, unseen: dict, t: float, flags: list[str]) -> dict:
-        """{id: (eta_bar, w)} of the occluders to avoid: measured ones with the EKF's w, unseen known ones
-        re-projected by the object map (until its forget rule drops them)."""
-        occluders: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for j in self.occluder_ids:
-            if j in meas:
-                tr = self.tracker.get(j)
-                occluders[j] = (meas[j], np.asarray(tr.w, dtype=float))
-                continue
-            if j not in self.object_map:
-                continue  # never seen
-            pred = preds.get(j)
-            unseen[str(j)] = pred.reason if pred is not None else "out_of_view"
-            why = self.object_map.expired(j, t)
-            if why is not None:
-                self.object_map.forget(j, t, why)
-                self.tracker.forget(j)
-                flags.append(f"occluder_forgotten:{j}")
-                continue
-            if pred is not None:  # None: behind the camera, kept in the map, nothing to avoid now
-                flags.append(f"occluder_predicted:{j}")
-                occluders[j] = (pred.eta_bar, pred.w)  # motion for the CBF: the paper's bound (no w_std)
-        return occluders
 
     def _filter(
         self, v_nom, target_eta, target_w, occluders: dict, w_std: dict, flags: list[str], diag: ControlDiag

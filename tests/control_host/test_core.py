@@ -227,7 +227,7 @@ def test_object_map_anchors_in_the_world_and_reanchors_from_dead_reckoning():
         if hide:
             assert "target_predicted" in out.flags and out.diag.unseen == {"0": "missed"}
             uv, _z, _d = sim.image_truth()
-            pred = core.object_map.predict({}, core._pose, fr.capture_ns * 1e-9, exact=(0,))[0]
+            pred = core.object_map.predict({}, core.poses.last, fr.capture_ns * 1e-9, exact=(0,))[0]
             assert np.abs(pred.eta_bar[:, :2] - uv[0]).max() < 1.0
         sim.set_command(out.twist)
         sim.camera_period_step(on_step)
