@@ -11,6 +11,10 @@ the capture's 10 ms period (:meth:`CameraPoseTrack.wait_for`), so a run does not
 robot's and the edge's messages arrived first; the diag records the state used (``camera_pose_stamp_ns``)
 and ``sightline rerun`` uses that same state.
 
+The pose also carries that state's measured twist and the twist the robot was tracking (zero once its
+watchdog stops it): the executed camera motion the EKF and the CBF's prediction use
+(control_host/executed_twist.py).
+
 When no state is recent enough the core dead-reckons from the last pose with the command it sent
 (:func:`advance`): flagged, never fatal.
 
@@ -41,6 +45,11 @@ class CameraPose:
     p_wc: np.ndarray  # (3,) optical centre in the world [m]
     t_ns: int  # time the pose is for [ns]
     source_ns: int  # stamp of the robot/state it was extrapolated from [ns] (-1: dead-reckoned)
+    # that state's measured camera twist, camera frame [m/s, rad/s] (None: dead-reckoned)
+    twist: np.ndarray | None = None
+    # the twist the robot was tracking at that state [m/s, rad/s]: zero when its watchdog had stopped it
+    # (state "stopping"/"stopped"); None: not reported
+    applied: np.ndarray | None = None
 
     def to_world(self, points_cam: np.ndarray) -> np.ndarray:
         """(N,3) camera-frame points [m] -> world [m]."""
@@ -73,19 +82,27 @@ def advance(R_wc: np.ndarray, p_wc: np.ndarray, twist_cam, dt_s: float) -> tuple
     return R_wc @ _rotation(tw[3:] * dt_s), p_wc + R_wc @ (tw[:3] * dt_s)
 
 
-def pose_from_state(msg: dict) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
-    """(stamp_ns, R_wc, p_wc, camera_twist) from a decoded robot/state message, or None if malformed."""
+def pose_from_state(msg: dict) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """(stamp_ns, R_wc, p_wc, camera_twist, applied) from a decoded robot/state message, or None if
+    malformed. ``applied``: ``applied_twist``, zero unless ``watchdog`` is "ok" (a robot-side stop);
+    None if the state reports neither."""
     try:
         cam = msg["camera"]
         p = np.asarray(cam["p"], dtype=float).reshape(3)
         R = quat_to_matrix(cam["q"])
         twist = np.asarray(msg.get("camera_twist", [0.0] * 6), dtype=float).reshape(6)
         stamp = int(msg["stamp_ns"])
+        applied = msg.get("applied_twist")
+        applied = None if applied is None else np.asarray(applied, dtype=float).reshape(6)
+        watchdog = msg.get("watchdog")
     except Exception:  # malformed state: the caller counts it
         return None
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R)) and np.all(np.isfinite(twist))):
+    if watchdog is not None and watchdog != "ok":
+        applied = np.zeros(6)  # stopping or stopped: the robot brakes whatever was commanded
+    finite = np.all(np.isfinite(p)) and np.all(np.isfinite(R)) and np.all(np.isfinite(twist))
+    if not (finite and (applied is None or np.all(np.isfinite(applied)))):
         return None
-    return stamp, R, p, twist
+    return stamp, R, p, twist, applied
 
 
 class CameraPoseTrack:
@@ -95,7 +112,7 @@ class CameraPoseTrack:
         self.keep_ns = int(keep_s * 1e9)
         self._lock = threading.Condition()
         self._stamps: list[int] = []
-        self._states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
         self.rejected = 0  # malformed or non-finite states
 
     def __len__(self) -> int:
@@ -108,13 +125,13 @@ class CameraPoseTrack:
             with self._lock:
                 self.rejected += 1
             return False
-        stamp, R, p, twist = got
+        stamp, R, p, twist, applied = got
         with self._lock:
             i = bisect.bisect_right(self._stamps, stamp)
             if i > 0 and self._stamps[i - 1] == stamp:
                 return True  # duplicate
             self._stamps.insert(i, stamp)
-            self._states.insert(i, (R, p, twist))
+            self._states.insert(i, (R, p, twist, applied))
             cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.keep_ns)
             if cut:
                 del self._stamps[:cut]
@@ -142,9 +159,9 @@ class CameraPoseTrack:
             if i < 0:
                 return None
             stamp = self._stamps[i]
-            R, p, twist = self._states[i]
+            R, p, twist, applied = self._states[i]
         dt = (int(t_ns) - stamp) * 1e-9
         if dt > MAX_EXTRAPOLATION_S:
             return None
         R_t, p_t = advance(R, p, twist, dt)
-        return CameraPose(R_t, p_t, int(t_ns), stamp)
+        return CameraPose(R_t, p_t, int(t_ns), stamp, twist, applied)

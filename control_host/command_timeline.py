@@ -57,6 +57,25 @@ class CommandTimeline:
         while len(self._a) > 2 and self._a[1] < a - KEEP_S:
             del self._a[0], self._u[0], self._v[0]
 
+    def anchored(self, t_s: float, v_s, u_s=None) -> CommandTimeline:
+        """This model restarted from a measured robot state at ``t_s`` [s]: the twist there is ``v_s``
+        (measured), the robot tracks ``u_s`` (what it reported applying: zero after a watchdog stop;
+        None: the command this model has in effect at t_s), and the commands recorded to take effect
+        after t_s follow as modelled. Only the gap after the state is modelled."""
+        out = CommandTimeline(self.latency_s, self.tau_s, self.step_s)
+        if u_s is None:
+            i = self._piece(t_s)
+            u_s = self._u[i] if i >= 0 else np.zeros(6)
+        out._a = [float(t_s)]
+        out._u = [np.asarray(u_s, dtype=float).reshape(6).copy()]
+        out._v = [np.asarray(v_s, dtype=float).reshape(6).copy()]
+        for a, u in zip(self._a, self._u, strict=True):
+            if a > t_s:
+                out._v.append(out.velocity_at(a))
+                out._a.append(a)
+                out._u.append(u)
+        return out
+
     def _piece(self, t: float) -> int:
         """Index of the piece in effect at t (-1: before the first command)."""
         return bisect.bisect_right(self._a, t) - 1

@@ -4,17 +4,19 @@ Per frame (30 Hz), in this order:
   1. drop stale or out-of-order frames (older than ``estimator.stale_frame_s`` on arrival);
   2. build eta_bar = (u, v, z) per corner from each TagRecord: corners [px] and the depth of each corner
      from the PnP pose (``corner_depths`` of common/wire/features.py with the scenario's tag size) [m];
-  3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame (the
-     commands sent, taking effect ``[rig] command_latency_s`` after they were sent and followed by the
-     velocity loop with tau = 1/gain: command_timeline.py), then correct the tags seen in this frame
-     (their point velocities w). Every detection is also anchored in the world
+  3. EKF (Remark 1): propagate every tracked tag with the twist the camera had since the last frame
+     (measured: the robot/state poses of this and the last frame, executed_twist.py; without them
+     modelled: the commands sent, taking effect ``[rig] command_latency_s`` after they were sent and
+     followed by the velocity loop with tau = 1/gain, command_timeline.py), then correct the tags seen
+     in this frame (their point velocities w). Every detection is also anchored in the world
      frame in the object map (control_host/object_map.py) through the frame's camera pose (robot/state,
      control_host/camera_pose.py; dead-reckoned with V(k-1) when none is given). An unseen tag is the
      map's re-projection through the current pose; an unseen occluder stays until the map's forget rule
      drops it (in view, uncovered, undetected for ``forget_after_frames``; moving: ``moving_keep_s``);
      a lost target is predicted for ``target_timeout_s``, then the output is zero;
   4. delay compensation: the frame is from its capture instant, "now" is later (the edge's latency), the
-     command acts later still. The CBF gets the features predicted (eq. 5, the modelled twist) to
+     command acts later still. The CBF gets the features predicted (eq. 5; the twist model restarted
+     at the frame's robot/state, so only the time after it is modelled) to
      now + command latency; the MPC to the instant its plan is first used (now + the solve time rounded up
      to the next frame + command latency; lockstep: the rig's solve time, Table I by default, and the plan
      is held until then; realtime: the 80th percentile of the recent real solve times);
@@ -58,6 +60,7 @@ from control_host.builders import believed_scenario, build_cbf, build_object_map
 from control_host.camera_pose import CameraPose
 from control_host.command_timeline import CommandTimeline
 from control_host.diag import ControlDiag, vec
+from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist
 from control_host.ibvs import Ibvs
 from control_host.measurements import measure, repeated_ids
 from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
@@ -128,6 +131,7 @@ class ControlCore:
         rig = scenario.rig
         self.command_latency_s = rig.command_latency_s
         self.timeline = CommandTimeline(rig.command_latency_s, 1.0 / scenario.robot.gain)
+        self._executed = self.timeline  # this frame's: restarted at its robot/state (executed_twist.py)
         self.mpc_threaded = mpc_threaded
         # lockstep: the plan of a solve started at t_n exists at t_n + the rig's solve time (Table I);
         # realtime: estimated from the recent real solve times (mpc_schedule.py)
@@ -178,11 +182,21 @@ class ControlCore:
             diag = ControlDiag(capture_ns * 1e-9, int(now_ns), int(capture_ns), self.controller)
             return self._stop(diag, [f"internal_error:{type(exc).__name__}"])
 
-    def _estimate(self, t: float, meas: dict[int, np.ndarray]) -> None:
-        # Remark 1 with the twist the camera really had since the last frame (commands act late and the
-        # velocity loop lags), not the last command
+    def _executed_twist(self, t: float, prev: CameraPose | None, pose: CameraPose) -> tuple[np.ndarray, str]:
+        """The camera's mean twist since the last frame [m/s, rad/s] and where it comes from: measured
+        (the robot/state poses of both frames, executed_twist.py: a watchdog stop or a stalled robot is
+        what it really did), else modelled from the commands sent (command_timeline.py)."""
+        if prev is not None and self._last_t is not None:
+            got = mean_twist(prev, pose)
+            if got is not None:
+                return got, MEASURED
         t_prev = t - self.frame_period_s if self._last_t is None else self._last_t
-        self.tracker.predict_all(t, self.timeline.mean_twist(t_prev, t))
+        return self.timeline.mean_twist(t_prev, t), MODELLED
+
+    def _estimate(self, t: float, meas: dict[int, np.ndarray], twist: np.ndarray) -> None:
+        # Remark 1 with the twist the camera really had since the last frame (commands act late, the
+        # velocity loop lags, the robot may have stopped), not the last command
+        self.tracker.predict_all(t, twist)
         for tag_id, eta in meas.items():
             self.tracker.update(tag_id, eta, t)
 
@@ -205,17 +219,22 @@ class ControlCore:
             return self._stop(diag, flags + ["nonfinite_input"])
         hold, diag = self._repeated_ids(records, meas, flags, diag)
 
-        # Remark 1: propagate with the twist applied over the last period, then correct.
+        # The frame's camera pose (robot/state, or dead-reckoned) and the twist executed since the last.
+        prev = self.poses.last
+        pose = self.poses.pose(capture_ns, camera_pose, self._last_twist)
+        executed, source = self._executed_twist(t, prev, pose)
+        self._executed = executed_timeline(self.timeline, pose)  # predictions past the capture
+        diag = diag.replace(executed_twist=vec(executed), executed_twist_source=source)
+        # Remark 1: propagate with the twist executed over the last period, then correct.
         try:
-            self._estimate(t, meas)
+            self._estimate(t, meas, executed)
         except Exception as exc:  # a diverged filter must not stop the loop: restart it from this frame
             flags.append(f"estimator_reset:{type(exc).__name__}")
             self.tracker = build_tracker(self.scenario)
-            self._estimate(t, meas)
+            self._estimate(t, meas, executed)
         self._last_t = t
 
         # Object permanence: anchor this frame's detections in the world, re-project the unseen tags.
-        pose = self.poses.pose(capture_ns, camera_pose, self._last_twist)
         for tag_id, eta in meas.items():
             self.object_map.observe(tag_id, eta, pose, t)
         preds = self.object_map.predict(meas, pose, t, exact=(self.target_id,))
@@ -343,7 +362,7 @@ class ControlCore:
         ids = list(occluders)
         eta = np.vstack([target_eta] + [occluders[j][0] for j in ids])
         w = np.vstack([target_w] + [occluders[j][1] for j in ids])
-        ahead = self.timeline.predict(eta, w, t0, t1, self.intrinsics)
+        ahead = self._executed.predict(eta, w, t0, t1, self.intrinsics)
         out = {j: (ahead[4 * (k + 1) : 4 * (k + 2)], occluders[j][1]) for k, j in enumerate(ids)}
         return ahead[:4], out
 

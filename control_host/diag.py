@@ -36,6 +36,8 @@ class ControlDiag:
     seen: tuple[int, ...] | None = None  # tag ids measured in the frame (None: dropped before that)
     duplicate_ids: tuple[int, ...] | None = None  # scenario ids reported twice (None: none)
     camera_pose_stamp_ns: int | None = None  # robot/state stamp of the pose used [ns]; -1: dead-reckoned
+    executed_twist: tuple[float, ...] | None = None  # camera twist the EKF was propagated with [m/s, rad/s]
+    executed_twist_source: str | None = None  # measured (robot/state poses) | modelled (commands sent)
     unseen: Mapping[str, str] | None = None  # {tag id: covered_by:<id> | out_of_view | missed}
     known: tuple[int, ...] | None = None  # ids in the object map
     latency_ms: float | None = None  # now - capture [ms]

@@ -1,0 +1,57 @@
+"""The camera twist the robot really executed: measured from robot/state where there is one, modelled else.
+
+The EKF (Remark 1) propagates every tracked point with the camera twist V over each frame interval, and
+the CBF and MPC act on features predicted with the twist of the interval after the capture (eq. 5). Any
+error in that V becomes object velocity in the EKF (w_hat absorbs d eta/dt - J V), which the estimated
+velocity model of the CBF then trusts as known motion. The command timeline (command_timeline.py) models
+V from the commands sent (latency, then the velocity loop's lag); it cannot know that the robot's
+watchdog stopped it, that it lagged, or that its process lost the CPU. So where robot/state gives the
+camera's pose at both ends of an interval, :func:`mean_twist` is the measured mean twist over it, in the
+camera frame at its start (x_world = R_wc x_cam + p_wc, the body-frame convention of ``advance``):
+
+    v = R_0^T (p_1 - p_0) / T,     omega = log(R_0^T R_1) / T      # [m/s], [rad/s], T = t_1 - t_0 [s]
+
+(exact for the displacement; a stop shows up as zero, a stalled simulation as the motion it really did).
+:func:`executed_timeline` restarts the command model from the last measured state before the capture
+(its measured twist, the twist the robot reported tracking -- zero once its watchdog tripped), so only
+the gap after that state (<= one 10 ms state period, plus the prediction horizon) is modelled.
+Without a measured pose (dead-reckoned, ``source_ns`` -1) both fall back to the command timeline.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from control_host.camera_pose import CameraPose
+from control_host.command_timeline import CommandTimeline
+
+MODELLED, MEASURED = "modelled", "measured"
+
+
+def measured(pose: CameraPose | None) -> bool:
+    """The pose comes from a robot/state (not dead-reckoned) and carries that state's twist."""
+    return pose is not None and pose.source_ns >= 0 and pose.twist is not None
+
+
+def mean_twist(pose_0: CameraPose | None, pose_1: CameraPose | None) -> np.ndarray | None:
+    """Mean camera twist (6,) [m/s, rad/s] from pose_0 to pose_1 (both measured, t_1 > t_0), in the
+    camera frame of pose_0; None if either is not measured, the interval is empty or not finite."""
+    if not (measured(pose_0) and measured(pose_1)):
+        return None
+    dt = (pose_1.t_ns - pose_0.t_ns) * 1e-9  # [s]
+    if dt <= 0.0:
+        return None
+    v = pose_0.R_wc.T @ (pose_1.p_wc - pose_0.p_wc) / dt
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(pose_0.R_wc.T @ pose_1.R_wc))
+    out = np.r_[v, rvec.reshape(3) / dt]
+    return out if np.all(np.isfinite(out)) else None
+
+
+def executed_timeline(timeline: CommandTimeline, pose: CameraPose | None) -> CommandTimeline:
+    """The twist model for predictions past this frame's capture: restarted at the measured state the
+    pose came from (``pose.source_ns``) with its measured and applied twist; the timeline itself if the
+    pose is not measured."""
+    if not measured(pose):
+        return timeline
+    return timeline.anchored(pose.source_ns * 1e-9, pose.twist, pose.applied)
