@@ -68,7 +68,7 @@ def test_apply_sets(reader):
 
 
 def test_replay_into_a_live_control_service_answers_as_the_offline_rerun(reader, tmp_path):
-    """`sightline replay` of the bag's feature frames into a live `sightline control` (separate process,
+    """`sightline replay` of the bag's feature frames and robot states into a live `sightline control` (separate process,
     lockstep clock, real Zenoh, ``ibvs-cbf``: no MPC to build, so it starts fast) answers every frame with
     exactly the command the offline rerun computes for it."""
     import os
@@ -110,7 +110,13 @@ def test_replay_into_a_live_control_service_answers_as_the_offline_rerun(reader,
         ):
             assert proc.poll() is None, proc.stderr.read().decode()
         rp = Replayer(
-            session, reader, rate=0, duration_s=WINDOW_S, keys=[keys.perception_features], retime=False
+            session,
+            reader,
+            rate=0,
+            duration_s=WINDOW_S,
+            # the robot's states too: the core propagates its EKF with the twist they measure
+            keys=[keys.perception_features, keys.robot_state],
+            retime=False,
         )
         assert rp.wait_for_subscribers(10.0)
         stats = rp.run()
