@@ -35,7 +35,11 @@ from control_host.camera_pose import CameraPoseTrack
 from control_host.core import ControlCore
 
 log = logging.getLogger("sightline.control")
-STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]
+# lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]. The EKF is propagated with
+# the twist measured between the states of consecutive frames, so a state that misses this wait changes the
+# run (not only the object map's anchor): long enough for a loaded machine, and the robot (which published
+# that state before the frame's world) is waiting for our answer meanwhile anyway
+STATE_WAIT_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
