@@ -9,20 +9,13 @@ Relaxed distance (23), with alpha and beta on the unit simplices and theta = Gam
 
 How it is solved exactly (a support/active-set method of our own around quadprog, chosen by measurement
 over quadprog and OSQP, see docs/benchmarks.md ``## cbf``): for a fixed support S of alpha and T of beta
-the KKT system reduces,
-after eliminating the multipliers, to one 2x2 SPD system in theta,
-
-    (I + Sigma_S / delta1 + Sigma_T / delta2) theta = c_S - c_T,
-
-with c_S, Sigma_S the centroid and scatter matrix sum_{i in S} (eta_i - c_S)(eta_i - c_S)^T of the support
-points. Then alpha_i = 1/|S| - (eta_0^i - c_S).theta / delta1 and beta_l = 1/|T| + (eta_j^l - c_T).theta /
-delta2; evaluated off the support these formulas are minus the scaled multipliers of alpha_i >= 0, so the
-KKT conditions are simply "formula >= 0 on the support and <= 0 off it". Supports come from last
-frame (warm: checked exactly, all occluders in one vectorised pass; if they moved, semismooth Newton steps
-on theta: new supports = supports of the simplex projections of -Gamma^T theta / delta1 and
-Lambda^T theta / delta2) or, cold, from one quadprog solve (dense Goldfarb-Idnani), then verified by the
-same exact KKT test; Newton with backtracking on the concave 2-D dual is the last resort. Two steps of
-iterative refinement give a relative KKT residual ~1e-13 (:func:`kkt_residual`).
+the KKT system reduces to one 2x2 SPD system in theta (:mod:`common.support_kkt`, the one implementation
+of it, shared with the compiled CBF kernel), whose weight formulas also give the exact KKT check.
+Supports come from theta0 (warm, e.g. last frame: semismooth Newton steps on theta, new supports =
+supports of the simplex projections of -Gamma^T theta / delta1 and Lambda^T theta / delta2) or, cold,
+from one quadprog solve (dense Goldfarb-Idnani), then verified by the exact KKT test; Newton with
+backtracking on the concave 2-D dual is the last resort. Two steps of iterative refinement give a
+relative KKT residual ~1e-13 (:func:`kkt_residual`).
 
 Gradient (Danskin): the feasible set does not depend on eta and the minimiser is unique, so h_tilde is
 continuously differentiable with d h/d eta_0^i = 2 alpha_i theta and d h/d eta_j^l = -2 beta_l theta, even
@@ -38,9 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import InvalidArgumentError
+from common.support_kkt import support_system
 from common.validation import as_array, positive
 
-KKT_TOL = 1e-9  # accepted KKT violation of the support formulas (dimensionless weights)
 MAX_NEWTON = 30
 
 
@@ -60,32 +53,15 @@ class RelaxedDistance:
 
 
 def _support_solve(p0, p1, s, t, d1, d2):
-    """Solve the support-restricted KKT system for M problems at once.
-
-    p0 (N0,2) target, p1 (M,Nj,2) occluders (centred coordinates), s (M,N0), t (M,Nj) 0/1 supports.
-    Returns theta (M,2) and the unclipped weight formulas a (M,N0), b (M,Nj).
-    """
-    ns = s.sum(axis=1)
-    nt = t.sum(axis=1)
-    cs = (s @ p0) / ns[:, None]
-    ct = np.einsum("ml,mlk->mk", t, p1) / nt[:, None]
-    r0 = p0[None, :, :] - cs[:, None, :]  # (M,N0,2)
-    r1 = p1 - ct[:, None, :]
-    w0 = s / d1
-    w1 = t / d2
-    sxx = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 0] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 0] ** 2)
-    syy = 1.0 + np.einsum("mi,mi->m", w0, r0[:, :, 1] ** 2) + np.einsum("ml,ml->m", w1, r1[:, :, 1] ** 2)
-    sxy = np.einsum("mi,mi->m", w0, r0[:, :, 0] * r0[:, :, 1]) + np.einsum(
-        "ml,ml->m", w1, r1[:, :, 0] * r1[:, :, 1]
-    )
-    rhs = cs - ct
-    det = sxx * syy - sxy * sxy
-    theta = np.empty_like(rhs)
-    theta[:, 0] = (syy * rhs[:, 0] - sxy * rhs[:, 1]) / det
-    theta[:, 1] = (sxx * rhs[:, 1] - sxy * rhs[:, 0]) / det
-    a = 1.0 / ns[:, None] - np.einsum("mik,mk->mi", r0, theta) / d1
-    b = 1.0 / nt[:, None] + np.einsum("mlk,mk->ml", r1, theta) / d2
-    return theta, a, b
+    """:func:`common.support_kkt.support_system` for M problems: p0 (N0,2) target, p1 (M,Nj,2) occluders
+    (centred), s (M,N0), t (M,Nj) 0/1 supports. Returns sol (M, 3+N0+Nj) = (theta, h_tilde, alpha, beta),
+    theta always, the rest where ok (M,) bool: the supports pass the KKT check."""
+    m = p1.shape[0]
+    sol = np.zeros((m, 3 + p0.shape[0] + p1.shape[1]))
+    ok = np.zeros(m, dtype=bool)
+    for k in range(m):
+        ok[k] = support_system(p0, p1[k], s[k], t[k], d1, d2, sol[k])
+    return sol, ok
 
 
 def _refine(p0, p1, s, t, alpha, beta, d1, d2):
@@ -151,12 +127,6 @@ def _simplex_project(y: np.ndarray) -> np.ndarray:
     return np.maximum(y - tau[:, None], 0.0)
 
 
-def _violation(s, t, a, b) -> np.ndarray:
-    va = np.max(np.where(s > 0, -a, a), axis=1)
-    vb = np.max(np.where(t > 0, -b, b), axis=1)
-    return np.maximum(va, vb)
-
-
 def _dual(p0, p1, theta, d1, d2):
     """Dual function g(theta) of (23) (concave, C1; max g = h_tilde) and the inner minimisers.
 
@@ -190,6 +160,13 @@ def _quadprog_support(p0, p1, d1, d2):
     return (x[:n0] > 1e-9).astype(float), (x[n0:] > 1e-9).astype(float)
 
 
+def _store(out, k, s, t, sol) -> None:
+    """Record supports s, t and their support solution sol (theta, h_tilde, alpha, beta) for problems k."""
+    n0 = s.shape[-1]
+    out["s"][k], out["t"][k], out["th"][k] = s, t, sol[..., :2]
+    out["a"][k], out["b"][k] = sol[..., 3 : 3 + n0], sol[..., 3 + n0 :]
+
+
 def _newton(p0, p1, theta, d1, d2, max_iter, out, todo):
     """Semismooth Newton on the concave dual g (backtracking ascent, so it cannot cycle) for the
     problems in ``todo`` (bool mask); writes converged supports/solutions into ``out``; returns done."""
@@ -202,23 +179,15 @@ def _newton(p0, p1, theta, d1, d2, max_iter, out, todo):
     for _ in range(max_iter):
         s = (al > 0.0).astype(float)
         t = (be > 0.0).astype(float)
-        th_hat, a, b = _support_solve(p0, q1, s, t, d1, d2)
-        v = _violation(s, t, a, b)
-        new = (v <= KKT_TOL) & ~done
+        sol, ok = _support_solve(p0, q1, s, t, d1, d2)
+        new = ok & ~done
         if new.any():
-            k = idx[new]
-            out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = (
-                s[new],
-                t[new],
-                th_hat[new],
-                a[new],
-                b[new],
-            )
-            out["viol"][k] = v[new]
+            _store(out, idx[new], s[new], t[new], sol[new])
+            out["ok"][idx[new]] = True
             done |= new
         if done.all():
             break
-        d = th_hat - theta
+        d = sol[:, :2] - theta
         slope = 2.0 * np.einsum("mk,mk->m", gam - theta, d)
         tau = np.ones(m)
         pending = ~done
@@ -240,10 +209,10 @@ def _quadprog_route(p0, p1, d1, d2, out, todo):
     """Supports from quadprog, then the exact support solve; returns which passed the KKT check."""
     for k in np.flatnonzero(todo):
         s, t = _quadprog_support(p0, p1[k], d1, d2)
-        th, a, b = _support_solve(p0, p1[k : k + 1], s[None], t[None], d1, d2)
-        out["s"][k], out["t"][k], out["th"][k], out["a"][k], out["b"][k] = s, t, th[0], a[0], b[0]
-        out["viol"][k] = _violation(s[None], t[None], a, b)[0]
-    return todo & (out["viol"] <= KKT_TOL)
+        sol, ok = _support_solve(p0, p1[k : k + 1], s[None], t[None], d1, d2)
+        _store(out, k, s, t, sol[0])
+        out["ok"][k] = ok[0]
+    return todo & out["ok"]
 
 
 def solve_relaxed_batch(
@@ -256,7 +225,7 @@ def solve_relaxed_batch(
     supports from one quadprog solve, checked by the exact support KKT test, and Newton (up to
     MAX_NEWTON steps) from there if that check fails. refine: iterative-refinement steps (relative KKT
     residual ~1e-13 after 2). target (N0,2) [px]; occluders (M,Nj,2) [px].
-    Returns (value (M,), alpha, beta, theta (M,2), s, t, violation (M,), cold (M,) bool).
+    Returns (value (M,), alpha, beta, theta (M,2), s, t, cold (M,) bool: not solved from theta0).
     """
     target = as_array(target, "target", (None, 2))
     occluders = as_array(occluders, "occluders", (None, None, 2))
@@ -275,7 +244,7 @@ def solve_relaxed_batch(
         "th": np.zeros((m, 2)),
         "a": np.zeros((m, n0)),
         "b": np.zeros((m, n1)),
-        "viol": np.full(m, np.inf),
+        "ok": np.zeros(m, dtype=bool),
     }
     every = np.ones(m, dtype=bool)
     done = np.zeros(m, dtype=bool)
@@ -286,9 +255,7 @@ def solve_relaxed_batch(
         done |= _quadprog_route(p0, p1, delta1, delta2, out, cold)
     if not done.all():
         _newton(p0, p1, out["th"], delta1, delta2, MAX_NEWTON, out, ~done)
-    s_out, t_out, a_out, b_out, viol = out["s"], out["t"], out["a"], out["b"], out["viol"]
-    alpha = np.where(s_out > 0, np.maximum(a_out, 0.0), 0.0)
-    beta = np.where(t_out > 0, np.maximum(b_out, 0.0), 0.0)
+    s_out, t_out, alpha, beta, theta = out["s"], out["t"], out["a"], out["b"], out["th"]
     for _ in range(refine):
         alpha, beta, theta = _refine(p0, p1, s_out, t_out, alpha, beta, delta1, delta2)
     value = (
@@ -296,7 +263,7 @@ def solve_relaxed_batch(
         + delta1 * np.einsum("mi,mi->m", alpha, alpha)
         + delta2 * np.einsum("ml,ml->m", beta, beta)
     )
-    return value, alpha, beta, theta, s_out, t_out, viol, cold
+    return value, alpha, beta, theta, s_out, t_out, cold
 
 
 def _check_relaxed_args(target, occluder, delta1, delta2):
@@ -334,7 +301,7 @@ def kkt_residual(target, occluder, alpha, beta, delta1: float, delta2: float) ->
 def relaxed_distance(target, occluder, delta1: float = 0.1, delta2: float = 0.1) -> RelaxedDistance:
     """h_tilde of eq. (23) with the closed-form (Danskin) gradient. target (N0,2), occluder (Nj,2) [px]."""
     p0, p1, d1, d2 = _check_relaxed_args(target, occluder, delta1, delta2)
-    value, alpha, beta, theta, s, t, _, _ = solve_relaxed_batch(p0, p1[None], d1, d2)
+    value, alpha, beta, theta, s, t, _ = solve_relaxed_batch(p0, p1[None], d1, d2)
     alpha, beta, theta = alpha[0], beta[0], theta[0]
     return RelaxedDistance(
         value=float(value[0]),

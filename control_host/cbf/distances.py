@@ -1,8 +1,9 @@
 """Relaxed distances (23) of every (target, occluder) pair for one filter step (control_host/cbf/filter.py).
 
-The compiled support check / search of control_host/cbf/kernel.py when the point counts match; the numpy
-reference (warm supports checked in one vectorised pass, semismooth Newton, control_host/cbf/support.py)
-and cold quadprog supports (common/relaxed_distance.py) otherwise, and for pairs the kernel could not solve.
+The compiled support check / search of control_host/cbf/kernel.py when the point counts match; else (the
+reference path, use_kernel False, and pairs the kernel could not solve) last frame's supports checked by the
+same support KKT system (common/support_kkt.py) and the reference solver common/relaxed_distance.py
+(semismooth Newton from the failed check's theta, cold quadprog supports).
 Warm starts (supports, theta) are kept per occluder id and dropped when it leaves the view.
 """
 
@@ -13,8 +14,8 @@ from collections.abc import Mapping
 import numpy as np
 
 from common.relaxed_distance import solve_relaxed_batch
+from common.support_kkt import support_system
 from control_host.cbf import kernel as cbf_kernel
-from control_host.cbf.support import check_supports_stacked, projected_supports_stacked
 
 
 class RelaxedDistances:
@@ -23,7 +24,7 @@ class RelaxedDistances:
 
     def _distances(self, allp, tgt, n0, m, n, ids, key, sol) -> None:
         """sol[k] = (theta, h_tilde, alpha, beta, how) of every pair: the compiled support check / search
-        when use_kernel (equal point counts), else (and for pairs it could not solve) common.geometry."""
+        when use_kernel (equal point counts), else (and for pairs it could not solve) the reference path."""
         K = cbf_kernel
         pts = allp[n0:].reshape(m, n, 3)
         if self.use_kernel and n == n0:
@@ -43,7 +44,7 @@ class RelaxedDistances:
                 self._resolve_pairs(tgt, pts, ids, sol)
             return
         if n == n0:
-            theta, w, value = self._distances_vec(tgt, pts, ids)
+            theta, w, value = self._distances_ref(tgt, pts, ids)
         else:
             j = ids[0]
             val, al, be, th, *_ = solve_relaxed_batch(tgt[:, :2], pts[:, :, :2], self.params.delta1,
@@ -57,51 +58,40 @@ class RelaxedDistances:
         sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = w[:, 0], w[:, 1]
         sol[:, -1] = 1.0
 
-    def _distances_vec(self, tgt, pts, ids):
-        """The numpy reference of the compiled kernel's distances: relaxed distances with warm supports checked in one
-        vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
+    def _distances_ref(self, tgt, pts, ids):
+        """The reference path's distances (use_kernel False): last frame's supports checked exactly
+        (common.support_kkt.support_system), the rest solved by solve_relaxed_batch, from the theta of
+        the failed check (semismooth Newton) or cold. -> theta (M,2), w (M,2,N), value (M,)."""
         p = self.params
         m, n = pts.shape[0], pts.shape[1]
-        stacked = np.empty((m, 2, n, 2))
-        stacked[:, 0] = tgt[:, :2]
-        stacked[:, 1] = pts[:, :, :2]
-        warm = [self._support.get(j) for j in ids]
-        if all(x is not None and x.shape == (2, n) for x in warm):
-            mask = np.array(warm)
-            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
-            self._newton_supports(stacked, ids, mask, theta, w, value, ok)
-        else:
-            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
-            ok = np.zeros(m, dtype=bool)
-        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
+        p0 = np.ascontiguousarray(tgt[:, :2])
+        p1 = np.ascontiguousarray(pts[:, :, :2])
+        theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
+        ok, tried = np.zeros(m, dtype=bool), np.zeros(m, dtype=bool)
+        row = np.empty(3 + 2 * n)
+        for k, j in enumerate(ids):
+            sup = self._support.get(j)
+            if sup is None or sup.shape != (2, n):
+                continue
+            tried[k] = True
+            ok[k] = support_system(p0, p1[k], sup[0], sup[1], p.delta1, p.delta2, row)
+            theta[k], value[k], w[k, 0], w[k, 1] = row[:2], row[2], row[3 : 3 + n], row[3 + n :]
+        moved = np.flatnonzero(tried & ~ok)  # warm supports failed: Newton from their theta
+        if moved.size:
+            self._solve_into(p0, p1, ids, moved, theta[moved], theta, w, value)
+        cold = np.flatnonzero(~tried)
+        if cold.size:
+            self._solve_into(p0, p1, ids, cold, None, theta, w, value)
         return theta, w, value
 
-    def _newton_supports(self, stacked, ids, mask, theta, w, value, ok) -> None:
-        """Pairs whose warm supports moved (ok False): two semismooth Newton steps from the new theta
-        (local, no line search), in place; pairs that then pass keep their new supports."""
+    def _solve_into(self, p0, p1, ids, rows, theta0, theta, w, value) -> None:
+        """solve_relaxed_batch for pairs ``rows`` (from theta0, or cold), in place; their supports kept."""
         p = self.params
-        moved = ~ok
-        for _ in range(2):
-            if ok.all():
-                break
-            bad = np.flatnonzero(~ok)
-            mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
-            th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
-            theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-        for k in np.flatnonzero(moved & ok):
-            self._support[ids[k]] = mask[k]
-
-    def _cold_supports(self, tgt, pts, ids, theta, w, value, ok) -> None:
-        """New occluders or a jump (ok still False): cold solve with quadprog supports, in place."""
-        if ok.all():
-            return
-        p = self.params
-        bad = np.flatnonzero(~ok)
-        val, al, be, th, s, t, *_ = solve_relaxed_batch(
-            tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
+        val, al, be, th, s, t, _ = solve_relaxed_batch(
+            p0, p1[rows], p.delta1, p.delta2, theta0=theta0, refine=1
         )
-        theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
-        for k, b in enumerate(bad):
+        theta[rows], w[rows, 0], w[rows, 1], value[rows] = th, al, be, val
+        for k, b in enumerate(rows):
             self._support[ids[b]] = np.stack((s[k], t[k]))
 
     def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
@@ -113,12 +103,13 @@ class RelaxedDistances:
 
     def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
         """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
-        degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
-        the new supports are stored as the plain path does."""
+        degenerate geometry): cold solve (common.relaxed_distance.solve_relaxed_batch), written back into
+        sol; the new supports are stored as the reference path does."""
         n, n0 = pts.shape[1], tgt.shape[0]
         theta, value = sol[:, :2].copy(), sol[:, 2].copy()
         w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
-        self._cold_supports(tgt, pts, ids, theta, w, value, sol[:, 3 + n0 + n] > 0.0)
+        bad = np.flatnonzero(sol[:, 3 + n0 + n] == 0.0)
+        self._solve_into(tgt[:, :2], pts[:, :, :2], ids, bad, None, theta, w, value)
         sol[:, :2] = theta
         sol[:, 2] = value
         sol[:, 3 : 3 + n0] = w[:, 0]

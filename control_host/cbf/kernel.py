@@ -1,10 +1,12 @@
 """Compiled hot path of one CBF filter step (numba): relaxed distances from warm supports and the rows of (37).
 
 Why compiled: at M = 3 a filter step is ~130 tiny numpy and Python operations of ~1 us each, while the
-arithmetic is a few thousand flops. numba (LLVM) turns the per-pair support check of the relaxed QP (23),
-the Danskin gradient, psi_0 / psi_1 of (33) and the margin Delta_j of Remark 6 into one loop nest called
-once per step. The plain-numpy path in control_host/cbf/filter.py computes the same numbers (tests/control_host/cbf/test_filter.py
-checks they agree to 1e-9) and remains the one used when numba is missing or a support moved.
+arithmetic is a few thousand flops. numba (LLVM) turns the per-pair support check of the relaxed QP (23)
+(common/support_kkt.py, the one implementation of its support KKT system, shared with the reference
+solver common/relaxed_distance.py), the Danskin gradient, psi_0 / psi_1 of (33) and the margin Delta_j of
+Remark 6 into a few loop nests called once per step. The reference path (CbfFilter.use_kernel False:
+relaxed distances by common/relaxed_distance.py) gives the same numbers
+(tests/control_host/cbf/test_kernel.py checks they agree to 1e-9) and solves the pairs the kernel could not.
 
 Layout (all float64, C-contiguous; written in place, nothing allocated per call):
     allp  (P,3)        target points then occluder points, (u [px], v [px], z [m]), P = N0 + M N
@@ -28,122 +30,9 @@ import math
 
 import numpy as np
 
-from common.relaxed_distance import KKT_TOL  # the plain path's acceptance of the support formulas
+from common.support_kkt import NUMBA, compiled, stacked_supports
 from control_host.cbf import margin as cbf_margin
 from control_host.cbf.margin import DELTA, LHS, NORM, OUT_COLS, PSI0, PSI1, RHS, ROBUST, ROW, H  # noqa: F401
-
-try:  # numba is a declared dependency; the numpy path stays usable without it (and is the reference)
-    from numba import njit
-except ImportError:  # pragma: no cover - exercised only where numba cannot be installed
-    njit = None
-
-SEARCH_MAX_POINTS = 5  # exhaustive support search up to this many points per set (31 x 31 systems)
-
-
-def _pair(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
-    """Support system of pair k for supports sa (N0,), sb (N,) (0/1): centroids c_S, c_T,
-    A = I + Sigma_S / d1 + Sigma_T / d2, theta = A^-1 (c_S - c_T), the weight formulas
-    alpha_i = 1/|S| - (eta_0^i - c_S).theta / d1, beta_l = 1/|T| + (eta_j^l - c_T).theta / d2, written to
-    sol[k]; returns whether they satisfy the KKT conditions of (23) exactly (then sol[k] is its unique
-    solution). Same formulas as control_host.cbf.support.check_supports_stacked."""
-    i1, i2 = 1.0 / d1, 1.0 / d2
-    ns = nt = 0.0
-    sx = sy = tx = ty = 0.0
-    for i in range(n0):
-        if sa[i] > 0.0:
-            ns += 1.0
-            sx += allp[i, 0]
-            sy += allp[i, 1]
-    for l in range(n):
-        if sb[l] > 0.0:
-            nt += 1.0
-            tx += allp[lo + l, 0]
-            ty += allp[lo + l, 1]
-    if ns == 0.0 or nt == 0.0:
-        return False
-    sx /= ns
-    sy /= ns
-    tx /= nt
-    ty /= nt
-    axx = ayy = 1.0
-    axy = 0.0
-    for i in range(n0):
-        if sa[i] > 0.0:
-            rx, ry = allp[i, 0] - sx, allp[i, 1] - sy
-            axx += rx * rx * i1
-            axy += rx * ry * i1
-            ayy += ry * ry * i1
-    for l in range(n):
-        if sb[l] > 0.0:
-            rx, ry = allp[lo + l, 0] - tx, allp[lo + l, 1] - ty
-            axx += rx * rx * i2
-            axy += rx * ry * i2
-            ayy += ry * ry * i2
-    bx, by = sx - tx, sy - ty
-    det = axx * ayy - axy * axy
-    thx = (ayy * bx - axy * by) / det
-    thy = (axx * by - axy * bx) / det
-    a0, b0 = 1.0 / ns, 1.0 / nt
-    for i in range(n0):  # early exit: most candidate supports of the exhaustive search fail here
-        f = a0 - ((allp[i, 0] - sx) * thx + (allp[i, 1] - sy) * thy) * i1
-        if sa[i] > 0.0:
-            if not f >= -KKT_TOL:
-                return False
-            sol[k, 3 + i] = f if f > 0.0 else 0.0
-        else:
-            if not f <= KKT_TOL:
-                return False
-            sol[k, 3 + i] = 0.0
-    for l in range(n):
-        f = b0 + ((allp[lo + l, 0] - tx) * thx + (allp[lo + l, 1] - ty) * thy) * i2
-        if sb[l] > 0.0:
-            if not f >= -KKT_TOL:
-                return False
-            sol[k, 3 + n0 + l] = f if f > 0.0 else 0.0
-        else:
-            if not f <= KKT_TOL:
-                return False
-            sol[k, 3 + n0 + l] = 0.0
-    sol[k, 0] = thx
-    sol[k, 1] = thy
-    sol[k, 2] = bx * thx + by * thy + d1 / ns + d2 / nt  # dual identity, exact at the support solution
-    return True
-
-
-def _search(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
-    """Exhaustive support search for pair k: every nonempty (S, T) until one passes the KKT check
-    (the QP (23) is strictly convex, so the supports passing it give its unique solution). Cost
-    (2^N0 - 1)(2^N - 1) support systems at most (225 for two tags); sa, sb hold the winner."""
-    for ms in range(1, 1 << n0):
-        for i in range(n0):
-            sa[i] = 1.0 if (ms >> i) & 1 else 0.0
-        for mt in range(1, 1 << n):
-            for l in range(n):
-                sb[l] = 1.0 if (mt >> l) & 1 else 0.0
-            if _pair(allp, n0, lo, n, sa, sb, d1, d2, sol, k):
-                return True
-    return False
-
-
-def _supports(allp, n0, m, n, sup, have, d1, d2, sol):
-    """Relaxed distance (23) of every pair: last frame's supports (have) checked exactly, else (or if they
-    moved) the exhaustive search when N0, N <= SEARCH_MAX_POINTS. sol[k, -1] = 1 (warm supports held),
-    2 (new supports in sup[k]) or 0 (not solved: the caller re-solves). Returns the count of 0s."""
-    bad = 0
-    for k in range(m):
-        lo = n0 + k * n
-        if have and _pair(allp, n0, lo, n, sup[k, 0], sup[k, 1], d1, d2, sol, k):
-            sol[k, 3 + n0 + n] = 1.0
-        elif (
-            n0 <= SEARCH_MAX_POINTS
-            and n <= SEARCH_MAX_POINTS
-            and _search(allp, n0, lo, n, sup[k, 0], sup[k, 1], d1, d2, sol, k)
-        ):
-            sol[k, 3 + n0 + n] = 2.0
-        else:
-            sol[k, 3 + n0 + n] = 0.0
-            bad += 1
-    return bad
 
 
 def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
@@ -296,33 +185,12 @@ def _screen(m, v_nom, out, lim_rows, lim, closed_form, feas_tol, vout):
     return 1, k
 
 
-def _pair_solve(allp, n0, m, n, sup, sol):
-    """Relaxed distance (23) of every pair by the support check / exhaustive search; True if all solved."""
-    return _supports(allp, n0, m, n, sup, True, 0.1, 0.1, sol) == 0
+_in_limits = compiled(_in_limits)
+_rows = compiled(_rows)
+_valid = compiled(_valid)
+_screen = compiled(_screen)
 
-
-def _compile(fn):
-    """njit with numba's on-disk cache; without it where no cache directory is writable (a read-only
-    install without NUMBA_CACHE_DIR): then each process compiles once, ~3 s, in warm_up()).
-    numba's cache does not notice a change of a callee in another file: compiled functions here call
-    only functions of this file (the margins live wholly in control_host/cbf/margin.py)."""
-    try:
-        return njit(cache=True)(fn)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return njit(fn)
-
-
-if njit is not None:
-    _in_limits = _compile(_in_limits)
-    _pair = _compile(_pair)
-    _search = _compile(_search)
-    _supports = _compile(_supports)
-    _rows = _compile(_rows)
-    _valid = _compile(_valid)
-    _screen = _compile(_screen)
-    _pair_solve = _compile(_pair_solve)
-
-AVAILABLE = njit is not None
+AVAILABLE = NUMBA
 _warm = False
 
 
@@ -342,18 +210,22 @@ def warm_up() -> None:
     sol, jac, out, vout = np.empty((1, 8)), np.empty((4, 15)), np.empty((1, OUT_COLS)), np.empty(6)
     pt = np.empty((4, cbf_margin.PT_COLS))
     flags = np.array([1e3, 1.0, 1e-9, 1.0])
-    _supports(allp, 2, 1, 2, sup, True, 0.1, 0.1, sol)
+    stacked_supports(allp, 2, 1, 2, sup, True, 0.1, 0.1, sol)
     _valid(allp, v, flags[0])
     _rows(allp, 2, 1, 2, coef, prm, motion, sol, jac, out)
     cbf_margin.margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
     _screen(1, v, out, lim_rows, lim, True, 1e-9, vout)
-    _pair_solve(allp, 2, 1, 2, sup, sol)
     _warm = True
 
 
+def pair_solve(allp, n0, m, n, sup, sol) -> bool:
+    """Relaxed distance (23) of every pair (delta1 = delta2 = 0.1) by the support check / search; True if
+    all solved (for tests of the margin on the kernel's layout)."""
+    return stacked_supports(allp, n0, m, n, sup, True, 0.1, 0.1, sol) == 0
+
+
 rows = _rows
-supports = _supports
+supports = stacked_supports  # the relaxed distances: common/support_kkt.py, the one support KKT system
 margins = cbf_margin.margins
 in_limits = _in_limits
-pair_solve = _pair_solve
 screen = _screen

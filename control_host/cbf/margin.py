@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 
+from common.support_kkt import compiled
+
 PT_COLS = 3  # point_hold output per point: a_u, a_v [px/s], e [px/s]
 # a point's motion row: w_hat (3) [m/s], W_p [m/s], Q11, Q22, Q33, Q12, Q13, Q23 [m^2/s^2] (point_hold)
 MOTION_COLS = 10
@@ -260,21 +262,8 @@ def margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
     return ok
 
 
-try:  # compiled like control_host/cbf/kernel.py (cached: every compiled callee is in this file)
-    from numba import njit
-except ImportError:  # pragma: no cover - plain Python where numba cannot be installed
-    njit = None
-
-
-def _compile(fn):
-    try:
-        return njit(cache=True)(fn)
-    except RuntimeError:  # no writable cache directory
-        return njit(fn)
-
-
-if njit is not None:
-    extreme_mix = _compile(extreme_mix)
-    point_hold = _compile(point_hold)
-    pair_drop = _compile(pair_drop)
-    margins = _compile(margins)
+# compiled like control_host/cbf/kernel.py (cached: every compiled callee is in this file)
+extreme_mix = compiled(extreme_mix)
+point_hold = compiled(point_hold)
+pair_drop = compiled(pair_drop)
+margins = compiled(margins)

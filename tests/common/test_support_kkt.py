@@ -1,5 +1,6 @@
-"""control_host/cbf/kernel.py: the compiled support search of the relaxed distance (23) against the exact
-quadprog solution of common.geometry, on random and degenerate point sets."""
+"""common/support_kkt.py: the support KKT system of the relaxed distance (23) and its exhaustive search
+against the reference solver (quadprog supports, refinement: common.relaxed_distance), on random and
+degenerate point sets; the warm-support loop on the CBF kernel's stacked layout."""
 
 from __future__ import annotations
 
@@ -8,10 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from common import support_kkt as K
 from common.relaxed_distance import relaxed_distance
-from control_host.cbf import kernel as K
-
-pytestmark = pytest.mark.skipif(not K.AVAILABLE, reason="numba is not installed")
 
 coord = st.floats(-300.0, 300.0, allow_nan=False, allow_infinity=False)
 
@@ -22,7 +21,7 @@ def _search(target, occluder, d1=0.1, d2=0.1):
     allp[:n0, :2], allp[n0:, :2] = target, occluder
     sol = np.full((1, 4 + n0 + n), np.nan)
     sa, sb = np.zeros(n0), np.zeros(n)
-    found = K._search(allp, n0, n0, n, sa, sb, d1, d2, sol, 0)
+    found = K.support_search(allp[:n0], allp[n0:], sa, sb, d1, d2, sol[0])
     return found, sol[0], sa, sb
 
 
@@ -62,9 +61,9 @@ def test_warm_supports_that_moved_are_rejected_and_searched_again():
     sup = np.zeros((1, 2, 4))
     sup[0, 0, 0] = sup[0, 1, 2] = 1.0  # wrong supports (far corners)
     sol = np.empty((1, 12))
-    assert K._supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0
+    assert K.stacked_supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0
     assert sol[0, -1] == 2.0  # re-solved by the search, new supports written back
     np.testing.assert_array_equal(sup[0, 0], [0, 1, 1, 0])
     np.testing.assert_array_equal(sup[0, 1], [1, 0, 0, 1])
     assert sol[0, 2] == pytest.approx(relaxed_distance(t, o).value)
-    assert K._supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0 and sol[0, -1] == 1.0  # now warm
+    assert K.stacked_supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0 and sol[0, -1] == 1.0  # now warm
