@@ -15,7 +15,7 @@ conditions are "formula >= -KKT_TOL on the support and <= KKT_TOL off it"; suppo
 unique minimiser (the QP is strictly convex), and the dual identity
 h_tilde = (c_S - c_T).theta + delta1/|S| + delta2/|T| [px^2] its value.
 
-Users: the reference solver common/relaxed_distance.py (Newton and quadprog supports, then refinement) and
+Users: the reference solver common/relaxed_solver.py (Newton and quadprog supports, then refinement) and
 the compiled CBF kernel control_host/cbf/kernel.py (warm supports, exhaustive search). The functions here are
 plain Python on small arrays, compiled by numba when it is installed (:func:`compiled`); numba's on-disk
 cache does not notice a change of a callee in another file, so every compiled caller of

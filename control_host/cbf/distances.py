@@ -2,7 +2,7 @@
 
 The compiled support check / search of control_host/cbf/kernel.py when the point counts match; else (the
 reference path, use_kernel False, and pairs the kernel could not solve) last frame's supports checked by the
-same support KKT system (common/support_kkt.py) and the reference solver common/relaxed_distance.py
+same support KKT system (common/support_kkt.py) and the reference solver common/relaxed_solver.py
 (semismooth Newton from the failed check's theta, cold quadprog supports).
 Warm starts (supports, theta) are kept per occluder id and dropped when it leaves the view.
 """
@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from common.relaxed_distance import solve_relaxed_batch
+from common.relaxed_solver import solve_relaxed_batch
 from common.support_kkt import support_system
 from control_host.cbf import kernel as cbf_kernel
 
@@ -103,7 +103,7 @@ class RelaxedDistances:
 
     def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
         """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
-        degenerate geometry): cold solve (common.relaxed_distance.solve_relaxed_batch), written back into
+        degenerate geometry): cold solve (common.relaxed_solver.solve_relaxed_batch), written back into
         sol; the new supports are stored as the reference path does."""
         n, n0 = pts.shape[1], tgt.shape[0]
         theta, value = sol[:, :2].copy(), sol[:, 2].copy()

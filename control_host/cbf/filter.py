@@ -45,12 +45,13 @@ that row's projection keeps the others and the limits, the projection is returne
 
 Speed (docs/benchmarks.md ``## cbf``): h, psi, Delta and the rows are computed by one implementation,
 control_host/cbf/kernel.py (numba-compiled; plain Python if numba is missing). The usual frame (target and
-M occluders with as many points, last frame's supports) is one compiled call; pairs whose supports moved
-(and every pair on the numpy reference path, ``use_kernel`` False) get their relaxed distance from
-control_host/cbf/support.py (all pairs' supports checked in one vectorised pass, semismooth Newton) and
-common/relaxed_distance.py (cold quadprog supports). Two paths, no more: the kernel and that reference.
-Modules: the distances control_host/cbf/distances.py, the QP solves and the relaxation
-control_host/cbf/qp.py, the margin control_host/cbf/margin.py; this one builds the rows and certifies.
+M occluders with as many points, last frame's supports) is one compiled call (supports that moved are found
+by the kernel's exhaustive search); pairs it cannot solve, and every pair on the reference path
+(``use_kernel`` False), get their relaxed distance from common/relaxed_solver.py. Both paths check supports
+with the one support KKT system, common/support_kkt.py. Two paths, no more: the kernel and that reference.
+Modules: the distances control_host/cbf/distances.py, the point motions control_host/cbf/motion.py, the QP
+solves and the relaxation control_host/cbf/qp.py, the margin control_host/cbf/margin.py and the re-check at
+the applied twist control_host/cbf/certify.py; this one validates the input, builds the rows and certifies.
 """
 
 from __future__ import annotations
@@ -65,14 +66,14 @@ from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
 from control_host.cbf import kernel as cbf_kernel
 from control_host.cbf import margin as cbf_margin
+from control_host.cbf.certify import AppliedTwistCheck, Frame
 from control_host.cbf.distances import RelaxedDistances
+from control_host.cbf.motion import PointMotions
 from control_host.cbf.params import MARGIN_MODELS, VELOCITY_MODELS, CbfParams, CbfResult, PointMotion
 from control_host.cbf.qp import CERT_TOL, MAX_ABS_TWIST, QpSolve, _Qp, _twist_reach
 from control_host.limits import limit_rows
 
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
-CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
-MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
 
 
 def _check_points(a: np.ndarray, name: str) -> None:
@@ -84,18 +85,7 @@ def _check_points(a: np.ndarray, name: str) -> None:
         raise InvalidArgumentError(name, "depth z must be > 0")
 
 
-class _Frame:
-    """One filter step's data in the kernel layout: groups of (target + occluders with as many points)."""
-
-    def __init__(self, ids, groups):
-        self.ids = ids  # occluder ids in row order
-        self.groups = groups  # [(allp, n0, m, n, motion, sol, jac, out, pt)]
-
-    def out(self) -> np.ndarray:
-        return self.groups[0][7] if len(self.groups) == 1 else np.vstack([g[7] for g in self.groups])
-
-
-class CbfFilter(RelaxedDistances, QpSolve):
+class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
     """Stateful (warm starts) safety filter; one instance per controller."""
 
     def __init__(self, params: CbfParams, intrinsics: CameraIntrinsics):
@@ -127,61 +117,6 @@ class CbfFilter(RelaxedDistances, QpSolve):
         if n_cons not in self._qps:
             self._qps[n_cons] = _Qp(n_cons, self._lim_rows, self._lim, self.params)
         return self._qps[n_cons]
-
-    # -- input ----------------------------------------------------------------------------------------
-    def _paper_motion(self, n_pts: int) -> np.ndarray:
-        if n_pts not in self._paper_motions:
-            m = np.zeros((n_pts, cbf_margin.MOTION_COLS))
-            m[:, 3] = self.params.W
-            m.flags.writeable = False
-            self._paper_motions[n_pts] = m
-        return self._paper_motions[n_pts]
-
-    def _motion(self, n_pts: int, motion: PointMotion | None, name: str) -> np.ndarray:
-        """(n_pts, MOTION_COLS) per point for the kernel: w_hat [m/s], the ball radius W_p [m/s] and the
-        ellipsoid Q [m^2/s^2] of the error set (control_host/cbf/margin.py point_hold).
-
-        With the EKF's covariance (w_cov): W_p = w_error, Q = w_sigma^2 cov (the w_sigma-sigma ellipsoid);
-        with only its std (w_std): W_p = w_error + w_sigma sigma_p; with neither: W_p = w_error."""
-        p = self.params
-        out = np.zeros((n_pts, cbf_margin.MOTION_COLS))
-        if p.velocity_model == "paper" or motion is None:  # nothing known: the paper's bound
-            out[:, 3] = p.W
-            return out
-        w = np.asarray(motion.w_hat, dtype=float)
-        if (
-            w.shape != (n_pts, 3)
-            or not np.all(np.isfinite(w))
-            or float(np.abs(w).max(initial=0.0)) > MAX_ABS_TWIST
-        ):
-            raise InvalidArgumentError(name, f"w_hat must be finite ({n_pts},3) [m/s], got shape {w.shape}")
-        out[:, :3] = w
-        out[:, 3] = p.w_error
-        sd = None
-        if motion.w_cov is not None:
-            cov = np.asarray(motion.w_cov, dtype=float)
-            if cov.shape != (n_pts, 3, 3) or not np.all(np.isfinite(cov)):
-                raise InvalidArgumentError(name, f"w_cov must be finite ({n_pts},3,3) [m^2/s^2]")
-            cov = 0.5 * (cov + cov.transpose(0, 2, 1))
-            ev = np.linalg.eigvalsh(cov)
-            if float(ev.min(initial=0.0)) < -1e-12:
-                raise InvalidArgumentError(name, "w_cov must be positive semidefinite")
-            k2 = p.w_sigma**2
-            out[:, 4], out[:, 5], out[:, 6] = k2 * cov[:, 0, 0], k2 * cov[:, 1, 1], k2 * cov[:, 2, 2]
-            out[:, 7], out[:, 8], out[:, 9] = k2 * cov[:, 0, 1], k2 * cov[:, 0, 2], k2 * cov[:, 1, 2]
-            sd = np.sqrt(np.maximum(ev[:, -1], 0.0))
-        elif motion.w_std is not None:
-            sd = np.asarray(motion.w_std, dtype=float).reshape(-1)
-            if sd.shape != (n_pts,) or not np.all(np.isfinite(sd)) or float(sd.min(initial=0.0)) < 0.0:
-                raise InvalidArgumentError(name, f"w_std must be ({n_pts},) finite >= 0 [m/s]")
-            out[:, 3] += p.w_sigma * sd
-        if sd is not None:
-            # an estimate that has not converged (a new track: the EKF's prior is wide) is not used: those
-            # points fall back to the paper's model (w_hat = 0, |w| <= W)
-            loose = sd > p.w_trust_std
-            out[loose, :] = 0.0
-            out[loose, 3] = p.W
-        return out
 
     def filter(
         self,
@@ -233,7 +168,7 @@ class CbfFilter(RelaxedDistances, QpSolve):
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
 
     # -- rows -----------------------------------------------------------------------------------------
-    def _frame(self, v_nom, tgt, occ, ids, mt, mo) -> tuple[_Frame, int]:
+    def _frame(self, v_nom, tgt, occ, ids, mt, mo) -> tuple[Frame, int]:
         """Relaxed distances and rows of every occluder at V_nom; returns the frame and the kernel's
         screen code (0 V_nom keeps all, 1 closed form in self._vout, 2 QP needed)."""
         K = cbf_kernel
@@ -273,83 +208,13 @@ class CbfFilter(RelaxedDistances, QpSolve):
         for allp, n0_, m, n, motion, sol, jac, out, pt in groups:
             K.rows(allp, n0_, m, n, self._jcoef, self._kprm, motion, sol, jac, out)
             K.margins(allp, n0_, m, n, v_nom, self._kprm, motion, sol, jac, out, pt)
-        frame = _Frame(ids, groups)
+        frame = Frame(ids, groups)
         allout = frame.out()
         code, _ = K.screen(len(ids), v_nom, allout, self._lim_rows, self._lim, self.params.closed_form,
                            FEAS_TOL, self._vout)  # fmt: skip
         if code == -1:
             raise FloatingPointError("non-finite CBF constraint")
         return frame, code
-
-    def _margins_at(self, frame: _Frame, v: np.ndarray) -> np.ndarray:
-        """(M, OUT_COLS) copy of the rows with Delta, rhs and lhs at the twist v (the applied one)."""
-        outs = []
-        for allp, n0, m, n, motion, sol, jac, out, pt in frame.groups:
-            o = out.copy()
-            cbf_kernel.margins(allp, n0, m, n, v, self._kprm, motion, sol, jac, o, pt)
-            outs.append(o)
-        return outs[0] if len(outs) == 1 else np.vstack(outs)
-
-    def _linearised(self, frame: _Frame, out: np.ndarray, at: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Rows psi_0 + psi_1 V >= Delta(v) + dDelta/dV (V - v), normalised (kernel layout of out)."""
-        K = cbf_kernel
-        step = 1e-5  # [m/s, rad/s]
-        d0 = at[:, K.DELTA]
-        grad = np.empty((d0.shape[0], 6))
-        e = v.copy()
-        with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
-            if len(frame.groups) == 1:  # the usual frame: one scratch copy, no stacking
-                allp, n0, m, n, motion, sol, jac, _out, pt = frame.groups[0]
-                o = out.copy()
-                for i in range(6):
-                    e[i] += step
-                    K.margins(allp, n0, m, n, e, self._kprm, motion, sol, jac, o, pt)
-                    grad[:, i] = (o[:, K.DELTA] - d0) / step
-                    e[i] = v[i]
-            else:
-                for i in range(6):
-                    e[i] += step
-                    grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
-                    e[i] = v[i]
-        grad = np.where(np.isfinite(grad), grad, 0.0)
-        work = out.copy()
-        row = out[:, K.PSI1 : K.PSI1 + 6] - grad
-        nrm = np.linalg.norm(row, axis=1)
-        sc = np.where(nrm > 1e-12, nrm, 1.0)
-        work[:, K.ROW : K.ROW + 6] = row / sc[:, None]
-        # backoff: Delta is convex-like in V, so its tangent lies below it and a solution exactly on the
-        # tangent would fall short of Delta(V) by the curvature; aim MARGIN_BACKOFF above it
-        work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
-        return work
-
-    def _at_applied(self, frame, out, v, v_nom, relaxed, flags):
-        """Delta_j depends on the twist held (margin model "bound"): the rows of the first solve use
-        Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. A kept row that falls short
-        at V is linearised at V (a cutting plane aimed MARGIN_BACKOFF above the tangent, because Delta is
-        convex-like in V) and the QP solved again exactly with all cuts kept, up to CERT_ROUNDS; the caller
-        flags ``uncertified`` if a kept row still falls short. (Lowering Delta_j(V_nom) to Delta_j(V) when the
-        filter slows the camera rides ~2 px closer -- 25.1 vs 27.3 px in three-static -- but the cutting-plane
-        rounds it needs cost 3.5x in the bench; docs/cbf-ablation.md.) Returns (v, rows evaluated at v)."""
-        K = cbf_kernel
-        keep = np.ones(out.shape[0], dtype=bool)
-        keep[relaxed] = False
-        at = self._margins_at(frame, v)
-        cut_rows, cut_rhs = [out[keep, K.ROW : K.ROW + 6]], [out[keep, K.RHS]]
-        for _ in range(CERT_ROUNDS):
-            short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
-            if not short.any():
-                break
-            work = self._linearised(frame, out, at, v)
-            if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
-                break
-            cut_rows.append(work[short, K.ROW : K.ROW + 6])
-            cut_rhs.append(work[short, K.RHS])
-            v2 = self._exact_qp(np.vstack(cut_rows), np.concatenate(cut_rhs), v_nom)
-            if v2 is None:
-                break
-            flags.append("margin_resolve")
-            v, at = v2, self._margins_at(frame, v2)
-        return v, at
 
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:

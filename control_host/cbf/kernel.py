@@ -3,9 +3,9 @@
 Why compiled: at M = 3 a filter step is ~130 tiny numpy and Python operations of ~1 us each, while the
 arithmetic is a few thousand flops. numba (LLVM) turns the per-pair support check of the relaxed QP (23)
 (common/support_kkt.py, the one implementation of its support KKT system, shared with the reference
-solver common/relaxed_distance.py), the Danskin gradient, psi_0 / psi_1 of (33) and the margin Delta_j of
+solver common/relaxed_solver.py), the Danskin gradient, psi_0 / psi_1 of (33) and the margin Delta_j of
 Remark 6 into a few loop nests called once per step. The reference path (CbfFilter.use_kernel False:
-relaxed distances by common/relaxed_distance.py) gives the same numbers
+relaxed distances by common/relaxed_solver.py) gives the same numbers
 (tests/control_host/cbf/test_kernel.py checks they agree to 1e-9) and solves the pairs the kernel could not.
 
 Layout (all float64, C-contiguous; written in place, nothing allocated per call):

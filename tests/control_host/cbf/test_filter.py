@@ -1,5 +1,6 @@
-"""control_host/cbf/filter.py: psi terms against an independent construction, QP behaviour, bad input, and the
-closed loop on the kinematic model (22) with the filter sampled at 30 Hz."""
+"""control_host/cbf/filter.py: psi terms against an independent construction, the (37) answer against quadprog,
+bad input, and the closed loop on the kinematic model (22) with the filter sampled at 30 Hz. (Kernel vs
+reference: test_kernel.py; incompatible rows: test_qp.py; the estimated motion: test_motion.py.)"""
 
 from __future__ import annotations
 
@@ -13,10 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.camera import CameraIntrinsics, image_interaction_matrix, image_point_velocity_matrix
-from common.errors import InvalidArgumentError
 from common.geometry import polygon_distance
 from common.relaxed_distance import relaxed_distance_kkt
-from common.scenario import CbfSpec
 from control_host.cbf.filter import CbfFilter
 from control_host.cbf.params import CbfParams, PointMotion
 
@@ -130,33 +129,6 @@ def test_active_constraint_is_the_exact_projection():
     assert res.active[1] and "active" in res.flags and not res.infeasible
 
 
-def test_infeasible_returns_minimum_violation_velocity_and_flags_it():
-    params = CbfParams(d_min=20.0, v_max=(0.05, 0.05, 0.05, 0.1, 0.1, 0.1))
-    f = CbfFilter(params, INTR)
-    target = tag((640.0, 360.0), 50.0, 0.5)
-    occ = {
-        1: tag((760.0, 360.0), 50.0, 0.4),
-        2: tag((520.0, 360.0), 50.0, 0.4),
-        3: tag((640.0, 250.0), 50, 0.4),
-    }
-    v_nom = np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
-    res = f.filter(v_nom, target, occ)
-    assert res.infeasible and "infeasible" in res.flags and not res.nonfinite
-    assert not np.allclose(res.v_cbf, v_nom)
-    assert np.all(np.abs(res.v_cbf) <= np.asarray(params.v_max) + 1e-9)
-    rows = np.stack([res.psi1[j] / np.linalg.norm(res.psi1[j]) for j in sorted(occ)])
-    rhs = np.array([(res.margin[j] - res.psi0[j]) / np.linalg.norm(res.psi1[j]) for j in sorted(occ)])
-
-    def violation(v):
-        return float(np.sum(np.maximum(rhs - rows @ v, 0.0) ** 2))
-
-    assert max(res.slack.values()) > 0.0
-    rng = np.random.default_rng(0)
-    for _ in range(300):  # no velocity inside the bounds violates less (up to the penalty weight)
-        cand = rng.uniform(-1, 1, 6) * np.asarray(params.v_max)
-        assert violation(res.v_cbf) <= violation(cand) + 1e-3
-
-
 @settings(max_examples=200, deadline=None)
 @given(
     v=st.lists(st.one_of(st.floats(), st.just(np.nan)), min_size=0, max_size=7),
@@ -194,28 +166,6 @@ def test_no_occluders_passes_nominal_through_bounds():
     res = f.filter([0.5, 0, 0, 0, 0, -0.05], tag((640.0, 360.0), 50.0, 0.5), {})
     np.testing.assert_allclose(res.v_cbf, [0.1, 0, 0, 0, 0, -0.05])
     assert res.h == {} and not res.infeasible and "bounded" in res.flags
-
-
-def test_params_from_spec_and_validation():
-    spec = CbfSpec()
-    p = CbfParams.from_spec(spec, d_min=20.0)
-    assert (p.gamma, p.W, p.delta1, p.delta2, p.margin) == (
-        spec.gamma,
-        spec.W,
-        spec.delta1,
-        spec.delta2,
-        spec.margin,
-    )
-    assert p.v_max == tuple(spec.v_max) and p.h_offset == pytest.approx(400.2)
-    for kwargs, arg in (
-        ({"d_min": 0.0}, "d_min"),
-        ({"W": -1.0}, "W"),
-        ({"v_max": (1.0,) * 5}, "v_max"),
-        ({"gamma": np.nan}, "gamma"),
-    ):
-        with pytest.raises(InvalidArgumentError) as err:
-            CbfParams(**kwargs)
-        assert err.value.argument == arg
 
 
 # ----------------------------------------------------------------------------- closed loop on (22)
@@ -284,214 +234,3 @@ def test_closed_loop_with_the_estimator_in_the_loop_keeps_the_margin():
     d_safe, flags = _simulate(filtered=True, noise_px=0.3)
     assert d_safe.min() >= 20.0 - 1.0
     assert d_safe.min() < 35.0 and "active" in flags and "infeasible" not in flags
-
-
-def test_bench_cbf_reports_json_and_agrees_with_the_literal_reference(capfd):
-    import argparse
-    import json
-
-    from control_host.cbf import bench as bench_cbf
-
-    parser = argparse.ArgumentParser()
-    bench_cbf.add_arguments(parser)
-    assert (
-        bench_cbf.run(
-            parser.parse_args(
-                [
-                    "--occluders",
-                    "2",
-                    "--states",
-                    "120",
-                    "--episode",
-                    "60",
-                    "--json",
-                    "--margin-model",
-                    "heuristic",
-                ]
-            )
-        )
-        == 0
-    )
-    out = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
-    assert out["states"] == 120 and out["occluders"] == 2
-    for key in ("median_us", "p99_us", "speedup"):
-        assert out[key] > 0.0
-    assert out["reference"]["median_us"] > 0.0
-    assert out["median_abs_dv_vs_reference"] < 1e-6  # same answer as OSQP + KKT (29) + OSQP (37)
-
-
-# ----------------------------------------------------------------------------- compiled kernel
-
-
-@pytest.mark.parametrize("m", [1, 3, 10])
-def test_compiled_kernel_matches_the_numpy_path(m):
-    """control_host/cbf/kernel.py (numba) and the plain numpy/float path give the same filter step on
-    consecutive realistic frames (warm supports, moved supports, cold starts, QP and closed-form cases)."""
-    from control_host.cbf import kernel as cbf_kernel
-    from control_host.cbf.bench import make_states
-
-    if not cbf_kernel.AVAILABLE:
-        pytest.skip("numba is not installed")
-    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
-    fast, plain = CbfFilter(params, INTR), CbfFilter(params, INTR)
-    plain.use_kernel = False
-    kinds = set()
-    for v, tgt, occ in make_states(m, 400, 200, seed=m):
-        a, b = fast.filter(v, tgt, occ), plain.filter(v, tgt, occ)
-        assert not a.nonfinite and not b.nonfinite
-        assert set(a.flags) - {"qp_fallback"} == set(b.flags) - {"qp_fallback"}
-        np.testing.assert_allclose(
-            a.v_cbf, b.v_cbf, rtol=0, atol=1e-6
-        )  # OSQP eps 1e-10, ill-conditioned rows
-        for j in occ:
-            assert a.h[j] == pytest.approx(b.h[j], rel=1e-9, abs=1e-6)
-            assert a.psi0[j] == pytest.approx(b.psi0[j], rel=1e-9, abs=1e-6)
-            # Delta_j at the returned twist, which agrees to ~1e-8 (OSQP): |dDelta/dV| ~ 1e4 px^2/s per m/s
-            assert a.margin[j] == pytest.approx(b.margin[j], rel=1e-6, abs=1e-3)
-            scale = 1e-9 * float(np.linalg.norm(b.psi1[j])) + 1e-9  # relative to the row: cold starts differ
-            np.testing.assert_allclose(a.psi1[j], b.psi1[j], rtol=0, atol=scale)  # by refinement only
-        assert all(np.isfinite(a.v_cbf))
-        kinds.add("closed_form" if "closed_form" in a.flags else "qp" if "active" in a.flags else "free")
-    # every branch of the screen was exercised (with ten occluders every frame needs the QP)
-    assert kinds == {"closed_form", "qp", "free"} if m <= 3 else "qp" in kinds
-
-
-def test_compiled_kernel_is_deterministic_and_keeps_no_state_in_its_outputs():
-    from control_host.cbf.bench import make_states
-
-    params = CbfParams(d_min=20.0)
-    states = make_states(3, 60, 60, seed=7)
-    runs = []
-    for _ in range(2):
-        f = CbfFilter(params, INTR)
-        runs.append([f.filter(v, t, o) for v, t, o in states])
-    for a, b in zip(*runs, strict=True):
-        np.testing.assert_array_equal(a.v_cbf, b.v_cbf)
-        assert a.h == b.h and a.flags == b.flags
-    first = runs[0][0]
-    kept = {j: x.copy() for j, x in first.psi1.items()}
-    runs[0][-1].v_cbf[:] = 99.0  # results are copies, not views of the filter's buffers
-    assert all(np.array_equal(first.psi1[j], kept[j]) for j in kept)
-
-
-@pytest.mark.parametrize("where", ["target_nan", "occluder_inf", "occluder_depth", "twist_nan", "twist_huge"])
-def test_compiled_path_rejects_bad_input_like_the_general_path(where):
-    target = tag((640.0, 360.0), 50.0, 0.5)
-    occ = {4: tag((900.0, 360.0), 30.0, 0.4), 2: tag((300.0, 300.0), 30.0, 0.6)}
-    v = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
-    if where == "target_nan":
-        target[1, 0] = np.nan
-    elif where == "occluder_inf":
-        occ[2][3, 1] = np.inf
-    elif where == "occluder_depth":
-        occ[4][0, 2] = 0.0
-    elif where == "twist_nan":
-        v[3] = np.nan
-    else:
-        v[0] = 2e3
-    fast, plain = CbfFilter(CbfParams(), INTR), CbfFilter(CbfParams(), INTR)
-    plain.use_kernel = False
-    a, b = fast.filter(v, target, occ), plain.filter(v, target, occ)
-    assert a.nonfinite and a.flags == b.flags  # the same named reason, e.g. bad_occluders[2]
-    np.testing.assert_array_equal(a.v_cbf, np.zeros(6))
-
-
-# ----------------------------------------------------------------------------- issue 15
-
-
-def test_incompatible_rows_keep_the_most_urgent_exactly_and_relax_the_other():
-    """Occluders on both sides of the target, both inside d_min: evading one means moving toward the other
-    within the speed limits. The nearer one (smaller h, more urgent) is kept exactly and certified; only
-    the other is relaxed."""
-    f = CbfFilter(CbfParams(d_min=20.0, margin=1.0, v_max=(0.3,) * 6), INTR)
-    occ = {1: tag((640 - 50 - 15 - 30, 360), 30, 0.4), 2: tag((640 + 50 + 18 + 30, 360), 30, 0.4)}
-    res = f.filter(np.zeros(6), tag((640, 360), 50, 0.5), occ)
-    assert res.h[1] < res.h[2] < 0.0
-    assert "relaxed" in res.flags and not res.infeasible
-    assert res.certified == {1: True, 2: False} and res.slack[1] == 0.0 and res.slack[2] > 0.1
-    assert res.psi0[1] + res.psi1[1] @ res.v_cbf - res.margin[1] >= -1e-6 * np.linalg.norm(res.psi1[1])
-    assert np.all(np.abs(res.v_cbf) <= 0.3 + 1e-9)
-
-
-def test_estimated_model_uses_w_hat_and_per_point_error_bounds():
-    """psi_0 = gamma h - dF/deta S w_hat - sum_p |dF/deta_p Sbar_p| W_p against a literal construction."""
-    from control_host.cbf.params import PointMotion
-
-    rng = np.random.default_rng(4)
-    target, occ = tag((600.0, 380.0), 50.0, 0.7), tag((760.0, 300.0), 35.0, 0.45)
-    w0, w1 = rng.uniform(-0.03, 0.03, (4, 3)), rng.uniform(-0.03, 0.03, (4, 3))
-    s0, s1 = rng.uniform(0, 0.01, 4), rng.uniform(0, 0.01, 4)
-    params = CbfParams(d_min=20.0, velocity_model="estimated", w_error=0.004, w_sigma=2.0)
-    res = CbfFilter(params, INTR).filter(
-        np.zeros(6), target, {1: occ}, PointMotion(w0, s0), {1: PointMotion(w1, s1)}
-    )
-    r = relaxed_distance_kkt(target[:, :2], occ[:, :2], params.delta1, params.delta2)
-    grad = np.vstack((r.grad_target, r.grad_occluder))  # (8,2)
-    S = image_point_velocity_matrix(np.vstack((target, occ)), INTR)  # (8,2,3)
-    gS = np.einsum("pk,pkc->pc", grad, S)
-    W_p = 0.004 + 2.0 * np.r_[s0, s1]
-    h = r.value - params.h_offset
-    psi0 = (
-        params.gamma * h - float(np.sum(gS * np.vstack((w0, w1)))) - float(np.linalg.norm(gS, axis=1) @ W_p)
-    )
-    assert res.psi0[1] == pytest.approx(psi0, rel=1e-7, abs=1e-6)
-    paper = CbfFilter(CbfParams(d_min=20.0), INTR).filter(np.zeros(6), target, {1: occ})
-    assert paper.psi0[1] < res.psi0[1]  # the scalar W over sqrt(N) stacked points costs more here
-
-
-def test_estimated_model_with_the_ekf_covariance_uses_its_ellipsoid():
-    """With w_cov: psi_0's robust term is the support function of the ball w_error plus the w_sigma-sigma
-    ellipsoid, sum_p (|g_p| w_error + w_sigma sqrt(g_p P_p g_p^T)), g_p = dF/deta_p Sbar_p; a point whose
-    estimate has not converged (largest sigma > w_trust_std) falls back to the paper's (0, W)."""
-    from control_host.cbf.params import PointMotion
-
-    rng = np.random.default_rng(5)
-    target, occ = tag((600.0, 380.0), 50.0, 0.7), tag((760.0, 300.0), 35.0, 0.45)
-    w0, w1 = rng.uniform(-0.03, 0.03, (4, 3)), rng.uniform(-0.03, 0.03, (4, 3))
-    A = rng.normal(size=(8, 3, 3)) * rng.uniform(0.001, 0.01, (8, 1, 1))
-    cov = A @ A.transpose(0, 2, 1)  # anisotropic, like the EKF's (z the loosest or not)
-    params = CbfParams(d_min=20.0, velocity_model="estimated", w_error=0.002, w_sigma=2.0)
-    f = CbfFilter(params, INTR)
-    res = f.filter(
-        np.zeros(6), target, {1: occ}, PointMotion(w0, w_cov=cov[:4]), {1: PointMotion(w1, w_cov=cov[4:])}
-    )
-    r = relaxed_distance_kkt(target[:, :2], occ[:, :2], params.delta1, params.delta2)
-    grad = np.vstack((r.grad_target, r.grad_occluder))
-    gS = np.einsum("pk,pkc->pc", grad, image_point_velocity_matrix(np.vstack((target, occ)), INTR))
-    robust = (
-        0.002 * np.linalg.norm(gS, axis=1).sum() + 2.0 * np.sqrt(np.einsum("pc,pcd,pd->p", gS, cov, gS)).sum()
-    )
-    psi0 = params.gamma * (r.value - params.h_offset) - float(np.sum(gS * np.vstack((w0, w1)))) - robust
-    assert res.robust[1] == pytest.approx(robust, rel=1e-7)
-    assert res.psi0[1] == pytest.approx(psi0, rel=1e-7, abs=1e-6)
-    # the ellipsoid is tighter than the ball of its largest sigma (what w_std alone gives)
-    sd = np.sqrt(np.linalg.eigvalsh(cov)[:, -1])
-    ball = f.filter(np.zeros(6), target, {1: occ}, PointMotion(w0, sd[:4]), {1: PointMotion(w1, sd[4:])})
-    assert ball.robust[1] > res.robust[1]
-    # a new track (sigma above w_trust_std) counts as the paper's w_hat = 0, |w| <= W
-    loose = cov.copy()
-    loose[4:] *= (2.0 * params.w_trust_std / sd[4:].min()) ** 2
-    res2 = f.filter(
-        np.zeros(6), target, {1: occ}, PointMotion(w0, w_cov=cov[:4]), {1: PointMotion(w1, w_cov=loose[4:])}
-    )
-    robust2 = robust - (
-        0.002 * np.linalg.norm(gS[4:], axis=1).sum()
-        + 2.0 * np.sqrt(np.einsum("pc,pcd,pd->p", gS[4:], cov[4:], gS[4:])).sum()
-    )
-    robust2 += params.W * np.linalg.norm(gS[4:], axis=1).sum()
-    assert res2.robust[1] == pytest.approx(robust2, rel=1e-7)
-    bad = f.filter(np.zeros(6), target, {1: occ}, PointMotion(w0, w_cov=-cov[:4]), {})
-    assert bad.nonfinite and "bad_target_motion" in bad.flags  # not a covariance: rejected, zero twist
-
-
-def test_an_occluder_centred_on_the_target_is_relaxed_not_a_solver_failure():
-    """theta = 0 (a small occluder exactly centred on the target, d = 0): psi_1 ~ 0, so the normalised row's
-    rhs is ~1e14; relaxing it must still give a finite twist within the limits, flagged infeasible (not
-    the 'solver_failed' stop it was: the hypothesis case of the literal-construction test)."""
-    params = CbfParams(d_min=20.0, margin=50.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
-    f = CbfFilter(params, INTR)
-    target, occ = tag((300.0, 150.0), 59.0, 0.3125), tag((300.0 + 1e-9, 150.0 + 1e-9), 10.0, 0.28125)
-    res = f.filter(np.zeros(6), target, {3: occ, 5: occ + [300.0, 0.0, 0.0]})
-    assert not res.nonfinite and "solver_failed" not in res.flags, res.flags
-    assert res.h[3] < 0.0 and res.slack[3] > 0.0 and not res.certified[3]
-    assert np.all(np.isfinite(res.v_cbf)) and np.all(np.abs(res.v_cbf) <= np.asarray(params.v_max) + 1e-9)
