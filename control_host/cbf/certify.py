@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from control_host.cbf import kernel as cbf_kernel
+from control_host.cbf import margin as cbf_margin
 from control_host.cbf.qp import CERT_TOL
 
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
@@ -49,12 +50,8 @@ class AppliedTwistCheck:
         with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
             if len(frame.groups) == 1:  # the usual frame: one scratch copy, no stacking
                 allp, n0, m, n, motion, sol, jac, _out, pt = frame.groups[0]
-                o = out.copy()
-                for i in range(6):
-                    e[i] += step
-                    K.margins(allp, n0, m, n, e, self._kprm, motion, sol, jac, o, pt)
-                    grad[:, i] = (o[:, K.DELTA] - d0) / step
-                    e[i] = v[i]
+                cbf_margin.margin_slopes(allp, n0, m, n, v, self._kprm, motion, sol, jac, out.copy(), pt,
+                                         np.ascontiguousarray(d0), step, e, grad)  # fmt: skip
             else:
                 for i in range(6):
                     e[i] += step

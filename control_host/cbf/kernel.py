@@ -214,6 +214,9 @@ def warm_up() -> None:
     _valid(allp, v, flags[0])
     _rows(allp, 2, 1, 2, coef, prm, motion, sol, jac, out)
     cbf_margin.margins(allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt)
+    cbf_margin.margin_slopes(
+        allp, 2, 1, 2, v, prm, motion, sol, jac, out, pt, np.zeros(1), 1e-5, v.copy(), np.empty((1, 6))
+    )
     _screen(1, v, out, lim_rows, lim, True, 1e-9, vout)
     _warm = True
 

@@ -262,8 +262,23 @@ def margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
     return ok
 
 
+def margin_slopes(allp, n0, m, n, v, prm, motion, sol, jac, out, pt, d0, step, e, grad):
+    """Forward differences grad[k, i] = (Delta_k(v + step e_i) - d0[k]) / step [px^2/s per (m/s, rad/s)] of
+    :func:`margins` (d0 = Delta at v), all six in one compiled call. out is scratch (its Delta, rhs and lhs
+    columns are overwritten), e (6,) scratch; a Delta of inf gives a NaN slope (the caller zeroes it)."""
+    for i in range(6):
+        e[i] = v[i]
+    for i in range(6):
+        e[i] += step
+        margins(allp, n0, m, n, e, prm, motion, sol, jac, out, pt)
+        for k in range(m):
+            grad[k, i] = (out[k, DELTA] - d0[k]) / step
+        e[i] = v[i]
+
+
 # compiled like control_host/cbf/kernel.py (cached: every compiled callee is in this file)
 extreme_mix = compiled(extreme_mix)
 point_hold = compiled(point_hold)
 pair_drop = compiled(pair_drop)
 margins = compiled(margins)
+margin_slopes = compiled(margin_slopes)
