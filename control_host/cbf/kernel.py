@@ -35,19 +35,12 @@ from control_host.cbf import margin as cbf_margin
 from control_host.cbf.margin import DELTA, LHS, NORM, OUT_COLS, PSI0, PSI1, RHS, ROBUST, ROW, H  # noqa: F401
 
 
-def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
-    """h (32), psi_0 / psi_1 (33), the robust term and the normalised row of (37) (then _margins: Delta_j,
-    rhs, lhs at a twist).
-
-    motion (P,10): per point (w_hat (3) [m/s], W_p [m/s], Q (6) [m^2/s^2]) -- the paper's model passes
-    w_hat = 0, W_p = W, Q = 0.
-    prm[12] (velocity model): 0 the paper's psi_0 = gamma h - W sqrt(N0 + Nj) |dF/deta S_j| (33a);
-    1 estimated: psi_0 = gamma h - dF/deta S_j w_hat - sum_p (|g_p| W_p + sqrt(g_p Q_p g_p^T)),
-    g_p = dF/deta_p Sbar_p (per point: the support function of the ball plus the ellipsoid)."""
-    cx, cy, h_off, gamma, w_bound = prm[0], prm[1], prm[4], prm[5], prm[6]
-    estimated = prm[12] != 0.0
-    p_all = allp.shape[0]
+def _jacobians(allp, coef, prm, jac):
+    """Per point p: jac[p, :12] = Jbar_p of eq. (21) = features @ coef (u-row, v-row), jac[p, 14] = |Sbar_p|_F^2
+    (Sbar_p: its first three columns); columns 12-13 are left to the margin (control_host/cbf/margin.py)."""
+    cx, cy = prm[0], prm[1]
     feat = np.empty(9)
+    p_all = allp.shape[0]
     for p in range(p_all):  # jac[p] = (Jbar u-row (6), v-row (6), Jbar V_nom (2), |Sbar|_F^2)
         ux = allp[p, 0] - cx
         uy = allp[p, 1] - cy
@@ -70,6 +63,20 @@ def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
         for c in range(3):
             fro += jac[p, c] * jac[p, c] + jac[p, 6 + c] * jac[p, 6 + c]
         jac[p, 14] = fro
+
+
+def _rows(allp, n0, m, n, coef, prm, motion, sol, jac, out):
+    """h (32), psi_0 / psi_1 (33), the robust term and the normalised row of (37) (then _margins: Delta_j,
+    rhs, lhs at a twist).
+
+    motion (P,10): per point (w_hat (3) [m/s], W_p [m/s], Q (6) [m^2/s^2]) -- the paper's model passes
+    w_hat = 0, W_p = W, Q = 0.
+    prm[12] (velocity model): 0 the paper's psi_0 = gamma h - W sqrt(N0 + Nj) |dF/deta S_j| (33a);
+    1 estimated: psi_0 = gamma h - dF/deta S_j w_hat - sum_p (|g_p| W_p + sqrt(g_p Q_p g_p^T)),
+    g_p = dF/deta_p Sbar_p (per point: the support function of the ball plus the ellipsoid)."""
+    h_off, gamma, w_bound = prm[4], prm[5], prm[6]
+    estimated = prm[12] != 0.0
+    _jacobians(allp, coef, prm, jac)
     w_robust = 2.0 * w_bound * math.sqrt(n0 + n)
     g = np.empty(6)
     for k in range(m):
@@ -186,6 +193,7 @@ def _screen(m, v_nom, out, lim_rows, lim, closed_form, feas_tol, vout):
 
 
 _in_limits = compiled(_in_limits)
+_jacobians = compiled(_jacobians)
 _rows = compiled(_rows)
 _valid = compiled(_valid)
 _screen = compiled(_screen)
