@@ -98,6 +98,7 @@ class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
         self._v_prev = np.zeros(6)
         self._paper_motions: dict[int, np.ndarray] = {}
+        self._paper_stacked: dict[int, np.ndarray] = {}
         fx, fy = intrinsics.fx, intrinsics.fy
         C = np.zeros((9, 12))  # rows: features (1/z, u_x/z, u_y/z, u_x u_y, u_x^2, u_y^2, u_x, u_y, 1)
         C[0, 0], C[1, 2], C[3, 3], C[4, 4], C[8, 4], C[7, 5] = -fx, 1.0, 1.0 / fy, -1.0 / fx, -fx, fx / fy
@@ -163,14 +164,15 @@ class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
             reason = exc.argument if isinstance(exc, InvalidArgumentError) else "v_nominal"
             return self._zero(("nonfinite", f"bad_{reason}"), t0)
         try:
-            return self._filter(v_nom, tgt, occ, ids, mt, mo, t0)
+            return self._filter(v_nom, tgt, occ, ids, mt, mo, t0, allp if good else None)
         except Exception as exc:  # never raise on a bad state: a stop is the safe answer
             return self._zero(("nonfinite", f"filter_error:{type(exc).__name__}"), t0)
 
     # -- rows -----------------------------------------------------------------------------------------
-    def _frame(self, v_nom, tgt, occ, ids, mt, mo) -> tuple[Frame, int]:
+    def _frame(self, v_nom, tgt, occ, ids, mt, mo, stacked=None) -> tuple[Frame, int]:
         """Relaxed distances and rows of every occluder at V_nom; returns the frame and the kernel's
-        screen code (0 V_nom keeps all, 1 closed form in self._vout, 2 QP needed)."""
+        screen code (0 V_nom keeps all, 1 closed form in self._vout, 2 QP needed). stacked: the target
+        and the occluders in ids order, already concatenated (and checked) by filter()."""
         K = cbf_kernel
         n0 = tgt.shape[0]
         shapes = {occ[j].shape[0] for j in ids}
@@ -181,8 +183,14 @@ class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
         groups = []
         for part in parts:
             m, n = len(part), occ[part[0]].shape[0]
-            allp = np.concatenate([tgt] + [occ[j] for j in part])
-            motion = np.concatenate([mt] + [mo[j] for j in part])
+            if stacked is not None and len(parts) == 1:
+                allp = stacked
+            else:
+                allp = np.concatenate([tgt] + [occ[j] for j in part])
+            if self.params.velocity_model == "paper":  # the same rows for every point: one cached array
+                motion = self._paper_motion_stacked(n0 + m * n)
+            else:
+                motion = np.concatenate([mt] + [mo[j] for j in part])
             key = (m, n0, n)
             if key not in self._kbuf:
                 self._kbuf[key] = (np.empty((m, 4 + n0 + n)), np.empty((n0 + m * n, 15)),
@@ -217,7 +225,7 @@ class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
         return frame, code
 
     # -- the QP ---------------------------------------------------------------------------------------
-    def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
+    def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0, stacked=None) -> CbfResult:
         K = cbf_kernel
         flags: list[str] = []
         self._forget_gone(occ)
@@ -231,7 +239,7 @@ class CbfFilter(RelaxedDistances, QpSolve, PointMotions, AppliedTwistCheck):
                     return self._zero(("nonfinite", "solver_failed"), t0)
             self._v_prev = v.copy()
             return CbfResult(v.copy(), {}, {}, False, False, tuple(flags), time.perf_counter() - t0)
-        frame, code = self._frame(v_nom, tgt, occ, ids, mt, mo)
+        frame, code = self._frame(v_nom, tgt, occ, ids, mt, mo, stacked)
         out = frame.out()
         infeasible = False
         relaxed: list[int] = []

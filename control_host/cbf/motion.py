@@ -17,7 +17,7 @@ from control_host.cbf.qp import MAX_ABS_TWIST
 
 
 class PointMotions:
-    """Mixin of CbfFilter: needs self.params and self._paper_motions (dict)."""
+    """Mixin of CbfFilter: needs self.params, self._paper_motions and self._paper_stacked (dicts)."""
 
     def _paper_motion(self, n_pts: int) -> np.ndarray:
         if n_pts not in self._paper_motions:
@@ -26,6 +26,13 @@ class PointMotions:
             m.flags.writeable = False
             self._paper_motions[n_pts] = m
         return self._paper_motions[n_pts]
+
+    def _paper_motion_stacked(self, n_pts: int) -> np.ndarray:
+        """The paper's rows for a whole stacked frame, writeable (the compiled kernels take writeable
+        arrays; they only read it), cached per point count."""
+        if n_pts not in self._paper_stacked:
+            self._paper_stacked[n_pts] = self._paper_motion(n_pts).copy()
+        return self._paper_stacked[n_pts]
 
     def _motion(self, n_pts: int, motion: PointMotion | None, name: str) -> np.ndarray:
         """(n_pts, MOTION_COLS) per point for the kernel: w_hat [m/s], the ball radius W_p [m/s] and the
