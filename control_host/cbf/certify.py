@@ -80,7 +80,8 @@ class AppliedTwistCheck:
         keep = np.ones(out.shape[0], dtype=bool)
         keep[relaxed] = False
         at = self._margins_at(frame, v)
-        cut_rows, cut_rhs = [out[keep, K.ROW : K.ROW + 6]], [out[keep, K.RHS]]
+        cut_rows: list[np.ndarray] = []  # the kept rows, then the cuts (built only when a round runs)
+        cut_rhs: list[np.ndarray] = []
         for _ in range(CERT_ROUNDS):
             short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
             if not short.any():
@@ -88,6 +89,9 @@ class AppliedTwistCheck:
             work = self._linearised(frame, out, at, v)
             if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
                 break
+            if not cut_rows:
+                cut_rows.append(out[keep, K.ROW : K.ROW + 6])
+                cut_rhs.append(out[keep, K.RHS])
             cut_rows.append(work[short, K.ROW : K.ROW + 6])
             cut_rhs.append(work[short, K.RHS])
             v2 = self._exact_qp(np.vstack(cut_rows), np.concatenate(cut_rhs), v_nom)
