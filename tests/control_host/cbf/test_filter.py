@@ -1,6 +1,6 @@
 """control_host/cbf/filter.py: psi terms against an independent construction, the (37) answer against quadprog,
 bad input, and the closed loop on the kinematic model (22) with the filter sampled at 30 Hz. (Kernel vs
-reference: test_kernel.py; incompatible rows: test_qp.py; the estimated motion: test_motion.py.)"""
+reference: test_kernel.py; distances per step: test_distances.py; incompatible rows: test_qp.py; the estimated motion: test_motion.py.)"""
 
 from __future__ import annotations
 
@@ -97,21 +97,6 @@ def test_psi_terms_and_constraints_match_the_literal_construction():
     _psi_terms_and_constraints_match_the_literal_construction(counts)
     # (37) and the optimum are only checked on feasible QPs: that branch must really be taken, often
     assert counts["examples"] >= 100 and counts["feasible"] >= 0.3 * counts["examples"], counts  # ~60 % here
-
-
-def test_mixed_point_counts_use_the_generic_path():
-    params = CbfParams(d_min=20.0, margin=10.0)
-    f = CbfFilter(params, INTR)
-    target = tag((600.0, 360.0), 50.0, 0.6)
-    tri = tag((760.0, 360.0), 30.0, 0.4)[:3]
-    quad = tag((400.0, 360.0), 30.0, 0.4)
-    v_nom = np.array([0.01, 0.02, 0.0, 0.0, 0.1, 0.0])
-    res = f.filter(v_nom, target, {1: tri, 2: quad})
-    for j, occ in ((1, tri), (2, quad)):
-        h, psi0, psi1 = reference_psi(params, target, occ, v_nom)
-        assert res.h[j] == pytest.approx(h, rel=1e-9)
-        assert res.psi0[j] == pytest.approx(psi0, rel=1e-6)
-        np.testing.assert_allclose(res.psi1[j], psi1, rtol=1e-6, atol=1e-6 * np.abs(psi1).max())
 
 
 def test_active_constraint_is_the_exact_projection():
