@@ -35,7 +35,11 @@ from control_host.camera_pose import CameraPoseTrack
 from control_host.core import ControlCore
 
 log = logging.getLogger("sightline.control")
-STATE_WAIT_S = 0.2  # lockstep: longest wall-clock wait for the robot/state of a frame's capture [s]
+# lockstep with a live robot (its liveliness token is up): the robot published the state of a frame's capture
+# before the frame, so the service waits for it; only a lost state ends the wait (counted: state_timeouts)
+LOCKSTEP_STATE_TIMEOUT_S = 10.0  # [s] of wall time
+# lockstep without a live robot (states replayed from a bag, or none): a short wait, then dead reckoning
+REPLAY_STATE_WAIT_S = 0.2  # [s] of wall time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,6 +78,8 @@ class ControlNode:
         self._last_capture_ns: int | None = None
         self._last_frame_wall = time.monotonic()
         self.zenoh_missed = 0  # misses reported by Zenoh (advanced publishers with miss detection)
+        self.state_timeouts = 0  # lockstep: frames whose capture's robot/state never came (dead-reckoned)
+        self.robot_alive = threading.Event()  # the robot's liveliness token is up
         self._q: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self.cmd_pub = session.declare_publisher(
@@ -86,6 +92,9 @@ class ControlNode:
         self.sub, self._miss_listener = self._subscribe(keys.perception_features)
         self.poses = CameraPoseTrack()
         self.state_sub = session.declare_subscriber(keys.robot_state, self._on_state)
+        self.robot_sub = session.liveliness().declare_subscriber(
+            keys.liveliness("robot"), self._on_robot_token, history=True
+        )
         self.token = session.liveliness().declare_token(keys.liveliness("control"))
 
     def _subscribe(self, key: str):
@@ -113,6 +122,11 @@ class ControlNode:
             self.poses.rejected += 1
             return
         self.poses.add_state(msg)
+
+    def _on_robot_token(self, sample) -> None:
+        import zenoh
+
+        (self.robot_alive.set if sample.kind == zenoh.SampleKind.PUT else self.robot_alive.clear)()
 
     def _on_miss(self, miss) -> None:
         self.zenoh_missed += int(miss.nb)
@@ -165,8 +179,8 @@ class ControlNode:
         else:
             received_ns = received_wall_ns or time.time_ns()
             now_ns = time.time_ns()
-        if self.clock == Clock.LOCKSTEP and len(self.poses):  # this capture's state, whatever arrived first
-            self.poses.wait_for(capture_ns, STATE_WAIT_S)
+        if self.clock == Clock.LOCKSTEP:
+            self._wait_for_state(capture_ns)
         out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
         if not out.publish:
             self._count_drop(out.flags, (now_ns - capture_ns) * 1e-9)
@@ -179,6 +193,23 @@ class ControlNode:
             # latency breakdown (monitor: latency_ms): capture -> published -> received -> command
             diag = diag.with_latency(published_ns, received_ns, sent_ns)
         self._publish_diag(diag.to_wire())
+
+    def _wait_for_state(self, capture_ns: int) -> None:
+        """Lockstep: block until the robot/state of this capture's 10 ms period is in the track, whichever
+        of it and the frame arrived first, so the pose (and the run) does not depend on the machine's load.
+        A live robot always sent it before the frame (a state that never comes is counted and logged); a
+        replay without a robot may not have it (short wait)."""
+        if self.robot_alive.is_set():
+            if not self.poses.wait_for(capture_ns, LOCKSTEP_STATE_TIMEOUT_S):
+                self.state_timeouts += 1
+                log.warning(
+                    "no robot/state for the frame captured at %.3f s after %.0f s (%d so far): dead-reckoned",
+                    capture_ns * 1e-9,
+                    LOCKSTEP_STATE_TIMEOUT_S,
+                    self.state_timeouts,
+                )
+        elif len(self.poses):
+            self.poses.wait_for(capture_ns, REPLAY_STATE_WAIT_S)
 
     def _count_drop(self, flags: tuple[str, ...], age_s: float) -> None:
         """Count a dropped frame and warn while it happens (the first, then at most once a second)."""
@@ -233,6 +264,7 @@ class ControlNode:
             "superseded": self.superseded,
             "zenoh_missed": self.zenoh_missed,
             "states_rejected": self.poses.rejected,
+            "state_timeouts": self.state_timeouts,
             "duplicate_frames": self.core.duplicate_frames,
             **{f"dropped_{k}": v for k, v in self.dropped.items()},
             **{f"rejected_{k}": v for k, v in self.decoder.rejected.items()},
@@ -240,7 +272,16 @@ class ControlNode:
         self.diag_pub.put(protocol.pack(body))
 
     def close(self) -> None:
-        for ent in (self._miss_listener, self.sub, self.state_sub, self.token, self.cmd_pub, self.diag_pub):
+        ents = (
+            self._miss_listener,
+            self.sub,
+            self.state_sub,
+            self.robot_sub,
+            self.token,
+            self.cmd_pub,
+            self.diag_pub,
+        )
+        for ent in ents:
             try:
                 if ent is not None:
                     ent.undeclare()

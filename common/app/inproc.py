@@ -36,13 +36,14 @@ class _Bytes:
 
 
 class LocalSample:
-    __slots__ = ("key_expr", "payload", "attachment", "timestamp")
+    __slots__ = ("key_expr", "payload", "attachment", "timestamp", "kind")
 
-    def __init__(self, key: str, payload: bytes, attachment: bytes | None):
+    def __init__(self, key: str, payload: bytes, attachment: bytes | None, kind=None):
         self.key_expr = key
         self.payload = _Bytes(payload)
         self.attachment = None if attachment is None else _Bytes(attachment)
         self.timestamp = None
+        self.kind = kind  # zenoh.SampleKind of a liveliness sample (PUT: token up, DELETE: gone)
 
 
 class _Entity:
@@ -65,8 +66,33 @@ class _Publisher(_Entity):
 
 
 class _Liveliness:
-    def declare_token(self, _key) -> _Entity:
-        return _Entity()
+    """Liveliness tokens and their subscribers (``history``: the tokens already up are reported at once)."""
+
+    def __init__(self):
+        self._tokens: list[str] = []
+        self._subs = LocalBus()
+
+    def declare_token(self, key) -> _Entity:
+        import zenoh
+
+        key = str(key)
+        self._tokens.append(key)
+        self._subs.deliver(key, b"", kind=zenoh.SampleKind.PUT)
+
+        def gone() -> None:
+            self._tokens.remove(key)
+            self._subs.deliver(key, b"", kind=zenoh.SampleKind.DELETE)
+
+        return _Entity(gone)
+
+    def declare_subscriber(self, key, handler, history: bool = False, **_kw) -> _Entity:
+        import zenoh
+
+        ent = self._subs.declare_subscriber(key, handler)
+        for token in list(self._tokens) if history else []:
+            if key_matches(str(key), token):
+                handler(LocalSample(token, b"", None, zenoh.SampleKind.PUT))
+        return ent
 
 
 class LocalBus:
@@ -76,6 +102,7 @@ class LocalBus:
         self._subs: list[tuple[int, str, Callable]] = []
         self._next = 0
         self.delivered = 0
+        self._liveliness: _Liveliness | None = None
 
     def declare_publisher(self, key, **_qos) -> _Publisher:
         return _Publisher(self, str(key))
@@ -90,15 +117,17 @@ class LocalBus:
         self._subs = [s for s in self._subs if s[0] != sid]
 
     def liveliness(self) -> _Liveliness:
-        return _Liveliness()
+        if self._liveliness is None:
+            self._liveliness = _Liveliness()
+        return self._liveliness
 
-    def deliver(self, key: str, payload, attachment=None) -> None:
+    def deliver(self, key: str, payload, attachment=None, kind=None) -> None:
         data = payload if isinstance(payload, (bytes, bytearray)) else bytes(payload)
         att = None if attachment is None else bytes(attachment)
         for _sid, ke, handler in list(self._subs):
             if key_matches(ke, key):
                 self.delivered += 1
-                handler(LocalSample(key, data, att))
+                handler(LocalSample(key, data, att, kind))
 
     def close(self) -> None:
         self._subs.clear()

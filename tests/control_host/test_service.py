@@ -156,3 +156,47 @@ def test_rendered_frame_with_two_target_tags_is_flagged_and_not_servoed_on(loop)
     assert _wait(lambda: diags and diags[-1].get("frame_stamp_ns") == cap)
     assert diags[-1]["counters"]["duplicate_frames"] == 1
     assert "rejected_duplicate_id" not in diags[-1]["counters"]  # decoded, then judged by the core
+
+
+def test_lockstep_waits_for_the_robot_state_of_a_frame_that_came_first():
+    """Lockstep with a live robot (its liveliness token up): a frame that overtook the robot/state of its
+    capture waits for that state, however late it comes, and is anchored with it (not dead-reckoned)."""
+    import zenoh
+
+    p_ctl, p_rob = free_tcp_port(), free_tcp_port()
+    ctl_session = zenoh.open(build_config("peer", [f"tcp/127.0.0.1:{p_rob}"], [f"tcp/127.0.0.1:{p_ctl}"]))
+    rob = zenoh.open(build_config("peer", [f"tcp/127.0.0.1:{p_ctl}"], [f"tcp/127.0.0.1:{p_rob}"]))
+    token = rob.liveliness().declare_token(KEYS.liveliness("robot"))
+    node = ControlNode(ctl_session, KEYS, ControlCore(SCENARIO, "ibvs"), clock="lockstep")
+    thread = threading.Thread(target=node.spin, daemon=True)
+    thread.start()
+    diags = []
+    sub = rob.declare_subscriber(
+        KEYS.control_diag, lambda s: diags.append(protocol.unpack(s.payload.to_bytes()))
+    )
+    features, states = (
+        rob.declare_publisher(KEYS.perception_features),
+        rob.declare_publisher(KEYS.robot_state),
+    )
+    try:
+        assert node.robot_alive.wait(10.0)
+        assert _wait(lambda: list(rob.liveliness().get(KEYS.liveliness("control"), timeout=0.5)), 10.0)
+        time.sleep(0.3)  # the control's subscribers reach this session
+        cap = 2_000_000_000
+        features.put(encode_frame([_target_record(cap, 30.0)]), attachment=encode_attachment(1, cap))
+        time.sleep(0.5)  # the frame is waiting for its state
+        assert not diags
+        R = np.diag([1.0, -1.0, -1.0])
+        state = {"stamp_ns": cap, "camera": {"p": [0.4, 0.0, 0.5], "q": list(matrix_to_quat(R))}}
+        states.put(protocol.pack(state | {"camera_twist": [0.0] * 6}))
+        assert _wait(lambda: diags)
+        assert diags[0]["camera_pose_stamp_ns"] == cap
+        assert diags[0]["counters"]["state_timeouts"] == 0
+    finally:
+        node.stop.set()
+        thread.join(5)
+        for ent in (sub, features, states, token):
+            ent.undeclare()
+        node.close()
+        ctl_session.close()
+        rob.close()

@@ -136,6 +136,13 @@ def test_lockstep_commands_in_state_and_truth_out(peer):
     assert len(last["q"]) == 7 and len(last["tau"]) == 7
 
 
+# The answers to frames 0..8 must reach the robot within its lockstep timeout however loaded the machine is
+# (a late answer is a dropout and, applied later, re-arms the watchdog): a timeout far above any stall of
+# this test's peer, and a run just long enough for the robot to stop (it is stopped by t = 0.3 s) so the
+# three unanswered frames cost 3 x 0.45 s of wall time.
+LATE_ANSWER_TIMEOUT_S = "0.45"
+
+
 def test_lockstep_rejects_bad_commands_and_watchdog_stops(peer):
     good = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]
     bad_frames = {
@@ -175,9 +182,9 @@ def test_lockstep_rejects_bad_commands_and_watchdog_stops(peer):
         "--clock",
         "lockstep",
         "--duration",
-        "1.2",
+        "0.4",
         "--lockstep-timeout",
-        "0.05",
+        LATE_ANSWER_TIMEOUT_S,
     )
     finish(proc)
     ev = peer.events()
@@ -189,7 +196,7 @@ def test_lockstep_rejects_bad_commands_and_watchdog_stops(peer):
     assert c["accepted"] == 5 and c["watchdog_trips"] == 1
     for r in ("non_finite", "over_speed", "stale", "old_seq", "bad_msgpack"):
         assert c[f"rejected_{r}"] == 1
-    assert c["dropouts"] == 36 - 9  # frames 9..35 unanswered (a malformed answer is no answer)
+    assert c["dropouts"] == 12 - 9  # frames 9..11 unanswered (a malformed answer is no answer)
     assert last["watchdog"] == "stopped"
     assert max(abs(v) for v in last["dq"]) < 1e-3
     # the trip happened ~watchdog_s after the last valid command (frame 4 at t = 0.133 s) took effect,

@@ -47,3 +47,21 @@ def test_local_bus_matches_key_expressions_and_undeclares():
     sub.undeclare()
     pub.put(b"z")
     assert got == [("sightline/fr3/robot/state", b"x")]
+
+
+def test_local_bus_liveliness_reports_tokens_up_and_gone():
+    import zenoh
+
+    bus = LocalBus()
+    seen, later = [], []
+    token = bus.liveliness().declare_token("sightline/fr3/alive/robot")
+    sub = bus.liveliness().declare_subscriber(
+        "sightline/fr3/alive/*", lambda s: seen.append((s.key_expr, s.kind)), history=True
+    )
+    bus.liveliness().declare_subscriber("sightline/fr3/alive/*", lambda s: later.append(s.kind))
+    token.undeclare()
+    sub.undeclare()
+    bus.liveliness().declare_token("sightline/fr3/alive/control")
+    robot = "sightline/fr3/alive/robot"
+    assert seen == [(robot, zenoh.SampleKind.PUT), (robot, zenoh.SampleKind.DELETE)]
+    assert later == [zenoh.SampleKind.DELETE, zenoh.SampleKind.PUT]  # no history: only what came after
