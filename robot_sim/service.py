@@ -191,7 +191,8 @@ class RobotNode:
         (self.spin_lockstep if clock == Clock.LOCKSTEP else self.spin_realtime)()
         if self.sim.finished:
             self.link.publish_state(self._state())
-            self.event("finished", {"t": self.sim.time_s, "counters": self.sim.counters()})
+            detail = {"t": self.sim.time_s, "counters": self.sim.counters(), "frames": self.sim.frame_index}
+            self.event("finished", detail)
         else:
             self.event("stopped", "signal")
 

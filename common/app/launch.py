@@ -36,6 +36,10 @@ from common.wire.session import build_config, free_tcp_port
 log = logging.getLogger("sightline.run")
 TRANSPORTS = ("zenoh", "inproc")
 LOOPBACK = "tcp/127.0.0.1:{}"
+# lockstep: after the robot finished, wait this long [s of wall time] for the control's diag of every frame
+# (the last ones may still be on their way on a busy machine); a diag that never comes is logged and counted
+# (summary ``lockstep_diags_missing``), never silently left out
+LOCKSTEP_DRAIN_TIMEOUT_S = 30.0
 
 
 @dataclass
@@ -256,6 +260,8 @@ def run_loop(opts: RunOptions) -> dict:
                 + opts.extra_args.get("robot", []),
             )
             extra["ended_by"] = _supervise(opts, pg, monitor, duration, t_wall0 + wall_limit, extra)
+            if opts.clock == Clock.LOCKSTEP and extra["ended_by"] == "finished":
+                _wait_for_every_diag(monitor, extra)
             time.sleep(0.3)  # let the last truth/state samples arrive before the summary
             extra["services"] = _services_report(pg)
         if "record" in names:
@@ -267,6 +273,21 @@ def run_loop(opts: RunOptions) -> dict:
         if opts.summary:
             write_summary(opts.summary, summary)
     return summary
+
+
+def _wait_for_every_diag(monitor: RunMonitor, info: dict) -> None:
+    """Lockstep: the summary counts what the run did, not what had arrived when the robot finished."""
+    end = time.monotonic() + LOCKSTEP_DRAIN_TIMEOUT_S
+    while monitor.diags_missing() and time.monotonic() < end:
+        time.sleep(0.01)
+    missing = monitor.diags_missing()
+    if missing:
+        info["lockstep_diags_missing"] = missing
+        log.warning(
+            "%d frame(s) without a control/diag %.0f s after the run finished",
+            missing,
+            LOCKSTEP_DRAIN_TIMEOUT_S,
+        )
 
 
 def _supervise(

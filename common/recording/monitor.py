@@ -113,6 +113,7 @@ class RunMonitor:
         self.states = 0
         self.events: list[dict] = []
         self.watchdog_trip_t: float | None = None
+        self.frames_published: int | None = None  # world messages of the run (the robot's finished event)
         self.watchdog_stopped_t: float | None = None
         self.perception_diag: dict = {}
         self.decode_errors: Counter[str] = Counter()
@@ -183,6 +184,9 @@ class RunMonitor:
         if ev["event"] == "watchdog_trip" and self.watchdog_trip_t is None:
             self.watchdog_trip_t = float(m.get("t") or 0.0)
         if ev["event"] == "finished":
+            detail = m.get("detail")
+            if isinstance(detail, dict) and isinstance(detail.get("frames"), int):
+                self.frames_published = detail["frames"]
             self.finished.set()
 
     def _on_diag(self, m: dict) -> None:
@@ -223,6 +227,14 @@ class RunMonitor:
     # -- results --------------------------------------------------------------------------------------
     def progress_s(self) -> float:
         return self.t
+
+    def diags_missing(self) -> int:
+        """Frames of the finished run whose control/diag has not arrived yet (0 before the robot finished:
+        in lockstep every world message is answered by exactly one diag, whatever the load)."""
+        with self._lock:
+            if self.frames_published is None:
+                return 0
+            return max(self.frames_published - self.diag_frames, 0)
 
     def summary(self, extra: dict | None = None) -> dict:
         with self._lock:

@@ -98,3 +98,20 @@ def test_timing_stats_of_nothing_and_of_values():
     st = timing_stats([1.0, 2.0, 3.0, None, float("nan")])
     assert (st["n"], st["mean"], st["min"], st["max"]) == (3, 2.0, 1.0, 3.0)
     assert st["std"] == pytest.approx(np.std([1.0, 2.0, 3.0]))
+
+
+def test_diags_missing_counts_the_frames_of_a_finished_run_without_their_diag(session):
+    mon = RunMonitor(session, KEYS, SCENARIO, "hierarchical", "synthetic", "lockstep")
+    diag, events = session.declare_publisher(KEYS.control_diag), session.declare_publisher(KEYS.robot_events)
+    diag.put(protocol.pack({"t": 0.0, "counters": {"commands": 1}}))
+    assert _wait(lambda: mon.summary()["counts"]["frames"] == 1)
+    assert mon.diags_missing() == 0  # the robot has not finished: nothing is known to be missing
+    events.put(
+        protocol.pack({"t": 0.1, "event": "finished", "detail": {"t": 0.1, "counters": {}, "frames": 3}})
+    )
+    assert mon.finished.wait(5.0)
+    assert mon.frames_published == 3 and mon.diags_missing() == 2
+    for k in (1, 2):  # the last diags arrive after the robot's finished event
+        diag.put(protocol.pack({"t": k / 30, "counters": {"commands": k + 1}}))
+    assert _wait(lambda: mon.diags_missing() == 0)
+    mon.close()
