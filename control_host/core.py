@@ -235,8 +235,8 @@ class ControlCore:
             self.occluder_ids, meas, preds, self.tracker, self.object_map, t, unseen, flags
         )
         diag = diag.replace(unseen=unseen)
-        # the EKF's velocity std of the tags measured in this frame (the CBF's estimated model)
-        w_std = {j: self.tracker.get(j).w_std for j in meas if self.tracker.get(j) is not None}
+        # the EKF's velocity covariance of the tags measured in this frame (the CBF's estimated model)
+        w_std = {j: self.tracker.get(j).w_cov for j in meas if self.tracker.get(j) is not None}
 
         # Delay compensation: the features are from t (capture); the command computed now acts at
         # t_now + command latency, the MPC's plan only from the frame after its solve: predict to those
@@ -293,8 +293,12 @@ class ControlCore:
             {j: eta for j, (eta, _w) in occluders.items()},
             # measured tags: the EKF's w_hat and sigma; predicted ones (object map): none, so the
             # estimated model uses the paper's (0, W) for them
-            target_motion=PointMotion(target_w, w_std[self.target_id]) if self.target_id in w_std else None,
-            occluder_motion={j: PointMotion(w, w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std},
+            target_motion=PointMotion(target_w, w_cov=w_std[self.target_id])
+            if self.target_id in w_std
+            else None,
+            occluder_motion={
+                j: PointMotion(w, w_cov=w_std[j]) for j, (_eta, w) in occluders.items() if j in w_std
+            },
         )
         diag = diag.replace(
             h={str(j): float(h) for j, h in res.h.items()},

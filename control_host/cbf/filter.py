@@ -49,6 +49,8 @@ M occluders with as many points, last frame's supports) is one compiled call; pa
 (and every pair on the numpy reference path, ``use_kernel`` False) get their relaxed distance from
 control_host/cbf/support.py (all pairs' supports checked in one vectorised pass, semismooth Newton) and
 common/relaxed_distance.py (cold quadprog supports). Two paths, no more: the kernel and that reference.
+Modules: the distances control_host/cbf/distances.py, the QP solves and the relaxation
+control_host/cbf/qp.py, the margin control_host/cbf/margin.py; this one builds the rows and certifies.
 """
 
 from __future__ import annotations
@@ -61,17 +63,14 @@ import numpy as np
 
 from common.camera import CameraIntrinsics
 from common.errors import InvalidArgumentError
-from common.relaxed_distance import solve_relaxed_batch
 from control_host.cbf import kernel as cbf_kernel
 from control_host.cbf import margin as cbf_margin
+from control_host.cbf.distances import RelaxedDistances
 from control_host.cbf.params import MARGIN_MODELS, VELOCITY_MODELS, CbfParams, CbfResult, PointMotion
-from control_host.cbf.qp import _Qp
-from control_host.cbf.support import check_supports_stacked, projected_supports_stacked
+from control_host.cbf.qp import CERT_TOL, MAX_ABS_TWIST, QpSolve, _Qp, _twist_reach
 from control_host.limits import limit_rows
 
-MAX_ABS_TWIST = 1.0e3  # a nominal twist beyond this is garbage, not a command [m/s, rad/s]
 FEAS_TOL = 1e-9  # V_nom counts as feasible if each normalised constraint holds to this [velocity units]
-CERT_TOL = 1e-7  # a row counts as certified at the applied twist if it holds to this [velocity units]
 CERT_ROUNDS = 4  # QP re-solves with the margins of the applied twist before "uncertified"
 MARGIN_BACKOFF = 0.05  # re-solves aim this fraction (+ 1 px^2/s) above the linearised Delta_j
 
@@ -96,13 +95,14 @@ class _Frame:
         return self.groups[0][7] if len(self.groups) == 1 else np.vstack([g[7] for g in self.groups])
 
 
-class CbfFilter:
+class CbfFilter(RelaxedDistances, QpSolve):
     """Stateful (warm starts) safety filter; one instance per controller."""
 
     def __init__(self, params: CbfParams, intrinsics: CameraIntrinsics):
         self.params = params
         self.intrinsics = intrinsics
         self._lim_rows, self._lim = limit_rows(params.linear_max, params.angular_max, params.v_max)
+        self._twist_reach = _twist_reach(params)
         self._qps: dict[int, _Qp] = {}
         self._theta: dict[int, np.ndarray] = {}  # warm start of the distance QPs, per occluder id
         self._support: dict[int, np.ndarray] = {}  # last supports (2, N) per occluder id
@@ -131,20 +131,21 @@ class CbfFilter:
     # -- input ----------------------------------------------------------------------------------------
     def _paper_motion(self, n_pts: int) -> np.ndarray:
         if n_pts not in self._paper_motions:
-            m = np.zeros((n_pts, 4))
+            m = np.zeros((n_pts, cbf_margin.MOTION_COLS))
             m[:, 3] = self.params.W
             m.flags.writeable = False
             self._paper_motions[n_pts] = m
         return self._paper_motions[n_pts]
 
     def _motion(self, n_pts: int, motion: PointMotion | None, name: str) -> np.ndarray:
-        """(n_pts, 4) per point (w_hat [m/s], W_p [m/s]) for the kernel."""
+        """(n_pts, MOTION_COLS) per point for the kernel: w_hat [m/s], the ball radius W_p [m/s] and the
+        ellipsoid Q [m^2/s^2] of the error set (control_host/cbf/margin.py point_hold).
+
+        With the EKF's covariance (w_cov): W_p = w_error, Q = w_sigma^2 cov (the w_sigma-sigma ellipsoid);
+        with only its std (w_std): W_p = w_error + w_sigma sigma_p; with neither: W_p = w_error."""
         p = self.params
-        out = np.zeros((n_pts, 4))
-        if p.velocity_model == "paper":
-            out[:, 3] = p.W
-            return out
-        if motion is None:  # nothing known: the paper's bound for these points
+        out = np.zeros((n_pts, cbf_margin.MOTION_COLS))
+        if p.velocity_model == "paper" or motion is None:  # nothing known: the paper's bound
             out[:, 3] = p.W
             return out
         w = np.asarray(motion.w_hat, dtype=float)
@@ -156,15 +157,29 @@ class CbfFilter:
             raise InvalidArgumentError(name, f"w_hat must be finite ({n_pts},3) [m/s], got shape {w.shape}")
         out[:, :3] = w
         out[:, 3] = p.w_error
-        if motion.w_std is not None:
+        sd = None
+        if motion.w_cov is not None:
+            cov = np.asarray(motion.w_cov, dtype=float)
+            if cov.shape != (n_pts, 3, 3) or not np.all(np.isfinite(cov)):
+                raise InvalidArgumentError(name, f"w_cov must be finite ({n_pts},3,3) [m^2/s^2]")
+            cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+            ev = np.linalg.eigvalsh(cov)
+            if float(ev.min(initial=0.0)) < -1e-12:
+                raise InvalidArgumentError(name, "w_cov must be positive semidefinite")
+            k2 = p.w_sigma**2
+            out[:, 4], out[:, 5], out[:, 6] = k2 * cov[:, 0, 0], k2 * cov[:, 1, 1], k2 * cov[:, 2, 2]
+            out[:, 7], out[:, 8], out[:, 9] = k2 * cov[:, 0, 1], k2 * cov[:, 0, 2], k2 * cov[:, 1, 2]
+            sd = np.sqrt(np.maximum(ev[:, -1], 0.0))
+        elif motion.w_std is not None:
             sd = np.asarray(motion.w_std, dtype=float).reshape(-1)
             if sd.shape != (n_pts,) or not np.all(np.isfinite(sd)) or float(sd.min(initial=0.0)) < 0.0:
                 raise InvalidArgumentError(name, f"w_std must be ({n_pts},) finite >= 0 [m/s]")
             out[:, 3] += p.w_sigma * sd
+        if sd is not None:
             # an estimate that has not converged (a new track: the EKF's prior is wide) is not used: those
             # points fall back to the paper's model (w_hat = 0, |w| <= W)
             loose = sd > p.w_trust_std
-            out[loose, :3] = 0.0
+            out[loose, :] = 0.0
             out[loose, 3] = p.W
         return out
 
@@ -266,42 +281,6 @@ class CbfFilter:
             raise FloatingPointError("non-finite CBF constraint")
         return frame, code
 
-    def _distances(self, allp, tgt, n0, m, n, ids, key, sol) -> None:
-        """sol[k] = (theta, h_tilde, alpha, beta, how) of every pair: the compiled support check / search
-        when use_kernel (equal point counts), else (and for pairs it could not solve) common.geometry."""
-        K = cbf_kernel
-        pts = allp[n0:].reshape(m, n, 3)
-        if self.use_kernel and n == n0:
-            _s, _j, sup, _p = self._kbuf[key]
-            copied = self._ksup[key]
-            warm = [self._support.get(j) for j in ids]
-            have = all(x is not None and x.shape == (2, n0) for x in warm)
-            if have and any(a is not b for a, b in zip(warm, copied, strict=True)):
-                for k, x in enumerate(warm):
-                    sup[k] = x
-                copied[:] = warm
-            K.supports(allp, n0, m, n, sup, have, self.params.delta1, self.params.delta2, sol)
-            for k, h in enumerate(sol[:, -1].tolist()):
-                if h == 2.0:
-                    copied[k] = self._support[ids[k]] = sup[k].copy()
-            if (sol[:, -1] == 0.0).any():
-                self._resolve_pairs(tgt, pts, ids, sol)
-            return
-        if n == n0:
-            theta, w, value = self._distances_vec(tgt, pts, ids)
-        else:
-            j = ids[0]
-            val, al, be, th, *_ = solve_relaxed_batch(tgt[:, :2], pts[:, :, :2], self.params.delta1,
-                                                      self.params.delta2, theta0=self._theta.get(j), refine=1)  # fmt: skip
-            self._theta[j] = th[0]
-            theta, value = th, val
-            sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = al, be
-            sol[:, :2], sol[:, 2], sol[:, -1] = theta, value, 1.0
-            return
-        sol[:, :2], sol[:, 2] = theta, value
-        sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n] = w[:, 0], w[:, 1]
-        sol[:, -1] = 1.0
-
     def _margins_at(self, frame: _Frame, v: np.ndarray) -> np.ndarray:
         """(M, OUT_COLS) copy of the rows with Delta, rhs and lhs at the twist v (the applied one)."""
         outs = []
@@ -317,11 +296,21 @@ class CbfFilter:
         step = 1e-5  # [m/s, rad/s]
         d0 = at[:, K.DELTA]
         grad = np.empty((d0.shape[0], 6))
-        for i in range(6):
-            e = v.copy()
-            e[i] += step
-            with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
-                grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+        e = v.copy()
+        with np.errstate(invalid="ignore"):  # Delta = inf (no bootstrapped region): no slope, rhs inf
+            if len(frame.groups) == 1:  # the usual frame: one scratch copy, no stacking
+                allp, n0, m, n, motion, sol, jac, _out, pt = frame.groups[0]
+                o = out.copy()
+                for i in range(6):
+                    e[i] += step
+                    K.margins(allp, n0, m, n, e, self._kprm, motion, sol, jac, o, pt)
+                    grad[:, i] = (o[:, K.DELTA] - d0) / step
+                    e[i] = v[i]
+            else:
+                for i in range(6):
+                    e[i] += step
+                    grad[:, i] = (self._margins_at(frame, e)[:, K.DELTA] - d0) / step
+                    e[i] = v[i]
         grad = np.where(np.isfinite(grad), grad, 0.0)
         work = out.copy()
         row = out[:, K.PSI1 : K.PSI1 + 6] - grad
@@ -332,6 +321,35 @@ class CbfFilter:
         # tangent would fall short of Delta(V) by the curvature; aim MARGIN_BACKOFF above it
         work[:, K.RHS] = (d0 * (1.0 + MARGIN_BACKOFF) + 1.0 - grad @ v - out[:, K.PSI0]) / sc
         return work
+
+    def _at_applied(self, frame, out, v, v_nom, relaxed, flags):
+        """Delta_j depends on the twist held (margin model "bound"): the rows of the first solve use
+        Delta_j(V_nom), the certificate needs Delta_j(V) at the twist V returned. A kept row that falls short
+        at V is linearised at V (a cutting plane aimed MARGIN_BACKOFF above the tangent, because Delta is
+        convex-like in V) and the QP solved again exactly with all cuts kept, up to CERT_ROUNDS; the caller
+        flags ``uncertified`` if a kept row still falls short. (Lowering Delta_j(V_nom) to Delta_j(V) when the
+        filter slows the camera rides ~2 px closer -- 25.1 vs 27.3 px in three-static -- but the cutting-plane
+        rounds it needs cost 3.5x in the bench; docs/cbf-ablation.md.) Returns (v, rows evaluated at v)."""
+        K = cbf_kernel
+        keep = np.ones(out.shape[0], dtype=bool)
+        keep[relaxed] = False
+        at = self._margins_at(frame, v)
+        cut_rows, cut_rhs = [out[keep, K.ROW : K.ROW + 6]], [out[keep, K.RHS]]
+        for _ in range(CERT_ROUNDS):
+            short = keep & (at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL)
+            if not short.any():
+                break
+            work = self._linearised(frame, out, at, v)
+            if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
+                break
+            cut_rows.append(work[short, K.ROW : K.ROW + 6])
+            cut_rhs.append(work[short, K.RHS])
+            v2 = self._exact_qp(np.vstack(cut_rows), np.concatenate(cut_rhs), v_nom)
+            if v2 is None:
+                break
+            flags.append("margin_resolve")
+            v, at = v2, self._margins_at(frame, v2)
+        return v, at
 
     # -- the QP ---------------------------------------------------------------------------------------
     def _filter(self, v_nom, tgt, occ, ids, mt, mo, t0) -> CbfResult:
@@ -363,34 +381,9 @@ class CbfFilter:
                 return self._zero(
                     ("infeasible", "solver_failed"), t0, dict(zip(ids, out[:, K.H].tolist(), strict=True))
                 )
-        # certify at the applied twist: Delta_j depends on the twist held (margin model "bound")
         at = out
         if code != 0 and self.params.margin <= 0.0 and self.params.margin_model == "bound":
-            cut_rows, cut_rhs = [out[:, K.ROW : K.ROW + 6]], [out[:, K.RHS]]
-            for _ in range(CERT_ROUNDS):
-                at = self._margins_at(frame, v)
-                short = at[:, K.ROW : K.ROW + 6] @ v - at[:, K.RHS] < -CERT_TOL
-                short[relaxed] = False
-                if not short.any():
-                    break
-                # Delta_j depends on the twist: add the rows linearised at v (cutting planes, kept across
-                # rounds so the iterate cannot return where it fell short) and re-solve exactly
-                work = self._linearised(frame, out, at, v)
-                if not np.all(np.isfinite(work[short, K.RHS])):  # a margin that could not be evaluated
-                    break
-                cut_rows.append(work[short, K.ROW : K.ROW + 6])
-                cut_rhs.append(work[short, K.RHS])
-                keep = np.ones(out.shape[0], dtype=bool)
-                keep[relaxed] = False
-                rows_all = np.vstack([cut_rows[0][keep]] + cut_rows[1:])
-                rhs_all = np.concatenate([cut_rhs[0][keep]] + cut_rhs[1:])
-                v2 = self._exact_qp(rows_all, rhs_all, v_nom)
-                if v2 is None:
-                    break
-                v = v2
-                flags.append("margin_resolve")
-            else:
-                at = self._margins_at(frame, v)
+            v, at = self._at_applied(frame, out, v, v_nom, relaxed, flags)
         rows = at[:, K.ROW : K.ROW + 6]
         resid = rows @ v - at[:, K.RHS]
         certified = dict(zip(ids, (resid >= -CERT_TOL).tolist(), strict=True))
@@ -421,86 +414,8 @@ class CbfFilter:
             psi0=dict(zip(ids, cols[K.PSI0], strict=True)),
             psi1={j: at[k, K.PSI1 : K.PSI1 + 6].copy() for k, j in enumerate(ids)},
             certified=certified,
+            robust=dict(zip(ids, cols[K.ROBUST], strict=True)),
         )
-
-    def _solve_qp(self, out, v_nom, flags):
-        """(37) with the normalised rows of out: OSQP, quadprog if OSQP does not certify it; if the rows
-        are incompatible, the prioritised relaxation. Returns (v, infeasible, relaxed row indices)."""
-        K = cbf_kernel
-        rows_n = np.ascontiguousarray(out[:, K.ROW : K.ROW + 6])
-        rhs_n = np.ascontiguousarray(out[:, K.RHS])
-        res = self._qp(rows_n.shape[0]).solve(rows_n, rhs_n, v_nom, self._v_prev)
-        if res.info.status_val in (1, 2):  # solved / solved inaccurate
-            v = np.asarray(res.x[:6], dtype=float)
-            if float((rows_n @ v - rhs_n).min()) >= -CERT_TOL * 0.1 and K.in_limits(
-                v, self._lim_rows, self._lim, 1e-12
-            ):
-                return v, False, []
-        v = self._exact_qp(rows_n, rhs_n, v_nom)  # OSQP unsure (or infeasible): settle it exactly
-        if v is not None:
-            flags.append("qp_fallback")
-            return v, False, []
-        return self._prioritised(out, rows_n, rhs_n, v_nom)
-
-    def _prioritised(self, out, rows_n, rhs_n, v_nom):
-        """Incompatible rows: rank them by urgency -- time to h = 0 at V_nom (h / -hdot, hdot the worst
-        case at V_nom; 0 for rows already at h <= 0), then h -- and keep greedily every row that is
-        compatible (with the limits) with the more urgent rows kept; relax the others by the minimum
-        squared amount. Returns (v, infeasible (no row kept), relaxed row indices)."""
-        K = cbf_kernel
-        m = rows_n.shape[0]
-        h = out[:, K.H]
-        rate = out[:, K.PSI0] - self.params.gamma * h + out[:, K.PSI1 : K.PSI1 + 6] @ v_nom
-        tau = np.where(h <= 0.0, 0.0, np.where(rate < 0.0, h / np.maximum(-rate, 1e-12), np.inf))
-        hard: list[int] = []
-        for r in np.lexsort((h, tau)).tolist():  # most urgent first
-            trial = sorted(hard + [r])
-            if self._exact_qp(rows_n[trial], rhs_n[trial], v_nom) is not None:
-                hard = trial
-        soft = [r for r in range(m) if r not in hard]
-        v = self._min_violation(rows_n, rhs_n, v_nom, np.array(hard, dtype=int), np.array(soft, dtype=int))
-        return v, not hard, soft
-
-    def _min_violation(self, rows, rhs, v_nom, hard, soft) -> np.ndarray | None:
-        """min |V - V_nom|^2 + rho |s|^2 s.t. rows[hard] V >= rhs, rows[soft] V + s >= rhs, s >= 0, limits.
-
-        Solved exactly by quadprog (dense Goldfarb-Idnani); None if the hard rows and limits conflict."""
-        import quadprog
-
-        ms = len(soft)
-        G = np.diag(np.r_[np.full(6, 2.0), np.full(ms, 2.0 * self.params.slack_penalty)])
-        a = np.r_[2.0 * v_nom, np.zeros(ms)]
-        cons = [np.hstack((rows[soft], np.eye(ms))), np.hstack((np.zeros((ms, 6)), np.eye(ms)))]
-        b = [rhs[soft], np.zeros(ms)]
-        if len(hard):
-            cons.append(np.hstack((rows[hard], np.zeros((len(hard), ms)))))
-            b.append(rhs[hard])
-        if self._lim_rows.shape[0]:
-            cons.append(np.hstack((-self._lim_rows, np.zeros((self._lim_rows.shape[0], ms)))))
-            b.append(-self._lim)
-        try:
-            x = quadprog.solve_qp(G, a, np.vstack(cons).T, np.concatenate(b))[0]
-        except ValueError:
-            return None
-        v = np.asarray(x[:6], dtype=float)
-        return v if np.all(np.isfinite(v)) else None
-
-    def _exact_qp(self, rows, rhs, v_nom) -> np.ndarray | None:
-        """(37) by quadprog (dense dual active set, exact); None if the constraints are inconsistent."""
-        import quadprog
-
-        cons, b = [rows], [rhs]
-        if self._lim_rows.shape[0]:
-            cons.append(-self._lim_rows)
-            b.append(-self._lim)
-        C = np.vstack(cons)
-        if C.shape[0] == 0:
-            return v_nom.copy()
-        try:
-            x = quadprog.solve_qp(2.0 * np.eye(6), 2.0 * v_nom, C.T, np.concatenate(b))[0]
-        except ValueError:
-            return None
-        return x if np.all(np.isfinite(x)) else None
 
     def _zero(self, flags, t0, h=None) -> CbfResult:
         return CbfResult(
@@ -512,71 +427,3 @@ class CbfFilter:
             flags=tuple(flags),
             solve_time_s=time.perf_counter() - t0,
         )
-
-    # -- relaxed distances (plain path and pairs the kernel could not solve) --------------------------
-    def _distances_vec(self, tgt, pts, ids):
-        """The numpy reference of the compiled kernel's distances: relaxed distances with warm supports checked in one
-        vectorised pass, the rest solved by solve_relaxed_batch. -> theta, w, value."""
-        p = self.params
-        m, n = pts.shape[0], pts.shape[1]
-        stacked = np.empty((m, 2, n, 2))
-        stacked[:, 0] = tgt[:, :2]
-        stacked[:, 1] = pts[:, :, :2]
-        warm = [self._support.get(j) for j in ids]
-        if all(x is not None and x.shape == (2, n) for x in warm):
-            mask = np.array(warm)
-            theta, w, value, ok = check_supports_stacked(stacked, mask, p.delta1, p.delta2)
-            self._newton_supports(stacked, ids, mask, theta, w, value, ok)
-        else:
-            theta, w, value = np.zeros((m, 2)), np.zeros((m, 2, n)), np.zeros(m)
-            ok = np.zeros(m, dtype=bool)
-        self._cold_supports(tgt, pts, ids, theta, w, value, ok)
-        return theta, w, value
-
-    def _newton_supports(self, stacked, ids, mask, theta, w, value, ok) -> None:
-        """Pairs whose warm supports moved (ok False): two semismooth Newton steps from the new theta
-        (local, no line search), in place; pairs that then pass keep their new supports."""
-        p = self.params
-        moved = ~ok
-        for _ in range(2):
-            if ok.all():
-                break
-            bad = np.flatnonzero(~ok)
-            mask[bad] = projected_supports_stacked(stacked[bad], theta[bad], p.delta1, p.delta2)
-            th, ww, val, okb = check_supports_stacked(stacked[bad], mask[bad], p.delta1, p.delta2)
-            theta[bad], w[bad], value[bad], ok[bad] = th, ww, val, okb
-        for k in np.flatnonzero(moved & ok):
-            self._support[ids[k]] = mask[k]
-
-    def _cold_supports(self, tgt, pts, ids, theta, w, value, ok) -> None:
-        """New occluders or a jump (ok still False): cold solve with quadprog supports, in place."""
-        if ok.all():
-            return
-        p = self.params
-        bad = np.flatnonzero(~ok)
-        val, al, be, th, s, t, *_ = solve_relaxed_batch(
-            tgt[:, :2], pts[bad, :, :2], p.delta1, p.delta2, refine=1
-        )
-        theta[bad], w[bad, 0], w[bad, 1], value[bad] = th, al, be, val
-        for k, b in enumerate(bad):
-            self._support[ids[b]] = np.stack((s[k], t[k]))
-
-    def _forget_gone(self, occ: Mapping[int, np.ndarray]) -> None:
-        """Drop the warm starts of occluders that left the view."""
-        for store in (self._theta, self._support):
-            if not store.keys() <= occ.keys():
-                for j in [j for j in store if j not in occ]:
-                    del store[j]
-
-    def _resolve_pairs(self, tgt, pts, ids, sol) -> None:
-        """Pairs the kernel could not solve (sol[k, -1] == 0: more than SEARCH_MAX_POINTS points, or
-        degenerate geometry): cold solve (common.geometry.solve_relaxed_batch), written back into sol;
-        the new supports are stored as the plain path does."""
-        n, n0 = pts.shape[1], tgt.shape[0]
-        theta, value = sol[:, :2].copy(), sol[:, 2].copy()
-        w = np.stack((sol[:, 3 : 3 + n0], sol[:, 3 + n0 : 3 + n0 + n]), axis=1)
-        self._cold_supports(tgt, pts, ids, theta, w, value, sol[:, 3 + n0 + n] > 0.0)
-        sol[:, :2] = theta
-        sol[:, 2] = value
-        sol[:, 3 : 3 + n0] = w[:, 0]
-        sol[:, 3 + n0 : 3 + n0 + n] = w[:, 1]
