@@ -7,14 +7,18 @@ import numpy as np
 from common.errors import InvalidArgumentError
 
 
-def as_array(value, name: str, shape: tuple[int | None, ...] | None = None, finite: bool = True) -> np.ndarray:
+def as_array(
+    value, name: str, shape: tuple[int | None, ...] | None = None, finite: bool = True
+) -> np.ndarray:
     """Return ``value`` as a float64 array, checking its shape (None = any length) and finiteness."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
     if shape is not None:
-        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=False)):
+        if arr.ndim != len(shape) or any(
+            s is not None and s != a for s, a in zip(shape, arr.shape, strict=False)
+        ):
             want = "x".join("N" if s is None else str(s) for s in shape)
             raise InvalidArgumentError(name, f"expected shape {want}, got {arr.shape}")
     if finite and not np.all(np.isfinite(arr)):

@@ -45,6 +45,8 @@ def test_retired_occluder_keep_s_is_rejected_in_files_and_dropped_from_recorded_
     data["control"]["estimator"]["occluder_keep_s"] = 1.0  # as bags recorded before issue 16 hold it
     assert scenario_from_dict(drop_retired_keys(data)).control == load_scenario("one-static").control
     assert "occluder_keep_s" in data["control"]["estimator"]  # the input is not modified
+
+
 def test_mpc_solver_is_checked_and_defaults_to_the_sqp():
     assert scenario_from_dict({"name": "x"}).control.mpc.solver == "sqp"
     assert (
