@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 
+from common.support_kkt import compiled
+
 PT_COLS = 3  # point_hold output per point: a_u, a_v [px/s], e [px/s]
 # a point's motion row: w_hat (3) [m/s], W_p [m/s], Q11, Q22, Q33, Q12, Q13, Q23 [m^2/s^2] (point_hold)
 MOTION_COLS = 10
@@ -260,21 +262,23 @@ def margins(allp, n0, m, n, v, prm, motion, sol, jac, out, pt):
     return ok
 
 
-try:  # compiled like control_host/cbf/kernel.py (cached: every compiled callee is in this file)
-    from numba import njit
-except ImportError:  # pragma: no cover - plain Python where numba cannot be installed
-    njit = None
+def margin_slopes(allp, n0, m, n, v, prm, motion, sol, jac, out, pt, d0, step, e, grad):
+    """Forward differences grad[k, i] = (Delta_k(v + step e_i) - d0[k]) / step [px^2/s per (m/s, rad/s)] of
+    :func:`margins` (d0 = Delta at v), all six in one compiled call. out is scratch (its Delta, rhs and lhs
+    columns are overwritten), e (6,) scratch; a Delta of inf gives a NaN slope (the caller zeroes it)."""
+    for i in range(6):
+        e[i] = v[i]
+    for i in range(6):
+        e[i] += step
+        margins(allp, n0, m, n, e, prm, motion, sol, jac, out, pt)
+        for k in range(m):
+            grad[k, i] = (out[k, DELTA] - d0[k]) / step
+        e[i] = v[i]
 
 
-def _compile(fn):
-    try:
-        return njit(cache=True)(fn)
-    except RuntimeError:  # no writable cache directory
-        return njit(fn)
-
-
-if njit is not None:
-    extreme_mix = _compile(extreme_mix)
-    point_hold = _compile(point_hold)
-    pair_drop = _compile(pair_drop)
-    margins = _compile(margins)
+# compiled like control_host/cbf/kernel.py (cached: every compiled callee is in this file)
+extreme_mix = compiled(extreme_mix)
+point_hold = compiled(point_hold)
+pair_drop = compiled(pair_drop)
+margins = compiled(margins)
+margin_slopes = compiled(margin_slopes)

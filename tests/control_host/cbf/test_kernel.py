@@ -1,70 +1,81 @@
-"""control_host/cbf/kernel.py: the compiled support search of the relaxed distance (23) against the exact
-quadprog solution of common.geometry, on random and degenerate point sets."""
+"""control_host/cbf/kernel.py: the compiled filter step against the reference path (use_kernel False) on
+consecutive realistic frames; determinism; bad input rejected like the reference path."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from common.relaxed_distance import relaxed_distance
-from control_host.cbf import kernel as K
+from control_host.cbf import kernel as cbf_kernel
+from control_host.cbf.bench import make_states
+from control_host.cbf.filter import CbfFilter
+from control_host.cbf.params import CbfParams
+from tests.control_host.cbf.test_filter import INTR, tag
 
-pytestmark = pytest.mark.skipif(not K.AVAILABLE, reason="numba is not installed")
-
-coord = st.floats(-300.0, 300.0, allow_nan=False, allow_infinity=False)
-
-
-def _search(target, occluder, d1=0.1, d2=0.1):
-    n0, n = len(target), len(occluder)
-    allp = np.ones((n0 + n, 3))
-    allp[:n0, :2], allp[n0:, :2] = target, occluder
-    sol = np.full((1, 4 + n0 + n), np.nan)
-    sa, sb = np.zeros(n0), np.zeros(n)
-    found = K._search(allp, n0, n0, n, sa, sb, d1, d2, sol, 0)
-    return found, sol[0], sa, sb
+pytestmark = pytest.mark.skipif(not cbf_kernel.AVAILABLE, reason="numba is not installed")
 
 
-@settings(max_examples=400, deadline=None)
-@given(
-    target=st.lists(st.tuples(coord, coord), min_size=1, max_size=5),
-    occluder=st.lists(st.tuples(coord, coord), min_size=1, max_size=5),
-    shift=st.tuples(st.floats(-400, 400), st.floats(-400, 400)),
-    dup=st.booleans(),
-)
-def test_support_search_is_the_exact_relaxed_distance(target, occluder, shift, dup):
-    t = np.array(target, dtype=float)
-    o = np.array(occluder, dtype=float) + np.array(shift)
-    if dup:  # repeated and collinear points: degenerate supports
-        o = np.vstack((o, o[:1]))[:5]
-        t[-1] = t[0] if len(t) > 1 else t[-1]
-    ref = relaxed_distance(t, o)
-    found, sol, sa, sb = _search(t, o)
-    assert found  # the unique minimiser always has supports passing the KKT test
-    n0 = len(t)
-    scale = max(1.0, abs(ref.value))
-    assert sol[2] == pytest.approx(ref.value, abs=1e-7 * scale)
-    np.testing.assert_allclose(sol[:2], ref.theta, atol=1e-6 * max(1.0, np.abs(ref.theta).max()))
-    np.testing.assert_allclose(sol[3 : 3 + n0], ref.alpha, atol=1e-6)
-    np.testing.assert_allclose(sol[3 + n0 : 3 + n0 + len(o)], ref.beta, atol=1e-6)
-    assert np.all(sol[3 : 3 + n0 + len(o)] >= 0.0)
-    assert sol[3 : 3 + n0].sum() == pytest.approx(1.0) and sol[
-        3 + n0 : 3 + n0 + len(o)
-    ].sum() == pytest.approx(1.0)
+@pytest.mark.parametrize("m", [1, 3, 10])
+def test_compiled_kernel_matches_the_numpy_path(m):
+    """control_host/cbf/kernel.py (numba) and the plain numpy/float path give the same filter step on
+    consecutive realistic frames (warm supports, moved supports, cold starts, QP and closed-form cases)."""
+    params = CbfParams(d_min=20.0, v_max=(0.3, 0.3, 0.3, 1.0, 1.0, 1.0))
+    fast, plain = CbfFilter(params, INTR), CbfFilter(params, INTR)
+    plain.use_kernel = False
+    kinds = set()
+    for v, tgt, occ in make_states(m, 400, 200, seed=m):
+        a, b = fast.filter(v, tgt, occ), plain.filter(v, tgt, occ)
+        assert not a.nonfinite and not b.nonfinite
+        assert set(a.flags) - {"qp_fallback"} == set(b.flags) - {"qp_fallback"}
+        np.testing.assert_allclose(
+            a.v_cbf, b.v_cbf, rtol=0, atol=1e-6
+        )  # OSQP eps 1e-10, ill-conditioned rows
+        for j in occ:
+            assert a.h[j] == pytest.approx(b.h[j], rel=1e-9, abs=1e-6)
+            assert a.psi0[j] == pytest.approx(b.psi0[j], rel=1e-9, abs=1e-6)
+            # Delta_j at the returned twist, which agrees to ~1e-8 (OSQP): |dDelta/dV| ~ 1e4 px^2/s per m/s
+            assert a.margin[j] == pytest.approx(b.margin[j], rel=1e-6, abs=1e-3)
+            scale = 1e-9 * float(np.linalg.norm(b.psi1[j])) + 1e-9  # relative to the row: cold starts differ
+            np.testing.assert_allclose(a.psi1[j], b.psi1[j], rtol=0, atol=scale)  # by refinement only
+        assert all(np.isfinite(a.v_cbf))
+        kinds.add("closed_form" if "closed_form" in a.flags else "qp" if "active" in a.flags else "free")
+    # every branch of the screen was exercised (with ten occluders every frame needs the QP)
+    assert kinds == {"closed_form", "qp", "free"} if m <= 3 else "qp" in kinds
 
 
-def test_warm_supports_that_moved_are_rejected_and_searched_again():
-    t = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
-    o = t + [100.0, 0.0]  # nearest: target's right edge vs occluder's left edge
-    allp = np.ones((8, 3))
-    allp[:4, :2], allp[4:, :2] = t, o
-    sup = np.zeros((1, 2, 4))
-    sup[0, 0, 0] = sup[0, 1, 2] = 1.0  # wrong supports (far corners)
-    sol = np.empty((1, 12))
-    assert K._supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0
-    assert sol[0, -1] == 2.0  # re-solved by the search, new supports written back
-    np.testing.assert_array_equal(sup[0, 0], [0, 1, 1, 0])
-    np.testing.assert_array_equal(sup[0, 1], [1, 0, 0, 1])
-    assert sol[0, 2] == pytest.approx(relaxed_distance(t, o).value)
-    assert K._supports(allp, 4, 1, 4, sup, True, 0.1, 0.1, sol) == 0 and sol[0, -1] == 1.0  # now warm
+def test_compiled_kernel_is_deterministic_and_keeps_no_state_in_its_outputs():
+    params = CbfParams(d_min=20.0)
+    states = make_states(3, 60, 60, seed=7)
+    runs = []
+    for _ in range(2):
+        f = CbfFilter(params, INTR)
+        runs.append([f.filter(v, t, o) for v, t, o in states])
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a.v_cbf, b.v_cbf)
+        assert a.h == b.h and a.flags == b.flags
+    first = runs[0][0]
+    kept = {j: x.copy() for j, x in first.psi1.items()}
+    runs[0][-1].v_cbf[:] = 99.0  # results are copies, not views of the filter's buffers
+    assert all(np.array_equal(first.psi1[j], kept[j]) for j in kept)
+
+
+@pytest.mark.parametrize("where", ["target_nan", "occluder_inf", "occluder_depth", "twist_nan", "twist_huge"])
+def test_compiled_path_rejects_bad_input_like_the_general_path(where):
+    target = tag((640.0, 360.0), 50.0, 0.5)
+    occ = {4: tag((900.0, 360.0), 30.0, 0.4), 2: tag((300.0, 300.0), 30.0, 0.6)}
+    v = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
+    if where == "target_nan":
+        target[1, 0] = np.nan
+    elif where == "occluder_inf":
+        occ[2][3, 1] = np.inf
+    elif where == "occluder_depth":
+        occ[4][0, 2] = 0.0
+    elif where == "twist_nan":
+        v[3] = np.nan
+    else:
+        v[0] = 2e3
+    fast, plain = CbfFilter(CbfParams(), INTR), CbfFilter(CbfParams(), INTR)
+    plain.use_kernel = False
+    a, b = fast.filter(v, target, occ), plain.filter(v, target, occ)
+    assert a.nonfinite and a.flags == b.flags  # the same named reason, e.g. bad_occluders[2]
+    np.testing.assert_array_equal(a.v_cbf, np.zeros(6))
