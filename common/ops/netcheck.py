@@ -38,16 +38,19 @@ import logging
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from common.modes import Clock, Controller, Perception
 from common.ops.netcheck_lab import (
     CMD_PORT,
+    FEATURE_UDP_PORTS,
     MONITOR_PORT,
     PROBE_TCP_PORT,
     ROBOT_PORT,
     NetcheckOptions,
     _impaired,
+    robot_scheduling,
     scenario_override_file,
     service_argv,
 )
@@ -62,22 +65,10 @@ from common.ops.netns import (
 )
 from common.ops.procs import ProcessGroup
 from common.ops.relay import read_report as read_relay_report
-from common.scenario import load_scenario
+from common.scenario import Scenario, load_scenario
 from common.wire.keys import Keys
 
 log = logging.getLogger("sightline.netcheck")
-
-
-# ---------------------------------------------------------------- scenario override file
-
-
-# ---------------------------------------------------------------- the probe (runs in the control host)
-
-
-# ---------------------------------------------------------------- statistics
-
-
-# ---------------------------------------------------------------- the run
 
 
 def run_netcheck(opts: NetcheckOptions, lab: NetnsLab | None = None) -> dict:
@@ -96,37 +87,63 @@ def run_netcheck(opts: NetcheckOptions, lab: NetnsLab | None = None) -> dict:
             lab.__exit__(None, None, None)
 
 
-def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
-    import zenoh
+@dataclass(frozen=True)
+class _Plan:
+    """What a lab run is set up with: its files, how each impairment is made, every command line."""
 
-    from common.recording.monitor import RunMonitor
-    from common.wire.session import build_config
+    work: Path  # logs, the scenario override file, the probe's rows
+    scenario: Scenario
+    keys: Keys
+    use_nft: bool  # nftables makes loss and the cut; without it the relays do
+    loss_method: str
+    tcp_too: bool  # the deploy/ topology (TCP + UDP edge -> control): only when nothing is impaired
+    rules: list  # nft ingress rules at the control host from the start (the edge-direct block)
+    probe_out: Path
+    argv: dict  # process name -> command line
 
+
+def _plan(opts: NetcheckOptions, lab: NetnsLab) -> _Plan:
     work = Path(opts.log_dir or tempfile.mkdtemp(prefix="sightline-netcheck-"))
     work.mkdir(parents=True, exist_ok=True)
     scen_file = scenario_override_file(opts.scenario, opts.overrides, opts.duration_s, work)
-    scenario = load_scenario(scen_file)
-    keys = Keys(opts.robot_id)
     use_nft = nft_unavailable_reason() is None
+    if tuple(opts.loss_ports) != FEATURE_UDP_PORTS and not use_nft:
+        raise NetnsError(["nft"], f"--loss-port needs nftables: {nft_unavailable_reason()}")
     loss_method = (
         "none" if not opts.loss_pct else ("nftables netdev ingress" if use_nft else "relay (no nftables)")
     )
-    relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
     impaired = _impaired(opts)
-    tcp_too = not impaired  # the deploy/ topology (TCP + UDP edge -> control) when nothing is impaired
     # impaired: everything from the edge to the control host goes through the relays (src = bridge)
     rules = (
         [IngressRule(f"ip saddr {lab.ip('edge')}", 100.0, "edge-direct")] if (impaired and use_nft) else []
     )
-    probe_out = work / "probe.json"
-    argv = service_argv(opts, lab, scen_file, keys, probe_out, tcp_too, relay_loss)
-    env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
+    keys, probe_out = Keys(opts.robot_id), work / "probe.json"
+    relay_loss = opts.loss_pct if (opts.loss_pct and not use_nft) else 0.0
+    argv = service_argv(opts, lab, scen_file, keys, probe_out, not impaired, relay_loss)
+    return _Plan(
+        work, load_scenario(scen_file), keys, use_nft, loss_method, not impaired, rules, probe_out, argv
+    )
+
+
+def _monitor_session(lab: NetnsLab):
+    """This process's Zenoh session, in the root namespace: peers of the robot, control and probe."""
+    import zenoh
+
+    from common.wire.session import build_config
+
     R, C, B = lab.ip("robot"), lab.ip("control"), lab.bridge_ip
-    monitor_peers = [f"tcp/{R}:{ROBOT_PORT}", f"tcp/{C}:{CMD_PORT}?rel=1", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
-    session = zenoh.open(build_config("peer", monitor_peers, [f"tcp/{B}:{MONITOR_PORT}"]))
-    monitor = RunMonitor(session, keys, scenario, opts.controller, opts.perception, opts.clock)
-    watch = _Watch(session, keys)
-    wall_limit = opts.timeout_s or (90.0 + 4.0 * scenario.duration_s)
+    peers = [f"tcp/{R}:{ROBOT_PORT}", f"tcp/{C}:{CMD_PORT}?rel=1", f"tcp/{C}:{PROBE_TCP_PORT}?rel=1"]
+    return zenoh.open(build_config("peer", peers, [f"tcp/{B}:{MONITOR_PORT}"]))
+
+
+def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
+    from common.recording.monitor import RunMonitor
+
+    plan = _plan(opts, lab)
+    session = _monitor_session(lab)
+    monitor = RunMonitor(session, plan.keys, plan.scenario, opts.controller, opts.perception, opts.clock)
+    watch = _Watch(session, plan.keys)
+    wall_limit = opts.timeout_s or (90.0 + 4.0 * plan.scenario.duration_s)
     t0 = time.monotonic()
     info: dict = {
         "ended_by": None,
@@ -134,35 +151,54 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "cut_at_s": None,
         "control_killed_at_s": None,
         "control_restarted_at_s": None,
+        "robot_scheduling": " ".join(robot_scheduling()) or "default (chrt not permitted)",
     }
     cut_ns = killed_ns = None
     loss_on_ns = time.time_ns()
     nft_counts: dict = {}
+    env = {"MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
     try:
-        with ProcessGroup(work, env=env) as pg:
-            _bring_up(opts, lab, pg, session, keys, argv, rules, use_nft, info, work)
+        with ProcessGroup(plan.work, env=env) as pg:
+            _bring_up(opts, lab, pg, session, plan.keys, plan.argv, plan.rules, plan.use_nft, info, plan.work)
             loss_on_ns = time.time_ns()  # frames captured from now on cross the loss rule
-            pg.spawn("robot", argv["robot"])
-            cut_ns, killed_ns = _supervise(opts, lab, pg, monitor, watch, argv, use_nft, info, wall_limit, t0)
+            pg.spawn("robot", plan.argv["robot"])
+            cut_ns, killed_ns = _supervise(
+                opts, lab, pg, monitor, watch, plan.argv, plan.use_nft, info, wall_limit, t0
+            )
             time.sleep(0.3)
             info["logs"] = {
                 n: s.log_tail(5) for n, s in pg.services.items() if s.returncode() not in (None, 0)
             }
             pg["probe"].stop()
     finally:
-        # what the rules did (the rules in force at the end: loss, or the cut once it was made)
-        try:
-            nft_counts = {c.rule.name: c for c in lab.ingress_counts("control")}
-        except NetnsError as exc:  # never hide the run's own error; the proof then fails on no counts
-            log.warning("cannot read the nft counters: %s", exc)
-        lab.clear_ingress_drop("control")
-        summary = monitor.summary({"wall_time_s": time.monotonic() - t0, "duration_s": scenario.duration_s})
+        nft_counts = _read_nft_counts(lab)  # the rules in force at the end: loss, or the cut once made
+        summary = monitor.summary(
+            {"wall_time_s": time.monotonic() - t0, "duration_s": plan.scenario.duration_s}
+        )
         watch.close()
         monitor.close()
         session.close()
-    rows = json.loads(probe_out.read_text()) if probe_out.exists() else []
-    relays = {name: read_relay_report(work / f"relay{i}.log") for i, name in enumerate(("control", "probe"))}
-    proof, checks = _prove(opts, loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, rules)
+    return _report(opts, lab, plan, summary, watch, loss_on_ns, cut_ns, killed_ns, info, nft_counts)
+
+
+def _read_nft_counts(lab: NetnsLab) -> dict:
+    """What the control host's ingress rules did (rule name -> RuleCount), then remove them."""
+    counts: dict = {}
+    try:
+        counts = {c.rule.name: c for c in lab.ingress_counts("control")}
+    except NetnsError as exc:  # never hide the run's own error; the proof then fails on no counts
+        log.warning("cannot read the nft counters: %s", exc)
+    lab.clear_ingress_drop("control")
+    return counts
+
+
+def _report(opts, lab, plan: _Plan, summary, watch, loss_on_ns, cut_ns, killed_ns, info, nft_counts) -> dict:
+    """The proof of each impairment from the probe's rows, the relays' and nft's counters; the report."""
+    rows = json.loads(plan.probe_out.read_text()) if plan.probe_out.exists() else []
+    relays = {n: read_relay_report(plan.work / f"relay{i}.log") for i, n in enumerate(("control", "probe"))}
+    proof, checks = _prove(
+        opts, plan.loss_method, rows, loss_on_ns, cut_ns, info, nft_counts, relays, plan.rules
+    )
     run = LabRun(
         opts,
         lab,
@@ -171,14 +207,14 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         rows,
         proof,
         checks,
-        loss_method,
+        plan.loss_method,
         cut_ns,
         killed_ns,
         info,
-        tcp_too,
-        rules,
+        plan.tcp_too,
+        plan.rules,
         relays,
-        work,
+        plan.work,
     )
     return lab_report(run)
 
@@ -190,6 +226,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception", choices=Perception.values(), default=Perception.SYNTHETIC.value)
     parser.add_argument("--clock", choices=Clock.values(), default=Clock.REALTIME.value)
     parser.add_argument("--loss", type=float, default=0.0, metavar="PCT", help="feature-link loss [%%]")
+    parser.add_argument(
+        "--loss-port",
+        type=int,
+        action="append",
+        default=None,
+        metavar="PORT",
+        help=(
+            "UDP port the loss rule matches at the control host (repeatable; default: the feature ports "
+            f"{', '.join(map(str, FEATURE_UDP_PORTS))}); another port misdirects the rule: the run must "
+            "then fail with 'impairment not applied' (a self-test of the proof)"
+        ),
+    )
     parser.add_argument("--delay-ms", type=float, default=0.0, metavar="D", help="added feature delay [ms]")
     parser.add_argument("--jitter-ms", type=float, default=0.0, metavar="J", help="+- uniform jitter [ms]")
     parser.add_argument("--reorder-pct", type=float, default=0.0)
@@ -218,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
         perception=args.perception,
         clock=args.clock,
         loss_pct=args.loss,
+        loss_ports=tuple(args.loss_port) if args.loss_port else FEATURE_UDP_PORTS,
         delay_ms=args.delay_ms,
         jitter_ms=args.jitter_ms,
         reorder_pct=args.reorder_pct,

@@ -6,16 +6,17 @@ Addresses and ports of the three namespace hosts and the relays are described in
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 import sys
 import tomllib
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 
 import tomli_w
 
-from common.ops.netns import (
-    NetnsLab,
-)
+from common.ops.netns import NetnsLab
 from common.ops.procs import sightline_command
 from common.resources import project_dir
 from common.scenario import load_scenario
@@ -26,6 +27,10 @@ CMD_PORT, FEATURE_PORT = 7447, 7448  # control host: TCP (rel=1) and UDP (rel=0)
 PROBE_TCP_PORT, PROBE_UDP_PORT = 7457, 7458
 ROBOT_PORT, MONITOR_PORT = 7447, 7467
 RELAY_PORTS = (17448, 17458)  # root namespace: relay to control, relay to probe
+FEATURE_UDP_PORTS = (FEATURE_PORT, PROBE_UDP_PORT)  # what the feature frames reach the control host on
+# the robot is the arm's realtime controller: its watchdog must fire on time even when this machine's
+# other processes starve it of CPU (a real FR3 controller runs SCHED_FIFO on an RT kernel)
+ROBOT_RT_PRIORITY = 20  # SCHED_RR priority of the robot process (1-99)
 
 
 @dataclass
@@ -46,6 +51,9 @@ class NetcheckOptions:
         None  # end the run this long after the restarted control's first command
     )
     duration_s: float | None = None
+    # the UDP ports the loss rule matches at the control host: the feature ports; naming another port
+    # misdirects the rule, and the run must then fail as "impairment not applied" (--loss-port)
+    loss_ports: tuple[int, ...] = FEATURE_UDP_PORTS
     overrides: dict = field(default_factory=dict)  # scenario keys to override, {"estimator": {...}}
     timeout_s: float | None = None
     log_dir: str | None = None
@@ -73,11 +81,24 @@ def scenario_override_file(scenario: str, overrides: dict, duration_s: float | N
     return out
 
 
+@cache
+def robot_scheduling() -> list[str]:
+    """The prefix that runs the robot under SCHED_RR (``chrt``), or [] where that is not permitted.
+
+    Without it a loaded machine (load ~12 on 2 cores) starved the robot process for 100+ ms right after
+    a cut: its watchdog fired late and the arm stopped 231 ms after the cut instead of ~120 ms.
+    """
+    argv = ["chrt", "--rr", str(ROBOT_RT_PRIORITY)]
+    if shutil.which("chrt") is None or subprocess.run([*argv, "true"], capture_output=True).returncode:
+        return []
+    return argv
+
+
 def _robot_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:
     R = lab.ip("robot")
     args = [*scen, "--clock", opts.clock, "--start-wait", "30", "-c", DEPLOY_DIR / "robot.json5"]
     args += ["-l", f"tcp/{R}:{ROBOT_PORT}", "--robot-id", opts.robot_id]
-    return lab.exec_argv("robot", sightline_command("robot", args))
+    return lab.exec_argv("robot", [*robot_scheduling(), *sightline_command("robot", args)])
 
 
 def _control_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:

@@ -12,9 +12,7 @@ import numpy as np
 from common.modes import Clock
 from common.ops.netcheck_lab import NetcheckOptions, _impaired
 from common.ops.netcheck_watch import _cut_details, stop_time_ms
-from common.ops.netns import (
-    NetnsLab,
-)
+from common.ops.netns import NetnsLab
 from common.ops.netproof import (
     Check,
     check_cut,
@@ -112,6 +110,7 @@ def lab_report(run: LabRun) -> dict:
         "impairment": {
             "loss_pct": opts.loss_pct,
             "loss_method": run.loss_method,
+            "loss_ports": list(opts.loss_ports),
             "delay_ms": opts.delay_ms,
             "jitter_ms": opts.jitter_ms,
             "reorder_pct": opts.reorder_pct,

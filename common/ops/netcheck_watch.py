@@ -13,11 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.ops.netcheck_lab import FEATURE_PORT, PROBE_UDP_PORT
-from common.ops.netns import (
-    IngressRule,
-    NetnsLab,
-)
+from common.ops.netcheck_lab import FEATURE_UDP_PORTS
+from common.ops.netns import IngressRule, NetnsLab
 from common.ops.procs import ProcessGroup
 from common.wire.keys import Keys
 
@@ -91,6 +88,8 @@ class _Watch:
         self._lock = threading.Lock()
         self.states: list[tuple[int, float, float]] = []
         self.watchdog: list[tuple[int, str]] = []  # (stamp_ns, robot watchdog state)
+        self.slipped_ms: list[tuple[int, float]] = []  # (stamp_ns, CPU time the robot lost so far [ms])
+        self.sim_s: list[tuple[int, float]] = []  # (stamp_ns, the robot's sim time [s])
         self.cmd_latency_ns: list[int] = []  # capture -> command sent (stamps of the command) [ns]
         self.cmd_sessions: dict[int, tuple[int, int]] = {}  # session -> (first seq, last seq)
         self.cmd_stamps: list[tuple[int, int, int]] = []  # (session, seq, stamp_ns)
@@ -104,9 +103,15 @@ class _Watch:
                 row = (int(m["stamp_ns"]), float(np.linalg.norm(tw[:3])), float(np.linalg.norm(tw[3:])))
             except Exception:
                 return
+            slipped = (m.get("counters") or {}).get("realtime_slipped_ms")
+            sim_t = m.get("t")
             with self._lock:
                 self.states.append(row)
                 self.watchdog.append((row[0], str(m.get("watchdog", ""))))
+                if isinstance(slipped, int | float):
+                    self.slipped_ms.append((row[0], float(slipped)))
+                if isinstance(sim_t, int | float):
+                    self.sim_s.append((row[0], float(sim_t)))
 
         def on_cmd(sample) -> None:
             try:
@@ -203,7 +208,7 @@ def _bring_up(
         dead = "; ".join(f"{d.name} exited {d.returncode()}: {d.log_tail(3)}" for d in pg.dead())
         raise RuntimeError(f"no liveliness from {missing} (logs in {work}) {dead}")
     if opts.loss_pct and use_nft:
-        ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
+        ports = f"udp dport {{ {', '.join(map(str, opts.loss_ports))} }}"
         rules.append(IngressRule(ports, opts.loss_pct, "feature-loss"))
         lab.set_ingress_rules("control", rules)
 
@@ -272,6 +277,17 @@ def _cut_details(watch: _Watch, cut_ns: int, received_ns: list[int]) -> dict:
     zeros = [t for t in watch.zero_cmd_stamps if t >= cut_ns]
     late = [t for t in watch.tracking_cmd_stamps if t >= cut_ns]
     last_frame = max((t for t in received_ns if t <= cut_ns), default=None)
+    stop_ms = stop_time_ms(watch.states, cut_ns)
+    # wall time the robot process lost between the cut and its stop (its sim froze meanwhile: counted by
+    # the robot as realtime_slipped_ms); nonzero means the stop time measures the CPU, not the watchdog
+    slip_before = [x for t, x in watch.slipped_ms if t < cut_ns]
+    slip_until = [x for t, x in watch.slipped_ms if stop_ms is not None and t <= cut_ns + stop_ms * 1e6]
+    slipped = round(slip_until[-1] - slip_before[-1], 1) if slip_before and slip_until else None
+    # the arm's own motion after the cut: robot sim time from its last state before the cut (<= 10 ms
+    # early: an upper bound) to the stop; the sim, hence the arm, is frozen while its process is starved
+    sim_before = [x for t, x in watch.sim_s if t < cut_ns]
+    sim_stop = [x for t, x in watch.sim_s if stop_ms is not None and t <= cut_ns + stop_ms * 1e6]
+    stop_sim_ms = round(1e3 * (sim_stop[-1] - sim_before[-1]), 1) if sim_before and sim_stop else None
     return {
         # the control host's own reaction: zero commands once frames have stopped (target_timeout_s)
         "control_zero_after_cut_ms": round((min(zeros) - cut_ns) / 1e6, 1) if zeros else None,
@@ -285,6 +301,8 @@ def _cut_details(watch: _Watch, cut_ns: int, received_ns: list[int]) -> dict:
         # that lags its frames keeps the robot moving this long; the watchdog counts from there)
         "last_tracking_command_after_cut_ms": round((max(late) - cut_ns) / 1e6, 1) if late else None,
         "speed_at_cut": {"linear_m_s": before[-1][1], "angular_rad_s": before[-1][2]} if before else None,
+        "robot_slipped_after_cut_ms": slipped,
+        "robot_stop_after_cut_sim_ms": stop_sim_ms,
         "watchdog_stopping_after_cut_ms": first.get("stopping"),
         "watchdog_stopped_after_cut_ms": first.get("stopped"),
     }
@@ -301,7 +319,7 @@ def _cut(lab: NetnsLab, pg: ProcessGroup, edge_ip: str, use_nft: bool) -> int:
     ``ip netns exec nft`` calls take 10-50 ms on a loaded machine).
     """
     if use_nft:
-        ports = f"udp dport {{ {FEATURE_PORT}, {PROBE_UDP_PORT} }}"
+        ports = f"udp dport {{ {', '.join(map(str, FEATURE_UDP_PORTS))} }}"
         lab.set_ingress_rules(
             "control",
             [IngressRule(f"ip saddr {edge_ip}", 100.0, "edge-direct"), IngressRule(ports, 100.0, "cut")],

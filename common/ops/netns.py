@@ -98,7 +98,7 @@ class NetnsLab:
         self.roles = tuple(roles)
         self.owner = os.getpid()
         tag = self.owner % 0xFFFF
-        self.subnet_id = subnet_id if subnet_id is not None else 10 + self.owner % 240
+        self.subnet_id = subnet_id if subnet_id is not None else _free_subnet_id(10 + self.owner % 240)
         self.prefix = f"10.201.{self.subnet_id}"
         self.bridge = f"slb{tag:x}"
         self.bridge_ip = f"{self.prefix}.1"
@@ -290,6 +290,17 @@ class RuleCount:
             "matched_bytes": self.matched_bytes,
             "dropped_bytes": self.dropped_bytes,
         }
+
+
+def _free_subnet_id(first: int) -> int:
+    """The first of 10.201.<first..249, then 10..> that no interface of this namespace uses: two labs
+    at once (a test's lab and a ``sightline netcheck`` it runs) must not share a subnet (routes clash)."""
+    used = set(re.findall(r"inet 10\.201\.(\d+)\.", _run(["ip", "-o", "-4", "addr"], check=False).stdout))
+    for k in range(240):
+        sid = 10 + (first - 10 + k) % 240
+        if str(sid) not in used:
+            return sid
+    raise NetnsError(["ip", "-o", "-4", "addr"], "every 10.201.10-249.0/24 subnet is in use")
 
 
 def _ns_pids(ns: str) -> list[int]:
