@@ -271,8 +271,7 @@ def _pinned_loss_rules(lab: NetnsLab, port: int, percent: float) -> list[Ingress
 @needs_netns
 @needs_nft
 def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
-    # one link only (UDP, no TCP to fall back on), loss switched on once it is up (the handshake is
-    # not resent: before, 3 runs in 4 saw the UDP link stay down and the frames go over TCP, ~99 % arrived)
+    # one UDP link only, loss on once it is up (a lost handshake is not resent: the UDP link stayed down)
     run = _probe_frames(lab, tmp_path, 200, links=("udp",), rules=_pinned_loss_rules(lab, 7458, 30.0))
     assert [rel for _, rel in run.links] == ["Reliability.BEST_EFFORT"], run.links
     loss = run.counts["feature-loss"]
@@ -375,9 +374,8 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
     else:
         assert r["impairment"]["proof"]["relay"]["probe"]["dropped"] > 0
     why = {k: v for k, v in r.items() if k.startswith(("robot_", "watchdog_", "last_", "command"))}
-    # the arm's motion after the cut on the robot's own clock, its sim time: the simulated arm is frozen
-    # while its process does not run (the VM here stalls processes for 10-110 ms at random, even the
-    # robot's under SCHED_RR: at load ~12 one such stall made a stop 231 ms of wall time) ...
+    # the arm's motion after the cut, on the robot's clock (sim time: the arm is frozen while its process
+    # is; a starved robot at load ~12 made a stop 231 ms of wall time; the VM stalls even SCHED_RR) ...
     assert r["robot_stop_after_cut_sim_ms"] is not None and r["robot_stop_after_cut_sim_ms"] <= 200.0, why
     # ... and the wall-clock stop exceeds it by no more than the CPU time the robot counted as lost
     slipped = r["robot_slipped_after_cut_ms"]
@@ -394,8 +392,7 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
 @needs_netns
 @pytest.mark.slow
 def test_killing_and_restarting_the_control_host_resumes_control(lab, tmp_path):
-    # the restarted control needs ~5 s to start here (imports, MPC build), more under load: the run ends
-    # 2 s after its first command, at the latest at 40 s of sim
+    # the restarted control needs ~5 s to start (more under load): end 2 s after its first command
     r = _netcheck(lab, tmp_path, "resumed", kill_control_at_s=2.0, duration_s=40.0, end_after_resume_s=2.0)
     assert r["control_sessions"] == 2  # the restarted controller (new session id) ...
     assert r["control_resumed_after_kill_s"] is not None
