@@ -63,8 +63,8 @@ def _probe_main(argv: list[str]) -> int:
     return 0
 
 
-def stop_time_ms(states: list[tuple[int, float, float]], cut_ns: int) -> float | None:
-    """Time from the cut to the first robot/state after which the camera stays still [ms].
+def stop_stamp_ns(states: list[tuple[int, float, float]], cut_ns: int) -> int | None:
+    """Stamp of the first robot/state at or after the cut after which the camera stays still [ns].
 
     ``states``: (stamp_ns, |v| [m/s], |w| [rad/s]) in arrival order (measured camera twist).
     """
@@ -75,8 +75,14 @@ def stop_time_ms(states: list[tuple[int, float, float]], cut_ns: int) -> float |
             and w < STOP_ANGULAR
             and all(x[1] < STOP_LINEAR and x[2] < STOP_ANGULAR for x in after[i:])
         ):
-            return round((stamp - cut_ns) / 1e6, 1)
+            return stamp
     return None
+
+
+def stop_time_ms(states: list[tuple[int, float, float]], cut_ns: int) -> float | None:
+    """Time from the cut to the first robot/state after which the camera stays still [ms]."""
+    stamp = stop_stamp_ns(states, cut_ns)
+    return None if stamp is None else round((stamp - cut_ns) / 1e6, 1)
 
 
 class _Watch:
@@ -277,16 +283,16 @@ def _cut_details(watch: _Watch, cut_ns: int, received_ns: list[int]) -> dict:
     zeros = [t for t in watch.zero_cmd_stamps if t >= cut_ns]
     late = [t for t in watch.tracking_cmd_stamps if t >= cut_ns]
     last_frame = max((t for t in received_ns if t <= cut_ns), default=None)
-    stop_ms = stop_time_ms(watch.states, cut_ns)
+    stop_ns = stop_stamp_ns(watch.states, cut_ns)  # exact: a rounded stop time can miss its own state
     # wall time the robot process lost between the cut and its stop (its sim froze meanwhile: counted by
     # the robot as realtime_slipped_ms); nonzero means the stop time measures the CPU, not the watchdog
     slip_before = [x for t, x in watch.slipped_ms if t < cut_ns]
-    slip_until = [x for t, x in watch.slipped_ms if stop_ms is not None and t <= cut_ns + stop_ms * 1e6]
+    slip_until = [x for t, x in watch.slipped_ms if stop_ns is not None and t <= stop_ns]
     slipped = round(slip_until[-1] - slip_before[-1], 1) if slip_before and slip_until else None
     # the arm's own motion after the cut: robot sim time from its last state before the cut (<= 10 ms
     # early: an upper bound) to the stop; the sim, hence the arm, is frozen while its process is starved
     sim_before = [x for t, x in watch.sim_s if t < cut_ns]
-    sim_stop = [x for t, x in watch.sim_s if stop_ms is not None and t <= cut_ns + stop_ms * 1e6]
+    sim_stop = [x for t, x in watch.sim_s if stop_ns is not None and t <= stop_ns]
     stop_sim_ms = round(1e3 * (sim_stop[-1] - sim_before[-1]), 1) if sim_before and sim_stop else None
     return {
         # the control host's own reaction: zero commands once frames have stopped (target_timeout_s)

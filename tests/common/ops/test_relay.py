@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+import types
 
 import pytest
 
@@ -14,7 +15,7 @@ zenoh = pytest.importorskip("zenoh")
 
 from common.ops.netcheck_lab import scenario_override_file  # noqa: E402
 from common.ops.netcheck_report import probe_report  # noqa: E402
-from common.ops.netcheck_watch import stop_time_ms  # noqa: E402
+from common.ops.netcheck_watch import _cut_details, stop_time_ms  # noqa: E402
 from common.ops.relay import Impairment, UdpRelay, start_in_thread  # noqa: E402
 from common.scenario import load_scenario  # noqa: E402
 from common.wire.session import build_config, free_tcp_port  # noqa: E402
@@ -195,6 +196,24 @@ def test_stop_time_is_the_first_state_after_which_the_camera_stays_still():
     ]
     assert stop_time_ms(states, cut) == 150.0
     assert stop_time_ms(states[:2], cut) is None
+
+
+def test_a_stop_is_also_timed_on_the_robots_clock_without_the_cpu_time_it_lost():
+    """Robot states every 10 ms of sim time; 80 ms after the cut its process froze for 60 ms (counted)."""
+    cut = 1_000_060_040  # [ns], 0.06 ms after a state: the stop time rounds down, before its own state
+    watch = types.SimpleNamespace(states=[], slipped_ms=[], sim_s=[], watchdog=[], zero_cmd_stamps=[])
+    watch.tracking_cmd_stamps = []
+    for k in range(30):  # sim time 0.9 s + 10 ms k; stamps = epoch + sim time, + the slip once it happened
+        slipped = 60.0 if k >= 18 else 0.0
+        stamp = 40 + int(1e9 * 0.9 + 1e7 * k + 1e6 * slipped)
+        moving = k < 22
+        watch.states.append((stamp, 0.02 if moving else 0.0, 0.0))
+        watch.slipped_ms.append((stamp, slipped))
+        watch.sim_s.append((stamp, 0.9 + 0.01 * k))
+    d = _cut_details(watch, cut, [cut - 20_000_000])
+    assert stop_time_ms(watch.states, cut) == 179.9  # wall clock: includes the 60 ms freeze
+    assert d["robot_slipped_after_cut_ms"] == 60.0
+    assert d["robot_stop_after_cut_sim_ms"] == 120.0  # sim time from the last state before the cut
 
 
 def test_scenario_override_file_merges_and_validates(tmp_path):
