@@ -50,7 +50,7 @@ from common.ops.netcheck_lab import (
     ROBOT_PORT,
     NetcheckOptions,
     _impaired,
-    robot_scheduling,
+    realtime_scheduling,
     scenario_override_file,
     service_argv,
 )
@@ -151,7 +151,7 @@ def _run_in_lab(opts: NetcheckOptions, lab: NetnsLab) -> dict:
         "cut_at_s": None,
         "control_killed_at_s": None,
         "control_restarted_at_s": None,
-        "robot_scheduling": " ".join(robot_scheduling()) or "default (chrt not permitted)",
+        "robot_scheduling": " ".join(realtime_scheduling()) or "default (chrt not permitted)",
     }
     cut_ns = killed_ns = None
     loss_on_ns = time.time_ns()

@@ -30,7 +30,7 @@ RELAY_PORTS = (17448, 17458)  # root namespace: relay to control, relay to probe
 FEATURE_UDP_PORTS = (FEATURE_PORT, PROBE_UDP_PORT)  # what the feature frames reach the control host on
 # the robot is the arm's realtime controller: its watchdog must fire on time even when this machine's
 # other processes starve it of CPU (a real FR3 controller runs SCHED_FIFO on an RT kernel)
-ROBOT_RT_PRIORITY = 20  # SCHED_RR priority of the robot process (1-99)
+RT_PRIORITY = 20  # SCHED_RR priority of the robot process (1-99)
 
 
 @dataclass
@@ -82,13 +82,13 @@ def scenario_override_file(scenario: str, overrides: dict, duration_s: float | N
 
 
 @cache
-def robot_scheduling() -> list[str]:
-    """The prefix that runs the robot under SCHED_RR (``chrt``), or [] where that is not permitted.
+def realtime_scheduling() -> list[str]:
+    """The prefix that runs a process under SCHED_RR (``chrt``; the robot here), or [] where not permitted.
 
     Without it a loaded machine (load ~12 on 2 cores) starved the robot process for 100+ ms right after
     a cut: its watchdog fired late and the arm stopped 231 ms after the cut instead of ~120 ms.
     """
-    argv = ["chrt", "--rr", str(ROBOT_RT_PRIORITY)]
+    argv = ["chrt", "--rr", str(RT_PRIORITY)]
     if shutil.which("chrt") is None or subprocess.run([*argv, "true"], capture_output=True).returncode:
         return []
     return argv
@@ -98,7 +98,7 @@ def _robot_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:
     R = lab.ip("robot")
     args = [*scen, "--clock", opts.clock, "--start-wait", "30", "-c", DEPLOY_DIR / "robot.json5"]
     args += ["-l", f"tcp/{R}:{ROBOT_PORT}", "--robot-id", opts.robot_id]
-    return lab.exec_argv("robot", [*robot_scheduling(), *sightline_command("robot", args)])
+    return lab.exec_argv("robot", [*realtime_scheduling(), *sightline_command("robot", args)])
 
 
 def _control_argv(opts: NetcheckOptions, lab: NetnsLab, scen: list) -> list:

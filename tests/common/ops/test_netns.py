@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from common.ops.netcheck_lab import realtime_scheduling
 from common.ops.netns import (
     IngressRule,
     NetnsLab,
@@ -44,8 +45,7 @@ SENDER = textwrap.dedent(
     conf = build_config("peer", endpoints, [])
     conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
-        # BLOCK, not the services' DROP: a sender starved of CPU waits rather than drops (it still left
-        # up to 17 of 200 frames unsent under load ~12: the loss test counts frames on the wire)
+        # BLOCK, not the services' DROP: a starved sender waits (it left up to 17 of 200 unsent at load 12)
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
                                   reliability=zenoh.Reliability.BEST_EFFORT,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
@@ -62,9 +62,7 @@ SENDER = textwrap.dedent(
         time.sleep(0.3)
         open(ready, "w").write(json.dumps(links()))
         deadline = time.monotonic() + 30.0
-        while not os.path.exists(go):  # the test sets the impairment now that the links are up
-            if time.monotonic() > deadline:
-                sys.exit("no go from the test")
+        while not os.path.exists(go) and time.monotonic() < deadline:  # the test sets the impairment
             time.sleep(0.01)
         def udp_out():  # datagrams this host's kernel sent (per namespace)
             rows = [x.split() for x in open("/proc/net/snmp") if x.startswith("Udp:")]
@@ -76,8 +74,7 @@ SENDER = textwrap.dedent(
         if not udp_up():
             sys.exit(f"the UDP link went down while sending; links: {links()}")
         time.sleep(0.3)
-        # under load ~12 this was 183-200 datagrams for 200 frames (none still queued: waiting 10 s
-        # more sent only keep-alives; no kernel send errors): Zenoh itself did not send the others
+        # 183-200 datagrams for 200 frames at load ~12 before SCHED_RR (none queued, no send errors)
         print(f"the kernel sent {udp_out() - out0} datagrams for {n} frames", flush=True)
     """
 )
@@ -151,10 +148,9 @@ def _probe_frames(
             relay_argv = [sys.executable, "-m", "common.ops.relay", "--listen", f"{b}:17458", "--upstream"]
             pg.spawn("relay", [*relay_argv, f"{c}:7458", *relay_args])
         time.sleep(1.0)
-        sender = pg.spawn(
-            "sender",
-            lab.exec_argv("edge", [sys.executable, "-c", SENDER, ",".join(endpoints), n, ready, go]),
-        )
+        # the sender is the test's instrument, not the system under test: SCHED_RR, not starved of CPU
+        send = [*realtime_scheduling(), sys.executable, "-c", SENDER, ",".join(endpoints), n, ready, go]
+        sender = pg.spawn("sender", lab.exec_argv("edge", send))
         try:
             deadline = time.monotonic() + 40.0
             while not ready.exists():
@@ -228,12 +224,18 @@ def test_hosts_are_isolated_except_over_the_veth_links(lab):
 @needs_nft  # the counters on the two ports show which link carried the frames
 def test_features_cross_namespaces_over_zenoh_udp(lab, tmp_path):
     """The deploy/ topology (TCP + UDP link): best-effort frames travel on the UDP link, not TCP."""
-    rules = [IngressRule("udp dport 7458", 0.0, "udp"), IngressRule("tcp dport 7457", 0.0, "tcp")]
+    rules = [
+        IngressRule(f"udp dport 7458 {FRAME_DATAGRAM}", 0.0, "udp-frames", accept_rest=True),
+        IngressRule(f"tcp dport 7457 {FRAME_DATAGRAM}", 0.0, "tcp-frames", accept_rest=True),
+        IngressRule("tcp dport 7457", 0.0, "tcp"),
+    ]
     run = _probe_frames(lab, tmp_path, 100, rules=rules)
-    assert len({r[0] for r in run.rows}) >= 95
+    received, udp_frames = len({r[0] for r in run.rows}), run.counts["udp-frames"].matched
+    # every frame that reached the host came in its own UDP datagram, and every such datagram was delivered
+    assert received == udp_frames and run.udp_rx["RcvbufErrors"] == 0, (received, run.counts, run.udp_rx)
+    assert run.counts["tcp-frames"].matched == 0, run.counts  # nothing frame-sized on TCP: acks, keep-alives
+    assert received >= 95, (received, run.counts, run.udp_tx)
     assert np.median(run.latency_ms()) < 10.0
-    assert run.counts["udp"].matched_bytes >= 95 * (288 + 16), run.counts  # the frames
-    assert run.counts["tcp"].matched_bytes < 10 * (288 + 16), run.counts  # keep-alives and acks, no frames
 
 
 @needs_netns
