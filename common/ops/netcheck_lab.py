@@ -142,6 +142,7 @@ def _relay_argv(opts: NetcheckOptions, lab: NetnsLab, i: int, relay_loss: float)
     """Relay i in the root namespace: bridge port RELAY_PORTS[i] -> the control host's UDP port."""
     up = (FEATURE_PORT, PROBE_UDP_PORT)[i]
     return [
+        *realtime_scheduling(),  # the relay stands for the network: a loaded host must not delay it more
         sys.executable,
         "-m",
         "common.ops.relay",

@@ -41,7 +41,7 @@ SENDER = textwrap.dedent(
     """
     import json, os, struct, sys, time, zenoh
     from common.wire.session import build_config
-    endpoints, n, ready, go = sys.argv[1].split(","), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    endpoints, n, ready, go, period = sys.argv[1].split(","), int(sys.argv[2]), *sys.argv[3:5], float(sys.argv[5])
     conf = build_config("peer", endpoints, [])
     conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
@@ -70,7 +70,7 @@ SENDER = textwrap.dedent(
         out0 = udp_out()
         for i in range(n):
             pub.put(bytes(288), attachment=struct.pack("<QQ", i, time.time_ns()))
-            time.sleep(0.01)
+            time.sleep(period)
         if not udp_up():
             sys.exit(f"the UDP link went down while sending; links: {links()}")
         time.sleep(0.3)
@@ -116,8 +116,10 @@ def _probe_frames(
     relay_args: list[str] | None = None,
     links: tuple[str, ...] = ("tcp", "udp"),
     rules: list[IngressRule] | None = None,
+    period_s: float = 0.01,
 ) -> ProbeRun:
-    """Send n frames edge -> probe in the control host, over ``links`` (via a relay when given).
+    """Send n frames, one per ``period_s``, edge -> probe in the control host, over ``links`` (via a relay
+    when given, under SCHED_RR: it stands for the network, which a loaded host does not slow down).
 
     ``rules`` (nft, control host ingress) are set once the sender's links are up (a lost handshake
     would leave the UDP link down for ~10 s: Zenoh retries the endpoint with back-off) and stay for
@@ -146,10 +148,20 @@ def _probe_frames(
         )
         if relay_args is not None:
             relay_argv = [sys.executable, "-m", "common.ops.relay", "--listen", f"{b}:17458", "--upstream"]
-            pg.spawn("relay", [*relay_argv, f"{c}:7458", *relay_args])
+            pg.spawn("relay", [*realtime_scheduling(), *relay_argv, f"{c}:7458", *relay_args])
         time.sleep(1.0)
         # the sender is the test's instrument, not the system under test: SCHED_RR, not starved of CPU
-        send = [*realtime_scheduling(), sys.executable, "-c", SENDER, ",".join(endpoints), n, ready, go]
+        send = [
+            *realtime_scheduling(),
+            sys.executable,
+            "-c",
+            SENDER,
+            ",".join(endpoints),
+            n,
+            ready,
+            go,
+            period_s,
+        ]
         sender = pg.spawn("sender", lab.exec_argv("edge", send))
         try:
             deadline = time.monotonic() + 40.0
@@ -240,7 +252,10 @@ def test_features_cross_namespaces_over_zenoh_udp(lab, tmp_path):
 
 @needs_netns
 def test_relay_adds_delay_and_jitter(lab, tmp_path):
-    run = _probe_frames(lab, tmp_path, 150, relay_args=["--delay-ms", "20", "--jitter-ms", "5"])
+    # at the camera's 30 Hz: frames 10 ms apart are reordered by +-5 ms of jitter, and Zenoh drops a
+    # best-effort frame that arrives after a later one (11 of 150 at load ~12, all the gaps, no inversion)
+    relay = ["--delay-ms", "20", "--jitter-ms", "5"]
+    run = _probe_frames(lab, tmp_path, 150, relay_args=relay, period_s=1 / 30)
     lat_ms = run.latency_ms()
     assert len(run.rows) >= 140
     assert lat_ms.min() >= 14.5  # 20 - 5 ms, minus nothing: the relay never sends early
