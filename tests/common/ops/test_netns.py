@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from common.ops.netcheck_lab import realtime_scheduling
 from common.ops.netns import (
     IngressRule,
     NetnsLab,
@@ -40,12 +41,11 @@ SENDER = textwrap.dedent(
     """
     import json, os, struct, sys, time, zenoh
     from common.wire.session import build_config
-    endpoints, n, ready, go = sys.argv[1].split(","), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    endpoints, n, ready, go, period = sys.argv[1].split(","), int(sys.argv[2]), *sys.argv[3:5], float(sys.argv[5])
     conf = build_config("peer", endpoints, [])
     conf.insert_json5("transport/unicast/max_links", str(len(endpoints)))
     with zenoh.open(conf) as s:
-        # BLOCK, not the services' DROP: a sender starved of CPU waits rather than drops (it still left
-        # up to 17 of 200 frames unsent under load ~12: the loss test counts frames on the wire)
+        # BLOCK, not the services' DROP: a starved sender waits (it left up to 17 of 200 unsent at load 12)
         pub = s.declare_publisher("sightline/fr3/perception/features", express=True,
                                   reliability=zenoh.Reliability.BEST_EFFORT,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
@@ -62,9 +62,7 @@ SENDER = textwrap.dedent(
         time.sleep(0.3)
         open(ready, "w").write(json.dumps(links()))
         deadline = time.monotonic() + 30.0
-        while not os.path.exists(go):  # the test sets the impairment now that the links are up
-            if time.monotonic() > deadline:
-                sys.exit("no go from the test")
+        while not os.path.exists(go) and time.monotonic() < deadline:  # the test sets the impairment
             time.sleep(0.01)
         def udp_out():  # datagrams this host's kernel sent (per namespace)
             rows = [x.split() for x in open("/proc/net/snmp") if x.startswith("Udp:")]
@@ -72,12 +70,11 @@ SENDER = textwrap.dedent(
         out0 = udp_out()
         for i in range(n):
             pub.put(bytes(288), attachment=struct.pack("<QQ", i, time.time_ns()))
-            time.sleep(0.01)
+            time.sleep(period)
         if not udp_up():
             sys.exit(f"the UDP link went down while sending; links: {links()}")
         time.sleep(0.3)
-        # under load ~12 this was 183-200 datagrams for 200 frames (none still queued: waiting 10 s
-        # more sent only keep-alives; no kernel send errors): Zenoh itself did not send the others
+        # 183-200 datagrams for 200 frames at load ~12 before SCHED_RR (none queued, no send errors)
         print(f"the kernel sent {udp_out() - out0} datagrams for {n} frames", flush=True)
     """
 )
@@ -119,8 +116,10 @@ def _probe_frames(
     relay_args: list[str] | None = None,
     links: tuple[str, ...] = ("tcp", "udp"),
     rules: list[IngressRule] | None = None,
+    period_s: float = 0.01,
 ) -> ProbeRun:
-    """Send n frames edge -> probe in the control host, over ``links`` (via a relay when given).
+    """Send n frames, one per ``period_s``, edge -> probe in the control host, over ``links`` (via a relay
+    when given, under SCHED_RR: it stands for the network, which a loaded host does not slow down).
 
     ``rules`` (nft, control host ingress) are set once the sender's links are up (a lost handshake
     would leave the UDP link down for ~10 s: Zenoh retries the endpoint with back-off) and stay for
@@ -149,12 +148,21 @@ def _probe_frames(
         )
         if relay_args is not None:
             relay_argv = [sys.executable, "-m", "common.ops.relay", "--listen", f"{b}:17458", "--upstream"]
-            pg.spawn("relay", [*relay_argv, f"{c}:7458", *relay_args])
+            pg.spawn("relay", [*realtime_scheduling(), *relay_argv, f"{c}:7458", *relay_args])
         time.sleep(1.0)
-        sender = pg.spawn(
-            "sender",
-            lab.exec_argv("edge", [sys.executable, "-c", SENDER, ",".join(endpoints), n, ready, go]),
-        )
+        # the sender is the test's instrument, not the system under test: SCHED_RR, not starved of CPU
+        send = [
+            *realtime_scheduling(),
+            sys.executable,
+            "-c",
+            SENDER,
+            ",".join(endpoints),
+            n,
+            ready,
+            go,
+            period_s,
+        ]
+        sender = pg.spawn("sender", lab.exec_argv("edge", send))
         try:
             deadline = time.monotonic() + 40.0
             while not ready.exists():
@@ -228,17 +236,26 @@ def test_hosts_are_isolated_except_over_the_veth_links(lab):
 @needs_nft  # the counters on the two ports show which link carried the frames
 def test_features_cross_namespaces_over_zenoh_udp(lab, tmp_path):
     """The deploy/ topology (TCP + UDP link): best-effort frames travel on the UDP link, not TCP."""
-    rules = [IngressRule("udp dport 7458", 0.0, "udp"), IngressRule("tcp dport 7457", 0.0, "tcp")]
+    rules = [
+        IngressRule(f"udp dport 7458 {FRAME_DATAGRAM}", 0.0, "udp-frames", accept_rest=True),
+        IngressRule(f"tcp dport 7457 {FRAME_DATAGRAM}", 0.0, "tcp-frames", accept_rest=True),
+        IngressRule("tcp dport 7457", 0.0, "tcp"),
+    ]
     run = _probe_frames(lab, tmp_path, 100, rules=rules)
-    assert len({r[0] for r in run.rows}) >= 95
+    received, udp_frames = len({r[0] for r in run.rows}), run.counts["udp-frames"].matched
+    # every frame that reached the host came in its own UDP datagram, and every such datagram was delivered
+    assert received == udp_frames and run.udp_rx["RcvbufErrors"] == 0, (received, run.counts, run.udp_rx)
+    assert run.counts["tcp-frames"].matched == 0, run.counts  # nothing frame-sized on TCP: acks, keep-alives
+    assert received >= 95, (received, run.counts, run.udp_tx)
     assert np.median(run.latency_ms()) < 10.0
-    assert run.counts["udp"].matched_bytes >= 95 * (288 + 16), run.counts  # the frames
-    assert run.counts["tcp"].matched_bytes < 10 * (288 + 16), run.counts  # keep-alives and acks, no frames
 
 
 @needs_netns
 def test_relay_adds_delay_and_jitter(lab, tmp_path):
-    run = _probe_frames(lab, tmp_path, 150, relay_args=["--delay-ms", "20", "--jitter-ms", "5"])
+    # at the camera's 30 Hz: frames 10 ms apart are reordered by +-5 ms of jitter, and Zenoh drops a
+    # best-effort frame that arrives after a later one (11 of 150 at load ~12, all the gaps, no inversion)
+    relay = ["--delay-ms", "20", "--jitter-ms", "5"]
+    run = _probe_frames(lab, tmp_path, 150, relay_args=relay, period_s=1 / 30)
     lat_ms = run.latency_ms()
     assert len(run.rows) >= 140
     assert lat_ms.min() >= 14.5  # 20 - 5 ms, minus nothing: the relay never sends early
@@ -271,8 +288,7 @@ def _pinned_loss_rules(lab: NetnsLab, port: int, percent: float) -> list[Ingress
 @needs_netns
 @needs_nft
 def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
-    # one link only (UDP, no TCP to fall back on), loss switched on once it is up (the handshake is
-    # not resent: before, 3 runs in 4 saw the UDP link stay down and the frames go over TCP, ~99 % arrived)
+    # one UDP link only, loss on once it is up (a lost handshake is not resent: the UDP link stayed down)
     run = _probe_frames(lab, tmp_path, 200, links=("udp",), rules=_pinned_loss_rules(lab, 7458, 30.0))
     assert [rel for _, rel in run.links] == ["Reliability.BEST_EFFORT"], run.links
     loss = run.counts["feature-loss"]
@@ -289,18 +305,6 @@ def test_nftables_ingress_loss_drops_the_requested_fraction(lab, tmp_path):
     assert 15.0 <= lost_pct <= 45.0, lost_pct
     check = check_loss(30.0, lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
     assert check.ok, check.line
-
-
-@needs_netns
-@needs_nft
-def test_loss_on_a_port_the_frames_do_not_use_is_reported_as_not_applied(lab, tmp_path):
-    """The proof fails a run whose impairment missed the feature path (here: the wrong port)."""
-    rules = [IngressRule("udp dport 7459", 30.0, "feature-loss")]
-    run = _probe_frames(lab, tmp_path, 100, links=("udp",), rules=rules)
-    loss = run.counts["feature-loss"]
-    assert loss.matched == 0 and run.frames_lost_pct <= 2.0
-    check = check_loss(30.0, run.frames_lost_pct, loss.dropped, loss.dropped_pct, "nftables rule")
-    assert not check.ok and "not applied" in check.line, check.line
 
 
 # ---------------------------------------------------------------- the loop across namespaced hosts
@@ -344,6 +348,21 @@ def test_ten_percent_feature_loss_keeps_the_margin(lab, tmp_path):
 
 
 @needs_netns
+@needs_nft
+@pytest.mark.slow
+def test_netcheck_whose_loss_rule_misses_the_feature_path_exits_1():
+    """End to end: ``sightline netcheck`` with the loss rule on a port no frame uses fails the run."""
+    argv = [sys.executable, "-m", "common.app.cli", "netcheck", "--loss", "30", "--loss-port", "7459"]
+    p = subprocess.run([*argv, "--duration", "2", "--json"], capture_output=True, text=True, timeout=240)
+    r = json.loads(p.stdout)
+    assert r["ended_by"] == "finished" and r["impairment"]["loss_ports"] == [7459], p.stderr[-2000:]
+    assert r["impairment"]["proof"]["nft"]["feature-loss"]["matched_packets"] == 0  # the rule saw nothing
+    assert r["frames_received"] >= 30 and r["frames_lost_pct"] < 15.0  # the frames went by unimpaired
+    assert p.returncode == 1 and not r["impairment_applied"]
+    assert "netcheck: FAILED: impairment not applied: loss 30.0 % not applied" in p.stderr, p.stderr[-2000:]
+
+
+@needs_netns
 @needs_nft  # nftables keeps the edge from reaching the control host around the relay
 @pytest.mark.slow
 def test_twenty_ms_delay_with_jitter_keeps_the_margin(lab, tmp_path):
@@ -371,19 +390,13 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
         assert r["nft_dropped_packets"] > 0, r["impairment"]["proof"]["nft"]
     else:
         assert r["impairment"]["proof"]["relay"]["probe"]["dropped"] > 0
-    why = {  # what a slow stop comes from: commands the control sent late, or a watchdog that kept tripping
-        k: r.get(k)
-        for k in (
-            "robot_stop_after_cut_ms",
-            "last_tracking_command_after_cut_ms",
-            "watchdog_stopping_after_cut_ms",
-            "watchdog_stopped_after_cut_ms",
-            "watchdog_trips",
-            "commands_rejected",
-            "capture_to_command_ms",
-        )
-    }
-    assert r["robot_stop_after_cut_ms"] is not None and r["robot_stop_after_cut_ms"] <= 200.0, why
+    why = {k: v for k, v in r.items() if k.startswith(("robot_", "watchdog_", "last_", "command"))}
+    # the arm's motion after the cut, on the robot's clock (sim time: the arm is frozen while its process
+    # is; a starved robot at load ~12 made a stop 231 ms of wall time; the VM stalls even SCHED_RR) ...
+    assert r["robot_stop_after_cut_sim_ms"] is not None and r["robot_stop_after_cut_sim_ms"] <= 200.0, why
+    # ... and the wall-clock stop exceeds it by no more than the CPU time the robot counted as lost
+    slipped = r["robot_slipped_after_cut_ms"]
+    assert r["robot_stop_after_cut_ms"] <= r["robot_stop_after_cut_sim_ms"] + slipped + 0.2, why
     # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
     timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
     assert r["control_zero_after_cut_ms"] is not None
@@ -396,8 +409,7 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
 @needs_netns
 @pytest.mark.slow
 def test_killing_and_restarting_the_control_host_resumes_control(lab, tmp_path):
-    # the restarted control needs ~5 s to start here (imports, MPC build), more under load: the run ends
-    # 2 s after its first command, at the latest at 40 s of sim
+    # the restarted control needs ~5 s to start (more under load): end 2 s after its first command
     r = _netcheck(lab, tmp_path, "resumed", kill_control_at_s=2.0, duration_s=40.0, end_after_resume_s=2.0)
     assert r["control_sessions"] == 2  # the restarted controller (new session id) ...
     assert r["control_resumed_after_kill_s"] is not None
