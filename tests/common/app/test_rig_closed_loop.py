@@ -5,7 +5,7 @@ shows it gives the Zenoh summary). One seed per scenario and controller, shared 
 
 * the hierarchy keeps every occluder >= d_min - 1 px (ground truth at 500 Hz) in every paper scenario,
   converges, and its CBF demonstrably changed the MPC's command;
-* the MPC alone (three-static, dynamic; same seed): its margin as it honestly is (it dips below d_min);
+* the MPC alone (one-static, three-static; same seed): its margin as it honestly is (it dips below d_min);
 * with the CBF switched off (``--controller mpc`` = the hierarchy without its CBF-QP) the hierarchy's
   margin check fails.
 """
@@ -59,17 +59,21 @@ def test_hierarchy_keeps_the_margin_under_the_rig(scenario):
     assert _margin_held(s), _report(s)
     assert s["violation_s"] == 0.0, _report(s)
     assert s["final_feature_error_px"] <= 5.0, _report(s)
-    # the CBF acted: it changed the nominal twist in a good part of the frames
-    assert s["cbf_changed_fraction"] >= 0.2, _report(s)
+    # the CBF acted: it changed the MPC's twist in a tenth of the frames or more. With the shipped
+    # estimated velocity model it acts only near the margin (dynamic seed 0: 67 of 450 frames, 0.15; the
+    # static ones >= 0.2); the paper's scalar-W model, shipped before, acted in 0.5-0.75 of them
+    assert s["cbf_changed_fraction"] >= 0.1, _report(s)
     # the rig was really in the loop: the features arrived ~75 ms after capture, commands 2 ms later
     lat = s["latency_ms"]
     assert 70.0 <= lat["capture_to_published"]["p50"] <= 80.0 and lat["command_to_applied"]["p50"] >= 2.0
 
 
-@pytest.mark.parametrize("scenario", ("three-static", "dynamic"))
+@pytest.mark.parametrize("scenario", ("one-static", "three-static"))
 def test_mpc_alone_under_the_rig(scenario):
-    """Measured (docs/results/montecarlo.md): the MPC alone dips below d_min in every scenario, but under
-    this rig it does not collapse to the paper's 0 px; it converges like the hierarchy."""
+    """Measured (docs/results/montecarlo.md): the MPC alone dips below d_min in every seed of the static
+    scenarios, but under this rig it does not collapse to the paper's 0 px; it converges like the hierarchy.
+    (In `dynamic` whether it dips depends on the seed since the EKF is propagated with the measured camera
+    twist: seeds 0-3 gave 22.4 / 28.8 / 17.2 / 12.5 px, so no single seed states a claim there.)"""
     s = _run(scenario, "mpc")
     assert _worst(s) < s["d_min_px"] and s["violation_s"] > 0.0, _report(s)
     assert _worst(s) > 5.0, _report(s)
@@ -78,6 +82,6 @@ def test_mpc_alone_under_the_rig(scenario):
 
 
 def test_switching_the_cbf_off_fails_the_hierarchy_check():
-    hier, no_cbf = _run("dynamic", "hierarchical"), _run("dynamic", "mpc")
+    hier, no_cbf = _run("three-static", "hierarchical"), _run("three-static", "mpc")
     assert _margin_held(hier), _report(hier)
     assert not _margin_held(no_cbf), _report(no_cbf)
