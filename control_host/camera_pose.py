@@ -33,7 +33,8 @@ import numpy as np
 from common.tags import quat_to_matrix
 
 MAX_EXTRAPOLATION_S = 0.1  # a state older than this [s] before the capture does not give its pose
-KEEP_S = 2.0  # states kept in the track [s]
+KEEP_S = 2.0  # states kept before the latest capture asked for [s]
+MAX_KEEP_S = 120.0  # never older than this before the newest state, asked for or not (bounded memory) [s]
 STATE_PERIOD_NS = 10_000_000  # robot/state comes every 10 ms of sim time (docs/protocol.md)
 
 
@@ -108,8 +109,10 @@ def pose_from_state(msg: dict) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
 class CameraPoseTrack:
     """Recent robot/state camera poses; :meth:`at` gives the pose at a capture time. Thread-safe."""
 
-    def __init__(self, keep_s: float = KEEP_S):
+    def __init__(self, keep_s: float = KEEP_S, max_keep_s: float = MAX_KEEP_S):
         self.keep_ns = int(keep_s * 1e9)
+        self.max_keep_ns = int(max_keep_s * 1e9)
+        self._asked_ns: int | None = None  # latest capture :meth:`at` was asked for
         self._lock = threading.Condition()
         self._stamps: list[int] = []
         self._states: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
@@ -132,7 +135,13 @@ class CameraPoseTrack:
                 return True  # duplicate
             self._stamps.insert(i, stamp)
             self._states.insert(i, (R, p, twist, applied))
-            cut = bisect.bisect_left(self._stamps, self._stamps[-1] - self.keep_ns)
+            # Pruned behind the captures being asked for, not behind the newest state: a fast replay
+            # (`bag replay --rate 0`) delivers the states long before the control reaches their frames.
+            newest = self._stamps[-1]
+            keep_from = newest - self.max_keep_ns
+            if self._asked_ns is not None:
+                keep_from = max(keep_from, min(newest, self._asked_ns) - self.keep_ns)
+            cut = bisect.bisect_left(self._stamps, keep_from)
             if cut:
                 del self._stamps[:cut]
                 del self._states[:cut]
@@ -152,6 +161,7 @@ class CameraPoseTrack:
         ``source_ns``: use the state with exactly that stamp instead (a rerun repeating the live choice).
         """
         with self._lock:
+            self._asked_ns = max(int(t_ns), self._asked_ns or int(t_ns))
             i = bisect.bisect_right(self._stamps, int(t_ns)) - 1
             if source_ns is not None:
                 j = bisect.bisect_left(self._stamps, int(source_ns))

@@ -153,7 +153,9 @@ def test_lockstep_replay_then_bag_diff_is_the_golden_check(scenario_toml, tmp_pa
     try:
         _wait_alive(session, proc)
         with BagReader(BAG) as reader:
-            rp = Replayer(session, reader, rate=0, keys=[KEYS.perception_features], retime=False)
+            rp = Replayer(
+                session, reader, rate=0, keys=[KEYS.perception_features, KEYS.robot_state], retime=False
+            )
             assert rp.wait_for_subscribers(10.0)
             n = rp.run().published[KEYS.perception_features]
             rp.close()
