@@ -50,9 +50,6 @@ class CameraSpec:
 class RobotSpec:
     q0: tuple[float, ...] = (0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785)  # start joint angles [rad]
     watchdog_s: float = 0.1  # no valid command for this long -> stop [s]
-    # a command computed from a frame older than the rig's edge latency (+ 3 sigma jitter) + this is
-    # rejected (rejected_stale_frame): transport + the control host's computation [s] (robot_sim/watchdog.py)
-    frame_age_budget_s: float = 0.08
     max_linear_speed: float = 0.5  # commands faster than this are rejected [m/s]
     max_angular_speed: float = 1.5  # [rad/s]
     gain: float = 20.0  # Cartesian velocity-error gain K (times identity) [1/s]

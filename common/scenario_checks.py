@@ -35,7 +35,7 @@ def camera(obj, bad: Bad) -> None:  # obj: CameraSpec
 def robot(obj, bad: Bad) -> None:  # obj: RobotSpec
     if len(obj.q0) != 7:
         bad("q0", f"needs 7 joint angles, got {len(obj.q0)}")
-    for k in ("watchdog_s", "frame_age_budget_s", "max_linear_speed", "max_angular_speed", "gain"):
+    for k in ("watchdog_s", "max_linear_speed", "max_angular_speed", "gain"):
         if getattr(obj, k) <= 0:
             bad(k, "must be > 0")
     if len(obj.camera_mount) not in (0, 6):

@@ -30,9 +30,9 @@ STATE_PERIOD_S = 0.01  # robot/state at 100 Hz [s]
 
 
 class FrankaNode:
-    def __init__(self, session, keys, arm: FrankaArm, robot_spec, rig, dry_run: bool):
+    def __init__(self, session, keys, arm: FrankaArm, robot_spec, dry_run: bool):
         self.session, self.keys, self.arm, self.dry_run = session, keys, arm, dry_run
-        self.gate, self.watchdog = command_gate(robot_spec, rig), Watchdog(robot_spec.watchdog_s)
+        self.gate, self.watchdog = command_gate(robot_spec), Watchdog(robot_spec.watchdog_s)
         self.stop = threading.Event()
         self.applied = np.zeros(6)
         self.faulted = False  # a reflex / motion error happened
@@ -112,7 +112,7 @@ def run_franka(args, scenario) -> int:
         raise DriverError("--driver franka needs --robot-ip IP (the FCI address of the FR3's control box)")
     arm = FrankaArm(args.robot_ip, scenario.robot.camera_mount, args.dynamics_factor, not args.no_realtime)
     session = zenoh.open(config_from_args(args))
-    node = FrankaNode(session, keys_from_args(args), arm, scenario.robot, scenario.rig, args.dry_run)
+    node = FrankaNode(session, keys_from_args(args), arm, scenario.robot, args.dry_run)
     stop_on_signals(node.stop)
     try:
         node.event("started", {"driver": "franka", "robot_ip": args.robot_ip, "dry_run": args.dry_run})

@@ -75,7 +75,7 @@ class Simulation:
         )
         self.controller.hold(q0)
         r = scenario.robot
-        self.gate, self.watchdog = command_gate(r, scenario.rig), Watchdog(r.watchdog_s)
+        self.gate, self.watchdog = command_gate(r), Watchdog(r.watchdog_s)
         self.steps = 0
         self.frame_index = 0  # frames published so far
         self.dropouts = 0

@@ -2,19 +2,9 @@
 
 A command (``control/cmd`` message) is *valid* when it decodes, its twist has 6 finite numbers, its
 linear speed |v| <= max_linear_speed [m/s] and angular speed |omega| <= max_angular_speed [rad/s], its
-stamp is not stale (now - stamp_ns <= stale_s, and at most future_s ahead of now), the frame it was
-computed from is not stale either (now - frame_stamp_ns <= max_frame_age_s, see below), and its seq is
-newer than the last accepted seq of the same session (a new session id — a restarted controller — is
+stamp is not stale (now - stamp_ns <= stale_s, and at most future_s ahead of now), and its seq is newer
+than the last accepted seq of the same session (a new session id — a restarted controller — is
 accepted). Anything else is rejected and counted under ``rejected_<reason>``; it is never applied.
-
-The frame-age check is what bounds the stop after the features stop: a controller that lags (a starved
-host) keeps sending freshly stamped commands computed from frames captured before the features were
-lost, and a gate that looked only at the send stamp would keep feeding the watchdog with them. With the
-check, the last command the robot obeys was computed from a frame at most max_frame_age_s old, so the arm
-is braking at most max_frame_age_s - edge latency + watchdog_s after the last frame left the edge. The
-limit is the rig's glass-to-features latency (+ 3 sigma jitter) plus ``[robot] frame_age_budget_s``, the
-time allowed for transport and the control host's computation. A zero twist is a stop: it is never
-stale (the control host commands zero with the last frame it had once frames stop).
 
 Watchdog (all times on the sim clock, also in lockstep): no valid command for watchdog_s ->
 state "stopping" (the controller brakes the joints at a bounded deceleration) -> "stopped" (holding)
@@ -50,18 +40,11 @@ class CommandGate:
     """Validates commands and counts accepted/rejected ones per reason."""
 
     def __init__(
-        self,
-        max_linear_speed: float,
-        max_angular_speed: float,
-        stale_s: float = 0.1,
-        future_s: float = 0.05,
-        max_frame_age_s: float | None = None,
+        self, max_linear_speed: float, max_angular_speed: float, stale_s: float = 0.1, future_s: float = 0.05
     ):
         self.max_lin = max_linear_speed  # [m/s]
         self.max_ang = max_angular_speed  # [rad/s]
         self.stale_ns = int(stale_s * 1e9)
-        # None: no frame-age check (a bare gate); command_gate always sets it
-        self.max_frame_age_ns = None if max_frame_age_s is None else int(round(max_frame_age_s * 1e9))
         self.future_ns = int(future_s * 1e9)
         self.last_seq: dict[int, int] = {}
         self.session: int | None = None
@@ -106,8 +89,6 @@ class CommandGate:
                     reason = "stale"
                 elif stamp - now_ns > self.future_ns:
                     reason = "future"
-                elif self._frame_too_old(frame_stamp, msg["twist"], now_ns):
-                    reason = "stale_frame"
                 elif session in self.last_seq and seq <= self.last_seq[session]:
                     reason = "old_seq"
         if reason is not None:
@@ -126,30 +107,13 @@ class CommandGate:
             ctrl if isinstance(ctrl, str) else "",
         ), None
 
-    def _frame_too_old(self, frame_stamp_ns: int, twist, now_ns: int) -> bool:
-        if self.max_frame_age_ns is None or now_ns - frame_stamp_ns <= self.max_frame_age_ns:
-            return False
-        return any(float(x) != 0.0 for x in twist)  # a stop is never stale
-
     def count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
 
 
-def max_frame_age_s(robot, rig) -> float:
-    """Oldest frame a command may be computed from [s]: the rig's edge latency + 3 sigma of its jitter
-    (common/rig.py) + ``robot.frame_age_budget_s`` (transport and the control host's computation)."""
-    return rig.edge_latency_s + 3.0 * rig.edge_latency_jitter_s + robot.frame_age_budget_s
-
-
-def command_gate(robot, rig) -> CommandGate:
-    """The gate of a robot (the scenario's ``[robot]`` limits and its ``[rig]`` latency): the same for the
-    sim and the FR3 driver."""
-    return CommandGate(
-        robot.max_linear_speed,
-        robot.max_angular_speed,
-        stale_s=max(robot.watchdog_s, 0.1),
-        max_frame_age_s=max_frame_age_s(robot, rig),
-    )
+def command_gate(robot) -> CommandGate:
+    """The gate of a robot (the scenario's ``[robot]`` limits): the same for the sim and the FR3 driver."""
+    return CommandGate(robot.max_linear_speed, robot.max_angular_speed, stale_s=max(robot.watchdog_s, 0.1))
 
 
 class Watchdog:

@@ -47,7 +47,7 @@ def test_prediction_matches_the_arm_far_better_than_the_stale_image():
     eta0 = np.column_stack((uv[0], z[0]))
     twist = np.array([0.08, -0.06, 0.03, 0.1, 0.15, -0.2])
     sim.receive_command(
-        {"session": 1, "seq": 1, "stamp_ns": sim.time_ns, "frame_stamp_ns": 0, "twist": list(twist)}
+        {"session": 1, "seq": 1, "stamp_ns": sim.time_ns, "frame_stamp_ns": sim.time_ns, "twist": list(twist)}
     )
     tl = CommandTimeline(0.005, 1.0 / sc.robot.gain)
     tl.record(sim.time_s, twist)

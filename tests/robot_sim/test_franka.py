@@ -89,11 +89,9 @@ def test_mount_in_the_scenario_is_the_built_in_bracket_by_default():
 
 
 def test_the_driver_gate_is_the_sims():
-    sc = load_scenario("three-static")
-    a, b = command_gate(sc.robot, sc.rig), Simulation(sc).gate
-    fields = ("max_lin", "max_ang", "stale_ns", "future_ns", "max_frame_age_ns")
-    assert [getattr(a, f) for f in fields] == [getattr(b, f) for f in fields]
-    assert a.max_frame_age_ns == 75_000_000 + 6_000_000 + 80_000_000  # rig latency + 3 sigma + budget
+    r = load_scenario("three-static").robot
+    a, b = command_gate(r), Simulation(load_scenario("three-static")).gate
+    assert (a.max_lin, a.max_ang, a.stale_ns, a.future_ns) == (b.max_lin, b.max_ang, b.stale_ns, b.future_ns)
 
 
 def test_franka_without_a_robot_is_one_clear_line():
