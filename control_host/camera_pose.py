@@ -155,6 +155,17 @@ class CameraPoseTrack:
                 lambda: bool(self._stamps) and self._stamps[-1] > int(t_ns) - STATE_PERIOD_NS, timeout_s
             )
 
+    def newest(self, before_ns: int) -> CameraPose | None:
+        """The pose of the newest state stamped <= ``before_ns``, at its own stamp (not extrapolated), or
+        None. Unlike :meth:`at` it does not move the pruning horizon (it is asked with "now")."""
+        with self._lock:
+            i = bisect.bisect_right(self._stamps, int(before_ns)) - 1
+            if i < 0:
+                return None
+            stamp = self._stamps[i]
+            R, p, twist, applied = self._states[i]
+        return CameraPose(R, p, stamp, stamp, twist, applied)
+
     def at(self, t_ns: int, source_ns: int | None = None) -> CameraPose | None:
         """The pose at t_ns from the latest state stamped <= t_ns (extrapolated with its twist), or None.
 

@@ -76,6 +76,17 @@ class CommandTimeline:
                 out._u.append(u)
         return out
 
+    def after_measured(self, t0_s: float, mean_twist) -> CommandTimeline:
+        """This model with a measured piece in front: from ``t0_s`` [s] to this model's first piece the
+        camera moved with ``mean_twist`` (6,) [m/s, rad/s], the mean the robot's states give."""
+        out = CommandTimeline(self.latency_s, self.tau_s, self.step_s)
+        m = np.asarray(mean_twist, dtype=float).reshape(6).copy()
+        keep = [i for i, a in enumerate(self._a) if a > t0_s]
+        out._a = [float(t0_s)] + [self._a[i] for i in keep]
+        out._u = [m] + [self._u[i] for i in keep]
+        out._v = [m.copy()] + [self._v[i] for i in keep]
+        return out
+
     def _piece(self, t: float) -> int:
         """Index of the piece in effect at t (-1: before the first command)."""
         return bisect.bisect_right(self._a, t) - 1

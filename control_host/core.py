@@ -60,7 +60,7 @@ from control_host.builders import believed_scenario, build_cbf, build_object_map
 from control_host.camera_pose import CameraPose
 from control_host.command_timeline import CommandTimeline
 from control_host.diag import ControlDiag, vec
-from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist
+from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist, newer_state
 from control_host.ibvs import Ibvs
 from control_host.measurements import measure, repeated_ids
 from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
@@ -169,15 +169,18 @@ class ControlCore:
         capture_ns: int,
         now_ns: int,
         camera_pose: CameraPose | None = None,
+        latest_pose: CameraPose | None = None,
     ) -> ControlOutput:
         """Answer one feature frame captured at ``capture_ns`` and processed at ``now_ns`` (same clock) [ns].
 
         ``camera_pose``: the camera's world pose at the capture (``CameraPoseTrack.at(capture_ns)``); None:
         dead-reckoned from the last one with the last command (diag ``camera_pose_stamp_ns`` = -1).
+        ``latest_pose``: the newest robot/state at ``now_ns`` (``CameraPoseTrack.newest``; realtime): the
+        camera's measured motion since the capture, for the prediction to now (executed_twist.py).
         Never raises: an internal failure gives a zero twist flagged ``internal_error:<type>``.
         """
         try:
-            return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose)
+            return self._on_frame(records, int(capture_ns), int(now_ns), camera_pose, latest_pose)
         except Exception as exc:  # noqa: BLE001 -- the robot gets a stop, the diag says why
             diag = ControlDiag(capture_ns * 1e-9, int(now_ns), int(capture_ns), self.controller)
             return self._stop(diag, [f"internal_error:{type(exc).__name__}"])
@@ -201,7 +204,12 @@ class ControlCore:
             self.tracker.update(tag_id, eta, t)
 
     def _on_frame(
-        self, records: Sequence[TagRecord], capture_ns: int, now_ns: int, camera_pose: CameraPose | None
+        self,
+        records: Sequence[TagRecord],
+        capture_ns: int,
+        now_ns: int,
+        camera_pose: CameraPose | None,
+        latest_pose: CameraPose | None,
     ) -> ControlOutput:
         flags: list[str] = []
         t = capture_ns * 1e-9  # [s]
@@ -223,8 +231,10 @@ class ControlCore:
         prev = self.poses.last
         pose = self.poses.pose(capture_ns, camera_pose, self._last_twist)
         executed, source = self._executed_twist(t, prev, pose)
-        self._executed = executed_timeline(self.timeline, pose)  # predictions past the capture
+        self._executed = executed_timeline(self.timeline, pose, latest_pose)  # predictions past the capture
         diag = diag.replace(executed_twist=vec(executed), executed_twist_source=source)
+        if newer_state(pose, latest_pose):
+            diag = diag.replace(motion_pose_stamp_ns=int(latest_pose.source_ns))
         # Remark 1: propagate with the twist executed over the last period, then correct.
         try:
             self._estimate(t, meas, executed)

@@ -38,6 +38,8 @@ class ControlDiag:
     camera_pose_stamp_ns: int | None = None  # robot/state stamp of the pose used [ns]; -1: dead-reckoned
     executed_twist: tuple[float, ...] | None = None  # camera twist the EKF was propagated with [m/s, rad/s]
     executed_twist_source: str | None = None  # measured (robot/state poses) | modelled (commands sent)
+    # newest robot/state at answer time whose measured motion since the capture the prediction used [ns]
+    motion_pose_stamp_ns: int | None = None
     unseen: Mapping[str, str] | None = None  # {tag id: covered_by:<id> | out_of_view | missed}
     known: tuple[int, ...] | None = None  # ids in the object map
     latency_ms: float | None = None  # now - capture [ms]

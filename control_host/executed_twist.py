@@ -15,6 +15,15 @@ camera frame at its start (x_world = R_wc x_cam + p_wc, the body-frame conventio
 :func:`executed_timeline` restarts the command model from the last measured state before the capture
 (its measured twist, the twist the robot reported tracking -- zero once its watchdog tripped), so only
 the gap after that state (<= one 10 ms state period, plus the prediction horizon) is modelled.
+
+A control host that lags its frames answers long after the capture (150-300 ms on a starved 2-core VM,
+against 75-80 ms on a quiet one): the robot/states that arrived meanwhile say what the camera did since
+the capture, and a model of the commands sent would not (the robot may have braked, rejected commands
+computed from stale frames, or tracked them late). So with the newest state at answer time (``latest``,
+``CameraPoseTrack.newest``) the camera's motion from the capture to that state is its measured mean
+twist, and the command model restarts from that state: only the gap after it is modelled. Measured in the
+netns lab (20 ms +- 5 ms feature delay, host starved): predicting the whole lag from the commands while
+the robot braked drove the camera into an occluder (0 px against d_min 20).
 Without a measured pose (dead-reckoned, ``source_ns`` -1) both fall back to the command timeline.
 """
 
@@ -48,10 +57,25 @@ def mean_twist(pose_0: CameraPose | None, pose_1: CameraPose | None) -> np.ndarr
     return out if np.all(np.isfinite(out)) else None
 
 
-def executed_timeline(timeline: CommandTimeline, pose: CameraPose | None) -> CommandTimeline:
-    """The twist model for predictions past this frame's capture: restarted at the measured state the
-    pose came from (``pose.source_ns``) with its measured and applied twist; the timeline itself if the
-    pose is not measured."""
+def newer_state(pose: CameraPose | None, latest: CameraPose | None) -> bool:
+    """``latest`` is a measured state newer than both the capture and the state its pose came from."""
+    return (
+        measured(pose) and measured(latest) and latest.t_ns > pose.t_ns and latest.source_ns > pose.source_ns
+    )
+
+
+def executed_timeline(
+    timeline: CommandTimeline, pose: CameraPose | None, latest: CameraPose | None = None
+) -> CommandTimeline:
+    """The twist model for predictions past this frame's capture: measured from the capture to the newest
+    state ``latest`` and restarted there, if there is one newer than the capture; else restarted at the
+    measured state the pose came from (``pose.source_ns``) with its measured and applied twist; the
+    timeline itself if the pose is not measured."""
     if not measured(pose):
         return timeline
+    if newer_state(pose, latest):
+        moved = mean_twist(pose, latest)
+        if moved is not None:
+            restarted = timeline.anchored(latest.t_ns * 1e-9, latest.twist, latest.applied)
+            return restarted.after_measured(pose.t_ns * 1e-9, moved)
     return timeline.anchored(pose.source_ns * 1e-9, pose.twist, pose.applied)

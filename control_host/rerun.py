@@ -89,13 +89,15 @@ def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]
             continue
         cmds[int(fs)] = np.asarray(msg.get("twist"), dtype=float).reshape(6)
     nows: dict[int, int] = {}
-    pose_sources: dict[int, int] = {}
+    pose_sources: dict[int, int | tuple[int, int]] = {}
     for _m, msg in reader.decoded("/control/diag"):
         fs = msg.get("frame_stamp_ns")
         if fs is not None and int(fs) not in nows:
             nows[int(fs)] = int(msg.get("stamp_ns", fs))
             if isinstance(msg.get("camera_pose_stamp_ns"), int):
                 pose_sources[int(fs)] = msg["camera_pose_stamp_ns"]
+                if isinstance(msg.get("motion_pose_stamp_ns"), int):  # and the newest state it used
+                    pose_sources[int(fs)] = (msg["camera_pose_stamp_ns"], msg["motion_pose_stamp_ns"])
     return cmds, nows, pose_sources
 
 
@@ -135,13 +137,16 @@ def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, c
             skipped += 1  # the live service never gave this frame to its core
             continue
         last_cap = cap
-        while next_state < len(states) and states[next_state][0] <= cap:  # states up to the capture
-            poses.add_state(states[next_state][1])
+        src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
+        src, newest = src if isinstance(src, tuple) else (src, None)
+        upto = cap if newest is None else max(cap, newest)
+        while next_state < len(states) and states[next_state][0] <= upto:  # states up to the capture
+            poses.add_state(states[next_state][1])  # (or the newest state the live core used)
             next_state += 1
         now = nows.get(cap, cap if clock == Clock.LOCKSTEP else m.log_time_ns)
-        src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
         pose = None if src == -1 else poses.at(cap, src)
-        out = core.on_frame(records, cap, now, pose)
+        latest = None if newest is None else poses.at(newest, newest)
+        out = core.on_frame(records, cap, now, pose, latest)
         diags[cap] = out.diag
         if out.publish:
             new[cap] = np.asarray(out.twist, dtype=float)

@@ -30,6 +30,7 @@ from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol
 from common.wire.features import FrameDecoder, attachment_published_ns, decode_attachment
+from common.wire.qos import data_qos
 from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from control_host.camera_pose import CameraPoseTrack
 from control_host.core import ControlCore
@@ -88,7 +89,7 @@ class ControlNode:
             priority=zenoh.Priority.REAL_TIME,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
-        self.diag_pub = session.declare_publisher(keys.control_diag)
+        self.diag_pub = session.declare_publisher(keys.control_diag, **data_qos(clock))
         self.sub, self._miss_listener = self._subscribe(keys.perception_features)
         self.poses = CameraPoseTrack()
         self.state_sub = session.declare_subscriber(keys.robot_state, self._on_state)
@@ -181,7 +182,10 @@ class ControlNode:
             now_ns = time.time_ns()
         if self.clock == Clock.LOCKSTEP:
             self._wait_for_state(capture_ns)
-        out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns))
+        # realtime: the states that came since the capture say what the camera did meanwhile (a lagging host
+        # answers 150-300 ms after it); lockstep: the robot waits at the capture, there are none
+        latest = self.poses.newest(now_ns) if self.clock == Clock.REALTIME else None
+        out = self.core.on_frame(records, capture_ns, now_ns, self.poses.at(capture_ns), latest)
         if not out.publish:
             self._count_drop(out.flags, (now_ns - capture_ns) * 1e-9)
         diag = out.diag

@@ -29,6 +29,7 @@ from common.errors import DecodeError, SightlineError
 from common.modes import Perception
 from common.wire.features import encode_attachment, encode_frame
 from common.wire.protocol import now_ns, pack
+from common.wire.qos import data_qos
 from perception_edge.delay import DelayedPublisher
 from perception_edge.images import ImageOptions, encode_image
 from perception_edge.pipeline import EdgePipeline
@@ -79,10 +80,10 @@ class PerceptionService:
             keys.perception_features,
             express=True,
             priority=zenoh.Priority.REAL_TIME,
-            congestion_control=zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.BEST_EFFORT,
+            **data_qos(self.delay.clock),  # DROP as deployed; lockstep: BLOCK (common/wire/qos.py)
         )
-        self._diag_pub = session.declare_publisher(keys.perception_diag)
+        self._diag_pub = session.declare_publisher(keys.perception_diag, **data_qos(self.delay.clock))
         self._image_pub = (
             None
             if images is None

@@ -20,11 +20,12 @@ MAX_QUEUE = 256  # commands buffered between the Zenoh thread and the robot's lo
 class RobotLink:
     """Command intake, state/events publishers and liveliness of one robot on a Zenoh session."""
 
-    def __init__(self, session, keys, max_queue: int = MAX_QUEUE):
+    def __init__(self, session, keys, max_queue: int = MAX_QUEUE, qos: dict | None = None):
+        """``qos``: publisher options of robot/state and robot/events (common/wire/qos.py data_qos)."""
         self.commands: queue.Queue[bytes] = queue.Queue(max_queue)
         self.overflow = 0  # commands dropped because the queue was full
-        self.state_pub = session.declare_publisher(keys.robot_state)
-        self.events_pub = session.declare_publisher(keys.robot_events)
+        self.state_pub = session.declare_publisher(keys.robot_state, **(qos or {}))
+        self.events_pub = session.declare_publisher(keys.robot_events, **(qos or {}))
         self.sub = session.declare_subscriber(keys.control_cmd, self._on_cmd)
         self.token = session.liveliness().declare_token(keys.liveliness("robot"))
 

@@ -29,6 +29,7 @@ from common.modes import Clock
 from common.rig import RIG_PRESETS
 from common.scenario import scenario_for_run
 from common.wire import protocol
+from common.wire.qos import data_qos
 from common.wire.session import add_zenoh_args, config_from_args, keys_from_args, set_low_latency_runtime
 from robot_sim.link import RobotLink
 from robot_sim.sim import STEP_NS, Simulation
@@ -92,10 +93,14 @@ class RobotNode:
         self.session, self.keys, self.sim = session, keys, sim
         self.lockstep_timeout_s = lockstep_timeout_s
         self.stop = threading.Event()
-        rt = dict(express=True, priority=zenoh.Priority.REAL_TIME)
-        self.world_pub = session.declare_publisher(keys.robot_world, **rt)
-        self.truth_pub = session.declare_publisher(keys.robot_truth)
-        self.link = RobotLink(session, keys)  # control/cmd in, robot/state + robot/events out, alive/robot
+        qos = data_qos(sim.clock)  # lockstep: nothing dropped (common/wire/qos.py)
+        self.world_pub = session.declare_publisher(
+            keys.robot_world, express=True, priority=zenoh.Priority.REAL_TIME, **qos
+        )
+        self.truth_pub = session.declare_publisher(keys.robot_truth, **qos)
+        self.link = RobotLink(
+            session, keys, qos=qos
+        )  # control/cmd in, robot/state + robot/events out, alive/robot
 
     # --- publishing -----------------------------------------------------------------------------
     def _publish_tick(self, sim: Simulation) -> None:

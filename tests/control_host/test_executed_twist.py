@@ -63,6 +63,37 @@ def test_a_watchdog_stop_is_zero_executed_twist():
     assert not track.add_state(_state(320_000_000, R0, [0.4, 0, 0.5], u, [np.nan] * 6))  # counted
 
 
+def test_a_lagging_host_predicts_with_the_motion_the_states_measured_since_the_capture():
+    """Captured at 0.3 s, answered at 0.45 s (a starved host). The commands say 2 cm/s all along; the
+    robot/states since the capture say the arm stood still from 0.31 s (braked). The prediction to now
+    follows the states: the features stay where they were; the command model alone moves them."""
+    u = np.array([0.02, 0, 0, 0, 0, 0])
+    timeline = CommandTimeline(0.002, 0.05)
+    for k in range(15):
+        timeline.record(k * 0.033, u)
+    track = CameraPoseTrack()
+    p = [0.4, 0.0, 0.5]
+    track.add_state(_state(300_000_000, R0, p, u, u))
+    track.add_state(_state(440_000_000, R0, p, np.zeros(6), np.zeros(6), watchdog="stopped"))
+    pose = track.at(300_000_000)
+    latest = track.newest(450_000_000)
+    assert latest.source_ns == latest.t_ns == 440_000_000
+    assert track.newest(299_000_000) is None
+    intr = SCENARIO.intrinsics
+    eta = np.array([[600.0, 300.0, 0.5], [700.0, 300.0, 0.5], [700.0, 400.0, 0.5], [600.0, 400.0, 0.5]])
+    w = np.zeros((4, 3))
+    measured_tl = executed_timeline(timeline, pose, latest)
+    np.testing.assert_allclose(measured_tl.mean_twist(0.3, 0.44), np.zeros(6), atol=1e-12)
+    still = measured_tl.predict(eta, w, 0.3, 0.452, intr)
+    # after the newest state: the model restarts from it (stopped: applied zero), nothing moves
+    np.testing.assert_allclose(still, eta, atol=1e-9)
+    modelled = executed_timeline(timeline, pose).predict(eta, w, 0.3, 0.452, intr)
+    assert np.abs(modelled[:, :2] - eta[:, :2]).max() > 5.0  # 3 mm at 0.5 m: ~6 px the arm never moved
+    # a newest state no newer than the capture's own changes nothing
+    same = executed_timeline(timeline, pose, track.newest(300_000_000)).predict(eta, w, 0.3, 0.452, intr)
+    np.testing.assert_array_equal(same, modelled)
+
+
 def _loop(frames: int, starve_from: int | None, with_states: bool = True):
     """Closed loop; from frame ``starve_from`` the robot gets no commands (its watchdog stops it) while
     the core keeps answering. -> (outputs, the core's poses, the core)."""
