@@ -397,8 +397,15 @@ def test_cutting_the_feature_link_stops_the_robot_within_200_ms(lab, tmp_path):
     # ... and the wall-clock stop exceeds it by no more than the CPU time the robot counted as lost
     slipped = r["robot_slipped_after_cut_ms"]
     assert r["robot_stop_after_cut_ms"] <= r["robot_stop_after_cut_sim_ms"] + slipped + 0.2, why
+    # the robot's share of it: braking watchdog_s after the last command it got (the control host's last,
+    # computed from a frame received before the cut; a host that lags its frames sends it after the cut),
+    # + the command latency, seen in the next 10 ms robot/state
+    sc = load_scenario("three-static")
+    last_cmd_ms = max(r["last_tracking_command_after_cut_ms"] or 0.0, 0.0)
+    budget_ms = 1e3 * (sc.robot.watchdog_s + sc.rig.command_latency_s) + 10.0 + slipped + 1.0
+    assert r["watchdog_stopping_after_cut_ms"] <= last_cmd_ms + budget_ms, why
     # and the control host, seeing no frames, commands zero once the target times out (0.5 s here)
-    timeout_ms = 1e3 * load_scenario("three-static").control.estimator.target_timeout_s
+    timeout_ms = 1e3 * sc.control.estimator.target_timeout_s
     assert r["control_zero_after_cut_ms"] is not None
     # counted, as the control host counts it, from the last frame it received: one frame period (33 ms)
     # before the cut on a quiet machine, up to ~235 ms seen under load ~11 (the edge starved of CPU)
