@@ -60,7 +60,7 @@ from control_host.builders import believed_scenario, build_cbf, build_object_map
 from control_host.camera_pose import CameraPose
 from control_host.command_timeline import CommandTimeline
 from control_host.diag import ControlDiag, vec
-from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist, newer_state
+from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist, measured_since
 from control_host.ibvs import Ibvs
 from control_host.measurements import measure, repeated_ids
 from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
@@ -233,7 +233,7 @@ class ControlCore:
         executed, source = self._executed_twist(t, prev, pose)
         self._executed = executed_timeline(self.timeline, pose, latest_pose)  # predictions past the capture
         diag = diag.replace(executed_twist=vec(executed), executed_twist_source=source)
-        if newer_state(pose, latest_pose):
+        if measured_since(pose, latest_pose) is not None:  # the prediction used its measured motion
             diag = diag.replace(motion_pose_stamp_ns=int(latest_pose.source_ns))
         # Remark 1: propagate with the twist executed over the last period, then correct.
         try:

@@ -57,11 +57,14 @@ def mean_twist(pose_0: CameraPose | None, pose_1: CameraPose | None) -> np.ndarr
     return out if np.all(np.isfinite(out)) else None
 
 
-def newer_state(pose: CameraPose | None, latest: CameraPose | None) -> bool:
-    """``latest`` is a measured state newer than both the capture and the state its pose came from."""
-    return (
-        measured(pose) and measured(latest) and latest.t_ns > pose.t_ns and latest.source_ns > pose.source_ns
-    )
+def measured_since(pose: CameraPose | None, latest: CameraPose | None) -> np.ndarray | None:
+    """The camera's measured mean twist (6,) [m/s, rad/s] from the capture (``pose``) to ``latest``, a
+    measured state newer than both the capture and the state the pose came from; else None."""
+    if not (measured(pose) and measured(latest)):
+        return None
+    if latest.t_ns <= pose.t_ns or latest.source_ns <= pose.source_ns:
+        return None
+    return mean_twist(pose, latest)
 
 
 def executed_timeline(
@@ -73,9 +76,8 @@ def executed_timeline(
     timeline itself if the pose is not measured."""
     if not measured(pose):
         return timeline
-    if newer_state(pose, latest):
-        moved = mean_twist(pose, latest)
-        if moved is not None:
-            restarted = timeline.anchored(latest.t_ns * 1e-9, latest.twist, latest.applied)
-            return restarted.after_measured(pose.t_ns * 1e-9, moved)
+    moved = measured_since(pose, latest)
+    if moved is not None:
+        restarted = timeline.anchored(latest.t_ns * 1e-9, latest.twist, latest.applied)
+        return restarted.after_measured(pose.t_ns * 1e-9, moved)
     return timeline.anchored(pose.source_ns * 1e-9, pose.twist, pose.applied)

@@ -9,7 +9,8 @@ control diag), chosen by the run's clock.
   and a dropped sample changes it: a dropped robot/truth sample changes the monitor's summary, a dropped
   frame becomes a dropout. On a loaded 2-core machine Zenoh's TX thread is off the CPU for longer than
   1 ms often enough that DROP lost samples there; BLOCK waits for it instead. Lockstep has no deadline
-  to miss, so waiting costs only wall time.
+  to miss, so waiting costs only wall time. The wait is bounded by Zenoh's ``wait_before_close`` (5 s by
+  default): a peer stalled for longer is disconnected, which the run then reports as missing samples.
 
 control/cmd is BLOCK on both clocks (control_host/service.py): a command is never dropped on the sender.
 """

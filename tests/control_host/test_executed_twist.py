@@ -94,6 +94,28 @@ def test_a_lagging_host_predicts_with_the_motion_the_states_measured_since_the_c
     np.testing.assert_array_equal(same, modelled)
 
 
+def test_the_core_says_which_newer_state_its_prediction_used():
+    """A frame answered 60 ms after its capture with the states of those 60 ms: the diag names the newest
+    one; answered without it (lockstep), the field is absent."""
+    sim = Simulation(SCENARIO)
+    pipe = EdgePipeline.from_scenario(SCENARIO, "synthetic")
+    track = CameraPoseTrack()
+    track.add_state(sim.state_message())
+    fr = pipe.process(sim.world_message())
+    sim.set_command([0.02, 0, 0, 0, 0, 0])
+    for _ in range(6):
+        sim.step(10)
+        track.add_state(sim.state_message())
+    now = fr.capture_ns + 60_000_000
+    lagging, lockstep = ControlCore(SCENARIO, "hierarchical"), ControlCore(SCENARIO, "hierarchical")
+    a = lagging.on_frame(list(fr.records), fr.capture_ns, now, track.at(fr.capture_ns), track.newest(now))
+    b = lockstep.on_frame(list(fr.records), fr.capture_ns, now, track.at(fr.capture_ns))
+    lagging.close(), lockstep.close()
+    assert a.diag.motion_pose_stamp_ns == fr.capture_ns + 60_000_000
+    assert "motion_pose_stamp_ns" in a.diag.to_wire() and "motion_pose_stamp_ns" not in b.diag.to_wire()
+    assert np.all(np.isfinite(a.twist)) and np.all(np.isfinite(b.twist))
+
+
 def _loop(frames: int, starve_from: int | None, with_states: bool = True):
     """Closed loop; from frame ``starve_from`` the robot gets no commands (its watchdog stops it) while
     the core keeps answering. -> (outputs, the core's poses, the core)."""
