@@ -60,7 +60,7 @@ from control_host.builders import believed_scenario, build_cbf, build_object_map
 from control_host.camera_pose import CameraPose
 from control_host.command_timeline import CommandTimeline
 from control_host.diag import ControlDiag, vec
-from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist, measured_since
+from control_host.executed_twist import MEASURED, MODELLED, executed_timeline, mean_twist
 from control_host.ibvs import Ibvs
 from control_host.measurements import measure, repeated_ids
 from control_host.mpc.runner import MpcRequest, MpcRunner, build_mpc
@@ -231,10 +231,11 @@ class ControlCore:
         prev = self.poses.last
         pose = self.poses.pose(capture_ns, camera_pose, self._last_twist)
         executed, source = self._executed_twist(t, prev, pose)
-        self._executed = executed_timeline(self.timeline, pose, latest_pose)  # predictions past the capture
-        diag = diag.replace(executed_twist=vec(executed), executed_twist_source=source)
-        if measured_since(pose, latest_pose) is not None:  # the prediction used its measured motion
-            diag = diag.replace(motion_pose_stamp_ns=int(latest_pose.source_ns))
+        # predictions past the capture (measured up to the newest state where there is one)
+        self._executed, motion_stamp = executed_timeline(self.timeline, pose, latest_pose)
+        diag = diag.replace(
+            executed_twist=vec(executed), executed_twist_source=source, motion_pose_stamp_ns=motion_stamp
+        )
         # Remark 1: propagate with the twist executed over the last period, then correct.
         try:
             self._estimate(t, meas, executed)

@@ -18,12 +18,12 @@ the gap after that state (<= one 10 ms state period, plus the prediction horizon
 
 A control host that lags its frames answers long after the capture (150-300 ms on a starved 2-core VM,
 against 75-80 ms on a quiet one): the robot/states that arrived meanwhile say what the camera did since
-the capture, and a model of the commands sent would not (the robot may have braked, rejected commands
-computed from stale frames, or tracked them late). So with the newest state at answer time (``latest``,
+the capture, and a model of the commands sent would not (the robot may have braked on its watchdog,
+stalled, or tracked them late). So with the newest state at answer time (``latest``,
 ``CameraPoseTrack.newest``) the camera's motion from the capture to that state is its measured mean
-twist, and the command model restarts from that state: only the gap after it is modelled. Measured in the
-netns lab (20 ms +- 5 ms feature delay, host starved): predicting the whole lag from the commands while
-the robot braked drove the camera into an occluder (0 px against d_min 20).
+twist, and the command model restarts from that state: only the gap after it is modelled. (In the netns
+lab with the host starved, 20 ms +- 5 ms delay, the margin was the same with and without it, 23.8-26.2 px
+against 24.9-26.1 px: there the robot obeyed every command, and the model was right.)
 Without a measured pose (dead-reckoned, ``source_ns`` -1) both fall back to the command timeline.
 """
 
@@ -69,15 +69,16 @@ def measured_since(pose: CameraPose | None, latest: CameraPose | None) -> np.nda
 
 def executed_timeline(
     timeline: CommandTimeline, pose: CameraPose | None, latest: CameraPose | None = None
-) -> CommandTimeline:
-    """The twist model for predictions past this frame's capture: measured from the capture to the newest
-    state ``latest`` and restarted there, if there is one newer than the capture; else restarted at the
-    measured state the pose came from (``pose.source_ns``) with its measured and applied twist; the
-    timeline itself if the pose is not measured."""
+) -> tuple[CommandTimeline, int | None]:
+    """The twist model for predictions past this frame's capture, and the stamp [ns] of the newest state
+    whose measured motion it uses (None: none). Measured from the capture to the newest state ``latest``
+    and restarted there, if there is one newer than the capture; else restarted at the measured state the
+    pose came from (``pose.source_ns``) with its measured and applied twist; the timeline itself if the
+    pose is not measured."""
     if not measured(pose):
-        return timeline
+        return timeline, None
     moved = measured_since(pose, latest)
     if moved is not None:
         restarted = timeline.anchored(latest.t_ns * 1e-9, latest.twist, latest.applied)
-        return restarted.after_measured(pose.t_ns * 1e-9, moved)
-    return timeline.anchored(pose.source_ns * 1e-9, pose.twist, pose.applied)
+        return restarted.after_measured(pose.t_ns * 1e-9, moved), int(latest.source_ns)
+    return timeline.anchored(pose.source_ns * 1e-9, pose.twist, pose.applied), None

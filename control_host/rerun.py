@@ -79,9 +79,12 @@ def apply_sets(scenario, assignments: Sequence[str]):
     return scenario_from_dict(data, source=scenario.source)
 
 
-def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]:
+def _recorded(
+    reader: BagReader,
+) -> tuple[dict[int, np.ndarray], dict[int, int], dict[int, int], dict[int, int]]:
     """Recorded commands {frame_stamp_ns: twist (6,)} (first answer per frame, idle zeros excluded),
-    {frame_stamp_ns: now_ns} and {frame_stamp_ns: robot/state stamp of the camera pose used} from the diags."""
+    {frame_stamp_ns: now_ns}, {frame_stamp_ns: robot/state stamp of the camera pose used} and
+    {frame_stamp_ns: stamp of the newest state the prediction used (realtime)} from the diags."""
     cmds: dict[int, np.ndarray] = {}
     for _m, msg in reader.decoded("/control/cmd"):
         fs = msg.get("frame_stamp_ns")
@@ -89,16 +92,17 @@ def _recorded(reader: BagReader) -> tuple[dict[int, np.ndarray], dict[int, int]]
             continue
         cmds[int(fs)] = np.asarray(msg.get("twist"), dtype=float).reshape(6)
     nows: dict[int, int] = {}
-    pose_sources: dict[int, int | tuple[int, int]] = {}
+    pose_sources: dict[int, int] = {}
+    motion_sources: dict[int, int] = {}
     for _m, msg in reader.decoded("/control/diag"):
         fs = msg.get("frame_stamp_ns")
         if fs is not None and int(fs) not in nows:
             nows[int(fs)] = int(msg.get("stamp_ns", fs))
             if isinstance(msg.get("camera_pose_stamp_ns"), int):
                 pose_sources[int(fs)] = msg["camera_pose_stamp_ns"]
-                if isinstance(msg.get("motion_pose_stamp_ns"), int):  # and the newest state it used
-                    pose_sources[int(fs)] = (msg["camera_pose_stamp_ns"], msg["motion_pose_stamp_ns"])
-    return cmds, nows, pose_sources
+            if isinstance(msg.get("motion_pose_stamp_ns"), int):  # the newest state it predicted with
+                motion_sources[int(fs)] = msg["motion_pose_stamp_ns"]
+    return cmds, nows, pose_sources, motion_sources
 
 
 def _states(reader: BagReader) -> list[tuple[int, dict]]:
@@ -111,7 +115,18 @@ def _states(reader: BagReader) -> list[tuple[int, dict]]:
     return out
 
 
-def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, clock, controller, duration_s):
+def _feed(
+    core,
+    decoder,
+    frames,
+    nows: dict,
+    pose_sources: dict,
+    motion_sources: dict,
+    states: list,
+    clock,
+    controller,
+    duration_s,
+):
     """Feed the recorded feature frames to ``core`` as the live service did (same frames, same "now",
     the same camera-pose source). -> (new commands {frame_stamp_ns: twist}, the control/cmd messages
     [(receive time [ns], message)], the core's diags {frame_stamp_ns: ControlDiag}, frames skipped,
@@ -138,7 +153,7 @@ def _feed(core, decoder, frames, nows: dict, pose_sources: dict, states: list, c
             continue
         last_cap = cap
         src = pose_sources.get(cap)  # the live choice; -1: it dead-reckoned
-        src, newest = src if isinstance(src, tuple) else (src, None)
+        newest = motion_sources.get(cap)
         upto = cap if newest is None else max(cap, newest)
         while next_state < len(states) and states[next_state][0] <= upto:  # states up to the capture
             poses.add_state(states[next_state][1])  # (or the newest state the live core used)
@@ -207,7 +222,7 @@ def rerun_bag(
     rec_controller = recorded_controller(reader)
     controller = controller or rec_controller or "hierarchical"
     clock = clock_of(reader)
-    cmds, nows, pose_sources = _recorded(reader)
+    cmds, nows, pose_sources, motion_sources = _recorded(reader)
     key = reader.key_for("/perception/features")
     frames = list(reader.messages([key])) if key else []
     core = ControlCore(sc, controller, mpc_threaded=False)
@@ -216,7 +231,16 @@ def rerun_bag(
     try:
         frames_in = tqdm(frames, desc="rerun", unit="frame", disable=not progress, leave=False)
         fed = _feed(
-            core, decoder, frames_in, nows, pose_sources, _states(reader), clock, controller, duration_s
+            core,
+            decoder,
+            frames_in,
+            nows,
+            pose_sources,
+            motion_sources,
+            _states(reader),
+            clock,
+            controller,
+            duration_s,
         )
     finally:
         core.close()

@@ -98,9 +98,8 @@ class RobotNode:
             keys.robot_world, express=True, priority=zenoh.Priority.REAL_TIME, **qos
         )
         self.truth_pub = session.declare_publisher(keys.robot_truth, **qos)
-        self.link = RobotLink(
-            session, keys, qos=qos
-        )  # control/cmd in, robot/state + robot/events out, alive/robot
+        # control/cmd in, robot/state + robot/events out, alive/robot
+        self.link = RobotLink(session, keys, qos=qos)
 
     # --- publishing -----------------------------------------------------------------------------
     def _publish_tick(self, sim: Simulation) -> None:

@@ -52,13 +52,13 @@ def test_a_watchdog_stop_is_zero_executed_twist():
     assert track.add_state(_state(300_000_000, R0, [0.4, 0, 0.5], 0.5 * u, u, watchdog="stopping"))
     pose = track.at(300_000_000)
     np.testing.assert_array_equal(pose.applied, np.zeros(6))
-    executed = executed_timeline(timeline, pose)
+    executed, _ = executed_timeline(timeline, pose)
     np.testing.assert_allclose(executed.velocity_at(300_000_000 * 1e-9), 0.5 * u)  # measured, at the state
     assert np.linalg.norm(executed.velocity_at(0.6)) < 1e-4  # then braking to rest
     np.testing.assert_allclose(timeline.velocity_at(0.6), u, atol=1e-6)  # what the command model says
     # tracking: the robot converges to the applied twist it reports
     track.add_state(_state(310_000_000, R0, [0.4, 0, 0.5], 0.5 * u, u))
-    tracking = executed_timeline(timeline, track.at(310_000_000))
+    tracking, _ = executed_timeline(timeline, track.at(310_000_000))
     np.testing.assert_allclose(tracking.velocity_at(0.6), u, atol=1e-4)  # lag tau = 50 ms from 0.5 u
     assert not track.add_state(_state(320_000_000, R0, [0.4, 0, 0.5], u, [np.nan] * 6))  # counted
 
@@ -82,15 +82,16 @@ def test_a_lagging_host_predicts_with_the_motion_the_states_measured_since_the_c
     intr = SCENARIO.intrinsics
     eta = np.array([[600.0, 300.0, 0.5], [700.0, 300.0, 0.5], [700.0, 400.0, 0.5], [600.0, 400.0, 0.5]])
     w = np.zeros((4, 3))
-    measured_tl = executed_timeline(timeline, pose, latest)
+    measured_tl, used = executed_timeline(timeline, pose, latest)
+    assert used == 440_000_000
     np.testing.assert_allclose(measured_tl.mean_twist(0.3, 0.44), np.zeros(6), atol=1e-12)
     still = measured_tl.predict(eta, w, 0.3, 0.452, intr)
     # after the newest state: the model restarts from it (stopped: applied zero), nothing moves
     np.testing.assert_allclose(still, eta, atol=1e-9)
-    modelled = executed_timeline(timeline, pose).predict(eta, w, 0.3, 0.452, intr)
+    modelled = executed_timeline(timeline, pose)[0].predict(eta, w, 0.3, 0.452, intr)
     assert np.abs(modelled[:, :2] - eta[:, :2]).max() > 5.0  # 3 mm at 0.5 m: ~6 px the arm never moved
     # a newest state no newer than the capture's own changes nothing
-    same = executed_timeline(timeline, pose, track.newest(300_000_000)).predict(eta, w, 0.3, 0.452, intr)
+    same = executed_timeline(timeline, pose, track.newest(300_000_000))[0].predict(eta, w, 0.3, 0.452, intr)
     np.testing.assert_array_equal(same, modelled)
 
 
